@@ -1,0 +1,276 @@
+"""Camera models with COLMAP names and conventions.
+
+Pixel coordinates follow COLMAP: the centre of the top-left pixel is (0.5, 0.5), so pixel
+(row i, col j) is sampled at (u, v) = (j + 0.5, i + 0.5). OpenCV functions use (0, 0) for
+that centre: convert with ``uv - 0.5`` (see :meth:`Camera.K_opencv`).
+
+Camera axes are OpenCV's: x right, y down, z forward. For EQUIRECTANGULAR the same axes
+hold: the centre column looks along +z, longitude grows to the right (towards +x) and the
+top row looks straight up (-y).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# model name -> parameter names, in COLMAP order
+MODELS: dict[str, tuple[str, ...]] = {
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+    "EQUIRECTANGULAR": (),
+}
+
+
+class CameraError(ValueError):
+    """An invalid camera definition."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A COLMAP camera: model name, image size in pixels and the model's parameters."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise CameraError(f"unknown camera model {self.model!r}; expected one of {', '.join(MODELS)}")
+        want = len(MODELS[self.model])
+        if len(self.params) != want:
+            raise CameraError(f"{self.model} takes {want} parameters, got {len(self.params)}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise CameraError(f"image size must be positive, got {self.width}x{self.height}")
+        if not all(np.isfinite(self.params)):
+            raise CameraError(f"camera parameters must be finite, got {self.params}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        object.__setattr__(self, "params", tuple(float(p) for p in self.params))
+        if not self.is_panorama and (self.fx <= 0 or self.fy <= 0):
+            raise CameraError(f"focal length must be positive, got {self.params}")
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_colmap(cls, text: str) -> "Camera":
+        """Parse ``"MODEL width height params..."`` (the part of a queries.txt line after the name)."""
+        tok = text.split()
+        if len(tok) < 3:
+            raise CameraError(f"expected 'MODEL width height params...', got {text!r}")
+        try:
+            w, h = int(tok[1]), int(tok[2])
+            params = tuple(float(x) for x in tok[3:])
+        except ValueError as e:
+            raise CameraError(f"bad number in camera {text!r}: {e}") from None
+        return cls(tok[0].upper(), w, h, params)
+
+    @classmethod
+    def pinhole(cls, width: int, height: int, fx: float, fy: float | None = None,
+                cx: float | None = None, cy: float | None = None) -> "Camera":
+        fy = fx if fy is None else fy
+        cx = width / 2 if cx is None else cx
+        cy = height / 2 if cy is None else cy
+        return cls("PINHOLE", width, height, (fx, fy, cx, cy))
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Camera":
+        """A centred square-pixel pinhole with the given horizontal field of view."""
+        f = width / 2 / np.tan(np.radians(hfov_deg) / 2)
+        return cls.pinhole(width, height, f)
+
+    @classmethod
+    def equirectangular(cls, width: int, height: int | None = None) -> "Camera":
+        return cls("EQUIRECTANGULAR", width, width // 2 if height is None else height)
+
+    def to_colmap(self) -> str:
+        return " ".join([self.model, str(self.width), str(self.height)] + [repr(p) for p in self.params])
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def is_panorama(self) -> bool:
+        return self.model == "EQUIRECTANGULAR"
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height)."""
+        return self.width, self.height
+
+    def _p(self) -> dict[str, float]:
+        return dict(zip(MODELS[self.model], self.params))
+
+    @property
+    def fx(self) -> float:
+        p = self._p()
+        return p.get("fx", p.get("f", np.nan))
+
+    @property
+    def fy(self) -> float:
+        p = self._p()
+        return p.get("fy", p.get("f", np.nan))
+
+    @property
+    def cx(self) -> float:
+        return self._p().get("cx", self.width / 2)
+
+    @property
+    def cy(self) -> float:
+        return self._p().get("cy", self.height / 2)
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsics in COLMAP pixel convention (top-left pixel centre at 0.5)."""
+        if self.is_panorama:
+            raise CameraError("an EQUIRECTANGULAR camera has no intrinsic matrix")
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    @property
+    def K_opencv(self) -> np.ndarray:
+        """Intrinsics for OpenCV functions, whose top-left pixel centre is (0, 0)."""
+        K = self.K
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        return K
+
+    @property
+    def dist_coeffs(self) -> np.ndarray:
+        """OpenCV distortion vector (k1, k2, p1, p2)."""
+        p = self._p()
+        k1 = p.get("k1", p.get("k", 0.0))
+        return np.array([k1, p.get("k2", 0.0), p.get("p1", 0.0), p.get("p2", 0.0)])
+
+    @property
+    def has_distortion(self) -> bool:
+        return not self.is_panorama and bool(np.any(self.dist_coeffs != 0))
+
+    @property
+    def hfov_deg(self) -> float:
+        if self.is_panorama:
+            return 360.0
+        return float(np.degrees(2 * np.arctan(self.width / 2 / self.fx)))
+
+    # ------------------------------------------------------------------ derived cameras
+    def scaled(self, width: int, height: int | None = None) -> "Camera":
+        """The same camera at another resolution (same field of view)."""
+        if height is None:
+            height = int(round(self.height * width / self.width))
+        sx, sy = width / self.width, height / self.height
+        if self.is_panorama:
+            return Camera(self.model, width, height)
+        p = self._p()
+        new = []
+        for name, val in p.items():
+            if name in ("fx", "cx"):
+                new.append(val * sx)
+            elif name in ("fy", "cy"):
+                new.append(val * sy)
+            elif name == "f":
+                new.append(val * (sx + sy) / 2)
+            else:
+                new.append(val)  # distortion acts on normalised coordinates
+        return Camera(self.model, width, height, tuple(new))
+
+    def pinhole_equivalent(self) -> "Camera":
+        """The PINHOLE camera with the same intrinsics and no distortion."""
+        if self.is_panorama:
+            raise CameraError("an EQUIRECTANGULAR camera has no pinhole equivalent")
+        return Camera("PINHOLE", self.width, self.height, (self.fx, self.fy, self.cx, self.cy))
+
+    # ------------------------------------------------------------------ distortion
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Normalised undistorted image coordinates -> distorted ones (OpenCV model)."""
+        k1, k2, p1, p2 = self.dist_coeffs
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2 * r2
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def undistort_normalized(self, xyd: np.ndarray, iterations: int = 30) -> np.ndarray:
+        """Invert :meth:`distort` by Newton steps with a numeric Jacobian (as COLMAP does)."""
+        xy = np.array(xyd, dtype=np.float64, copy=True)
+        if not self.has_distortion:
+            return xy
+        eps = 1e-9
+        for _ in range(iterations):
+            f = self.distort(xy) - xyd
+            if np.max(np.abs(f), initial=0.0) < 1e-12:
+                break
+            dx = (self.distort(xy + [eps, 0]) - self.distort(xy - [eps, 0])) / (2 * eps)
+            dy = (self.distort(xy + [0, eps]) - self.distort(xy - [0, eps])) / (2 * eps)
+            a, b, c, d = dx[..., 0], dy[..., 0], dx[..., 1], dy[..., 1]
+            det = a * d - b * c
+            det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+            xy[..., 0] -= (d * f[..., 0] - b * f[..., 1]) / det
+            xy[..., 1] -= (-c * f[..., 0] + a * f[..., 1]) / det
+        return xy
+
+    # ------------------------------------------------------------------ projection
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points (N, 3) -> pixel coordinates (N, 2) and a validity mask.
+
+        Pinhole: valid when in front of the camera (z > 0) and inside the image.
+        Equirectangular: valid for every non-zero point.
+        """
+        X = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        if self.is_panorama:
+            x, y, z = X.T
+            lon = np.arctan2(x, z)
+            lat = np.arctan2(-y, np.hypot(x, z))
+            u = (lon / (2 * np.pi) + 0.5) * self.width
+            v = (0.5 - lat / np.pi) * self.height
+            valid = np.linalg.norm(X, axis=1) > 0
+            return np.stack([u, v], axis=1), valid
+        z = X[:, 2]
+        front = z > 1e-9
+        zs = np.where(front, z, 1.0)
+        xy = X[:, :2] / zs[:, None]
+        if self.has_distortion:
+            xy = self.distort(xy)
+        uv = np.stack([self.fx * xy[:, 0] + self.cx, self.fy * xy[:, 1] + self.cy], axis=1)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= self.width) & (uv[:, 1] >= 0) & (uv[:, 1] <= self.height)
+        return uv, front & inside
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N, 2) -> camera-frame ray directions (N, 3).
+
+        Pinhole rays are scaled to z = 1 (multiply by z-depth to get the point);
+        equirectangular rays are unit vectors (multiply by ray distance).
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.is_panorama:
+            lon = (uv[:, 0] / self.width - 0.5) * 2 * np.pi
+            lat = (0.5 - uv[:, 1] / self.height) * np.pi
+            c = np.cos(lat)
+            return np.stack([c * np.sin(lon), -np.sin(lat), c * np.cos(lon)], axis=1)
+        xy = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy], axis=1)
+        xy = self.undistort_normalized(xy)
+        return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+    def pixel_grid(self) -> np.ndarray:
+        """(H, W, 2) pixel-centre coordinates (u, v) in COLMAP convention."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        return np.stack([u, v], axis=-1)
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) camera-frame ray per pixel centre (see :meth:`unproject`)."""
+        return self.unproject(self.pixel_grid().reshape(-1, 2)).reshape(self.height, self.width, 3)
+
+    def undistort_image(self, image: np.ndarray, interpolation: int | None = None) -> tuple[np.ndarray, "Camera"]:
+        """Resample an image taken with this camera into its pinhole equivalent."""
+        import cv2
+
+        pin = self.pinhole_equivalent()
+        if not self.has_distortion:
+            return image, pin
+        rays = pin.rays().reshape(-1, 3)  # undistorted normalised coordinates
+        uv, _ = self.project(rays)
+        maps = (uv - 0.5).reshape(self.height, self.width, 2).astype(np.float32)
+        interp = cv2.INTER_LINEAR if interpolation is None else interpolation
+        out = cv2.remap(image, maps[..., 0], maps[..., 1], interp, borderMode=cv2.BORDER_CONSTANT)
+        return out, pin
