@@ -116,7 +116,7 @@ class Pose:
         if np.linalg.norm(z) < 1e-12:
             raise PoseError("look_at: eye and target coincide")
         z /= np.linalg.norm(z)
-        x = np.cross(z, -np.asarray(up, dtype=np.float64))  # image y points down = -up
+        x = np.cross(z, np.asarray(up, dtype=np.float64))  # right = forward x up (image y = -up)
         if np.linalg.norm(x) < 1e-9:
             raise PoseError("look_at: viewing direction is parallel to 'up'")
         x /= np.linalg.norm(x)

@@ -1,0 +1,76 @@
+"""Pose algebra against independent references (scipy rotations, explicit matrices)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from meshloc.pose import Pose, PoseError, quat_to_rotmat, rotmat_to_quat, yaw_pitch_roll_to_R
+
+
+def random_pose(rng) -> Pose:
+    return Pose(Rotation.random(random_state=rng.integers(1 << 31)).as_matrix(), rng.normal(size=3) * 10)
+
+
+def test_quaternion_matches_scipy():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        ref = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()  # scipy is (x, y, z, w)
+        assert np.allclose(quat_to_rotmat(q), ref)
+        q2 = rotmat_to_quat(ref)
+        assert q2[0] >= 0 and np.isclose(abs(q2 @ q), 1.0)
+
+
+def test_compose_inverse_center():
+    rng = np.random.default_rng(1)
+    a, b = random_pose(rng), random_pose(rng)
+    X = rng.normal(size=(20, 3))
+    assert np.allclose((a @ b).transform(X), a.transform(b.transform(X)))
+    assert np.allclose((a @ a.inverse()).matrix, np.eye(4))
+    assert np.allclose(a.transform(a.center[None]), 0)
+    assert np.allclose(np.linalg.inv(a.matrix), a.inverse().matrix)
+
+
+def test_error_is_centre_distance_and_relative_angle():
+    rng = np.random.default_rng(2)
+    a = random_pose(rng)
+    dR = Rotation.from_rotvec([0, 0, np.radians(3.0)]).as_matrix()
+    b = Pose.from_center(dR @ a.R, a.center + [0.3, 0.4, 0.0])
+    dt, dr = a.error(b)
+    assert np.isclose(dt, 0.5) and np.isclose(dr, 3.0)
+    # the same rotation through the quaternion with the opposite sign
+    c = Pose.from_qt(-a.qvec, a.t)
+    assert np.allclose(a.error(c), (0, 0), atol=1e-6)
+    # near 180 degrees
+    flip = Rotation.from_rotvec([0, np.radians(179.5), 0]).as_matrix()
+    assert np.isclose(a.error(Pose.from_center(flip @ a.R, a.center))[1], 179.5, atol=1e-6)
+
+
+def test_look_at_and_yaw_pitch():
+    p = Pose.look_at([0, 0, 1.6], [0, 10, 1.6])  # looking north, level
+    assert np.allclose(p.forward, [0, 1, 0])
+    assert np.allclose(p.R[1], [0, 0, -1])  # image y (down) is world -z
+    assert np.allclose(p.R[0], [1, 0, 0])  # image right is east when facing north
+    assert np.allclose(p.yaw_pitch_roll, (0, 0, 0), atol=1e-9)
+    q = Pose.from_yaw_pitch([5, 6, 7], 90, 0)
+    assert np.allclose(q.forward, [1, 0, 0]) and np.allclose(q.center, [5, 6, 7])
+    for y, pt, r in [(30, -20, 5), (200, 45, -12), (359, -80, 0), (10, 0, 90)]:
+        pose = Pose.from_yaw_pitch([0, 0, 0], y, pt, r)
+        assert np.allclose(pose.yaw_pitch_roll, (y, pt, r), atol=1e-6)
+    down = Pose.from_yaw_pitch([0, 0, 80], 0, -60)
+    assert np.isclose(down.forward[2], -np.sin(np.radians(60)))
+    # roll turns the image about the optical axis only
+    R0, R1 = yaw_pitch_roll_to_R(40, 10, 0), yaw_pitch_roll_to_R(40, 10, 15)
+    assert np.allclose(R0[2], R1[2]) and np.isclose(np.degrees(np.arccos(R0[0] @ R1[0])), 15)
+
+
+def test_invalid_poses():
+    with pytest.raises(PoseError):
+        Pose.from_qt([0, 0, 0, 0], [0, 0, 0])
+    with pytest.raises(PoseError):
+        Pose(np.eye(3) * 2, np.zeros(3))
+    with pytest.raises(PoseError):
+        Pose(np.eye(3), [np.nan, 0, 0])
+    with pytest.raises(PoseError):
+        Pose.look_at([0, 0, 0], [0, 0, 5])  # parallel to up
