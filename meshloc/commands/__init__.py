@@ -1,1 +1,38 @@
-"""CLI command groups; each module exposes ``register(app)``."""
+"""CLI command groups; each module exposes ``register(app)``.
+
+Commands wrap their body with :func:`user_errors` so that a :class:`~meshloc.errors.MeshlocError`
+reaches the user as one line ``error: ...`` on stderr with exit code 2, not a traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import TypeVar
+
+import typer
+
+from meshloc.errors import MeshlocError
+
+F = TypeVar("F", bound=Callable)
+
+USER_ERROR_EXIT = 2
+
+
+def fail(message: str) -> typer.Exit:
+    """Print ``error: message`` on stderr; ``raise fail(...)`` ends the command with exit code 2."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(USER_ERROR_EXIT)
+
+
+def user_errors(func: F) -> F:
+    """Decorator: MeshlocError -> one ``error:`` line and exit code 2 (signature kept for typer)."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except MeshlocError as e:
+            raise fail(str(e)) from None
+
+    return wrapper  # type: ignore[return-value]

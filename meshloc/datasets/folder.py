@@ -1,0 +1,506 @@
+"""Read, validate and write localization dataset folders (the layout of DATASET.md).
+
+>>> ds = Dataset.load("data/odm-toufeng")        # InputError "file:line: problem" if malformed
+>>> problems = ds.validate()                     # [] when meshes, roads and images check out
+>>> q = ds.queries[0]; ds.gt[q.name]; ds.priors.get(q.name)
+
+Parsing is strict: a file that does not say exactly what DATASET.md allows is refused with
+the file and line of the first problem, never silently repaired. :meth:`Dataset.validate`
+adds the checks that need more than the text files (mesh files present, image sizes).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+
+from meshloc.camera import MODELS, Camera, CameraError
+from meshloc.errors import InputError
+from meshloc.geo import GeoError, GeoFrame
+from meshloc.io_utils import atomic_path, write_json_atomic, write_text_atomic
+from meshloc.pose import Pose
+from meshloc.poses_io import data_lines, parse_number, read_poses, write_poses
+
+DATASET_JSON = "dataset.json"
+QUERIES_TXT = "queries.txt"
+GT_POSES_TXT = "gt_poses.txt"
+PRIORS_CSV = "priors.csv"
+QUERIES_DIR = "queries"
+
+KINDS = ("outdoor", "indoor")
+REQUIRED_KEYS = ("name", "kind", "crs", "origin", "mesh")
+TEXT_KEYS = ("source", "license", "notes")
+
+# priors.csv columns: position columns depend on whether the map is georeferenced.
+PRIOR_GEO_COLUMNS = ("lat", "lon", "alt")
+PRIOR_LOCAL_COLUMNS = ("x", "y", "z")
+PRIOR_OTHER_COLUMNS = ("h_acc_m", "v_acc_m", "heading_deg", "heading_acc_deg")
+
+
+# ---------------------------------------------------------------------------- records
+@dataclass(frozen=True)
+class DatasetInfo:
+    """The content of dataset.json. ``origin`` is float64: ``crs_xyz = local_xyz + origin``."""
+
+    name: str
+    kind: str
+    crs: str | None
+    origin: tuple[float, float, float]
+    mesh: tuple[str, ...]
+    roads: str | None = None
+    source: str = ""
+    license: str = ""
+    notes: str = ""
+    extra: Mapping[str, Any] = field(default_factory=dict, compare=False)  # unknown keys, kept on write
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "origin", tuple(float(v) for v in self.origin))
+        object.__setattr__(self, "mesh", tuple(str(m) for m in self.mesh))
+
+    @property
+    def georeferenced(self) -> bool:
+        return self.crs is not None
+
+    @property
+    def origin_array(self) -> np.ndarray:
+        return np.array(self.origin, dtype=np.float64)
+
+    def to_json(self) -> dict[str, Any]:
+        obj: dict[str, Any] = {
+            "name": self.name, "kind": self.kind, "crs": self.crs, "origin": list(self.origin),
+            "mesh": list(self.mesh), "roads": self.roads,
+            "source": self.source, "license": self.license, "notes": self.notes,
+        }
+        obj.update({k: v for k, v in self.extra.items() if k not in obj})
+        return obj
+
+    @classmethod
+    def from_json(cls, obj: Any, path: str | Path = DATASET_JSON, text: str | None = None) -> "DatasetInfo":
+        """Validate a parsed dataset.json; errors name the key's line when ``text`` is given."""
+        path = Path(path)
+
+        def fail(problem: str, key: str | None = None) -> InputError:
+            return InputError(path, problem, _json_key_line(text, key) if key else None)
+
+        if not isinstance(obj, dict):
+            raise fail(f"expected a JSON object, got {type(obj).__name__}")
+        missing = [k for k in REQUIRED_KEYS if k not in obj]
+        if missing:
+            raise fail(f"missing required key{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+        name = obj["name"]
+        if not isinstance(name, str) or not name.strip():
+            raise fail("'name' must be a non-empty string", "name")
+        if obj["kind"] not in KINDS:
+            raise fail(f"'kind' must be one of {', '.join(KINDS)}, got {obj['kind']!r}", "kind")
+        crs = obj["crs"]
+        if crs is not None:
+            if not isinstance(crs, str):
+                raise fail(f"'crs' must be a string or null, got {crs!r}", "crs")
+            problem = _crs_problem(crs)
+            if problem:
+                raise fail(problem, "crs")
+        origin = obj["origin"]
+        if (not isinstance(origin, list) or len(origin) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                           for v in origin)):
+            raise fail(f"'origin' must be 3 finite numbers, got {origin!r}", "origin")
+        mesh = obj["mesh"]
+        if (not isinstance(mesh, list) or not mesh
+                or not all(isinstance(m, str) and m.strip() for m in mesh)):
+            raise fail(f"'mesh' must be a non-empty list of file paths, got {mesh!r}", "mesh")
+        roads = obj.get("roads")
+        if roads is not None and (not isinstance(roads, str) or not roads.strip()):
+            raise fail(f"'roads' must be a file path or null, got {roads!r}", "roads")
+        texts = {}
+        for k in TEXT_KEYS:
+            v = obj.get(k, "")
+            if v is None:
+                v = ""
+            if not isinstance(v, str):
+                raise fail(f"'{k}' must be a string, got {type(v).__name__}", k)
+            texts[k] = v
+        known = set(REQUIRED_KEYS) | set(TEXT_KEYS) | {"roads"}
+        extra = {k: v for k, v in obj.items() if k not in known}
+        return cls(name=name, kind=obj["kind"], crs=crs, origin=tuple(origin), mesh=tuple(mesh),
+                   roads=roads, extra=extra, **texts)
+
+
+@dataclass(frozen=True)
+class Query:
+    """One query image: ``name`` is its path relative to ``queries/``."""
+
+    name: str
+    camera: Camera
+    image_path: Path
+
+
+@dataclass(frozen=True, eq=False)
+class Prior:
+    """A GNSS-like position prior (one priors.csv row).
+
+    Georeferenced maps give ``lat``/``lon`` (WGS84 degrees) and ``alt`` (the map's vertical
+    reference); maps with ``crs: null`` give ``x``/``y``/``z`` in the local frame instead.
+    ``local_xyz`` is the position in the local frame either way (z is NaN when no height was
+    given) and ``local_yaw_deg`` the heading as a grid azimuth (see :mod:`meshloc.pose`).
+    """
+
+    name: str
+    lat: float | None = None
+    lon: float | None = None
+    alt: float | None = None
+    h_acc_m: float | None = None
+    v_acc_m: float | None = None
+    heading_deg: float | None = None
+    heading_acc_deg: float | None = None
+    x: float | None = None
+    y: float | None = None
+    z: float | None = None
+    local_xyz: np.ndarray | None = None
+    local_yaw_deg: float | None = None
+
+    @property
+    def has_height(self) -> bool:
+        return self.alt is not None or self.z is not None
+
+    def with_frame(self, frame: GeoFrame | None) -> "Prior":
+        """Fill ``local_xyz`` / ``local_yaw_deg`` from the position columns."""
+        if frame is None or not frame.is_georeferenced:  # local: heading is relative to local +y
+            if self.x is None or self.y is None:
+                return self
+            z = np.nan if self.z is None else self.z
+            return replace(self, local_xyz=np.array([self.x, self.y, z]), local_yaw_deg=self.heading_deg)
+        if self.lat is None or self.lon is None:
+            return self
+        xyz = frame.wgs84_to_local(self.lat, self.lon, 0.0 if self.alt is None else self.alt)
+        yaw = None if self.heading_deg is None else frame.heading_to_yaw(self.heading_deg, xyz)
+        if self.alt is None:
+            xyz[2] = np.nan
+        return replace(self, local_xyz=xyz, local_yaw_deg=yaw)
+
+    @classmethod
+    def from_local(cls, name: str, xyz: Sequence[float], frame: GeoFrame | None = None,
+                   **accuracy: float | None) -> "Prior":
+        """A prior at a local-frame position; lat/lon/alt are filled in for a georeferenced ``frame``."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
+        if frame is None or not frame.is_georeferenced:
+            return cls(name, x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]), **accuracy).with_frame(None)
+        lat, lon, alt = frame.local_to_wgs84(xyz)
+        return cls(name, lat=lat, lon=lon, alt=alt, **accuracy).with_frame(frame)
+
+
+# ---------------------------------------------------------------------------- dataset
+@dataclass(eq=False)
+class Dataset:
+    """A loaded dataset folder; queries keep the order of queries.txt."""
+
+    root: Path
+    info: DatasetInfo
+    queries: list[Query]
+    gt: dict[str, Pose] = field(default_factory=dict)
+    priors: dict[str, Prior] = field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        return [q.name for q in self.queries]
+
+    def query(self, name: str) -> Query:
+        for q in self.queries:
+            if q.name == name:
+                return q
+        raise KeyError(f"no query named {name!r} in {self.root / QUERIES_TXT}")
+
+    @property
+    def mesh_paths(self) -> list[Path]:
+        return [self.root / m for m in self.info.mesh]
+
+    @property
+    def roads_path(self) -> Path | None:
+        return None if self.info.roads is None else self.root / self.info.roads
+
+    @cached_property
+    def frame(self) -> GeoFrame:
+        """The georeferencing of the local frame (``frame.is_georeferenced`` is False for crs null)."""
+        return GeoFrame(self.info.crs, self.info.origin_array)
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(cls, root: str | Path) -> "Dataset":
+        root = Path(root)
+        if not root.is_dir():
+            raise InputError(root, "dataset folder not found")
+        info = read_info(root / DATASET_JSON)
+        queries = read_queries(root / QUERIES_TXT, root / QUERIES_DIR)
+        names = {q.name for q in queries}
+        gt_path = root / GT_POSES_TXT
+        gt = read_poses(gt_path, names) if gt_path.exists() else {}
+        pr_path = root / PRIORS_CSV
+        priors = read_priors(pr_path, info, names) if pr_path.exists() else {}
+        return cls(root, info, queries, gt, priors)
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> list[str]:
+        """Problems that the text files alone do not show, one line each (empty when valid)."""
+        from PIL import Image
+
+        from meshloc.mesh import MESH_EXTENSIONS, mesh_files
+
+        problems: list[str] = []
+        if not self.queries:
+            problems.append(f"{self.root / QUERIES_TXT}: no queries")
+        for p in self.mesh_paths:
+            if p.is_dir():  # a folder of tiles
+                try:
+                    mesh_files([p])
+                except InputError as e:
+                    problems.append(str(e))
+            elif not p.is_file():
+                problems.append(f"{self.root / DATASET_JSON}: mesh file {p} not found")
+            elif p.suffix.lower() not in MESH_EXTENSIONS:
+                problems.append(f"{p}: unsupported mesh format {p.suffix!r}; expected {', '.join(MESH_EXTENSIONS)}")
+        if self.roads_path is not None and not self.roads_path.is_file():
+            problems.append(f"{self.root / DATASET_JSON}: roads file {self.roads_path} not found")
+        for q in self.queries:
+            try:
+                with Image.open(q.image_path) as im:  # reads the header only
+                    size = im.size
+            except Exception as e:  # PIL raises many types for unreadable files
+                problems.append(f"{q.image_path}: cannot read image ({type(e).__name__}: {e})")
+                continue
+            if size != q.camera.size:
+                problems.append(f"{q.image_path}: image is {size[0]}x{size[1]} but queries.txt says "
+                                f"{q.camera.width}x{q.camera.height}")
+        return problems
+
+
+# ---------------------------------------------------------------------------- readers
+def read_info(path: str | Path) -> DatasetInfo:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "not found (every dataset folder needs a dataset.json)")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read: {e}") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"invalid JSON: {e.msg} (column {e.colno})", e.lineno) from None
+    return DatasetInfo.from_json(obj, path, text)
+
+
+def read_queries(path: str | Path, image_dir: str | Path | None = None) -> list[Query]:
+    """Parse queries.txt; with ``image_dir``, every image must exist there."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "not found (every dataset folder needs a queries.txt)")
+    image_dir = path.parent / QUERIES_DIR if image_dir is None else Path(image_dir)
+    out: list[Query] = []
+    seen: dict[str, int] = {}
+    for lineno, tok in data_lines(path):
+        if len(tok) < 4:
+            raise InputError(path, f"expected 'name MODEL width height params...', got {len(tok)} columns", lineno)
+        name, model = tok[0], tok[1].upper()
+        _check_name(name, path, lineno)
+        if name in seen:
+            raise InputError(path, f"duplicate name {name!r} (first on line {seen[name]})", lineno)
+        if model not in MODELS:
+            raise InputError(path, f"unknown camera model {tok[1]!r}; expected one of {', '.join(MODELS)}", lineno)
+        want = MODELS[model]
+        if len(tok) - 4 != len(want):
+            sig = f" ({' '.join(want)})" if want else ""
+            raise InputError(path, f"{model} takes {len(want)} parameters{sig}, got {len(tok) - 4}", lineno)
+        w, h = (_parse_int(t, what, path, lineno) for t, what in ((tok[2], "width"), (tok[3], "height")))
+        params = tuple(parse_number(t, p, path, lineno) for t, p in zip(tok[4:], want))
+        try:
+            camera = Camera(model, w, h, params)
+        except CameraError as e:
+            raise InputError(path, str(e), lineno) from None
+        image = image_dir / name
+        if not image.is_file():
+            raise InputError(path, f"query image {name!r} not found in {image_dir}", lineno)
+        seen[name] = lineno
+        out.append(Query(name, camera, image))
+    return out
+
+
+def read_priors(path: str | Path, info: DatasetInfo, names: set[str] | None = None) -> dict[str, Prior]:
+    """Parse priors.csv (header row first; empty fields are None)."""
+    path = Path(path)
+    frame = GeoFrame(info.crs, info.origin_array)
+    pos_cols = PRIOR_GEO_COLUMNS if info.georeferenced else PRIOR_LOCAL_COLUMNS
+    other_pos = PRIOR_LOCAL_COLUMNS if info.georeferenced else PRIOR_GEO_COLUMNS
+    allowed = ("name",) + pos_cols + PRIOR_OTHER_COLUMNS
+    header: list[str] | None = None
+    out: dict[str, Prior] = {}
+    seen: dict[str, int] = {}
+    for lineno, row in _csv_rows(path):
+        if header is None:
+            header = [c.strip() for c in row]
+            for c in header:
+                if c in other_pos:
+                    why = "the map has a CRS: give lat,lon,alt" if info.georeferenced else \
+                        "the map has no CRS (crs: null): give local x,y,z"
+                    raise InputError(path, f"column {c!r} not allowed: {why}", lineno)
+                if c not in allowed:
+                    raise InputError(path, f"unknown column {c!r}; expected {','.join(allowed)}", lineno)
+            dup = sorted({c for c in header if header.count(c) > 1})
+            if dup:
+                raise InputError(path, f"duplicate column {dup[0]!r}", lineno)
+            need = ["name", *pos_cols[:2]]
+            lacking = [c for c in need if c not in header]
+            if lacking:
+                raise InputError(path, f"header lacks column{'s' if len(lacking) > 1 else ''} {','.join(lacking)}",
+                                 lineno)
+            continue
+        if len(row) != len(header):
+            raise InputError(path, f"expected {len(header)} fields, got {len(row)}", lineno)
+        rec = {c: v.strip() for c, v in zip(header, row)}
+        name = rec.pop("name")
+        if not name:
+            raise InputError(path, "empty name", lineno)
+        if name in seen:
+            raise InputError(path, f"duplicate name {name!r} (first on line {seen[name]})", lineno)
+        if names is not None and name not in names:
+            raise InputError(path, f"name {name!r} is not in the query list", lineno)
+        vals: dict[str, float | None] = {}
+        for c, v in rec.items():
+            vals[c] = None if v == "" else parse_number(v, c, path, lineno)
+        for c in pos_cols[:2]:
+            if vals[c] is None:
+                raise InputError(path, f"{c} is empty", lineno)
+        _check_prior_ranges(vals, path, lineno)
+        seen[name] = lineno
+        try:
+            out[name] = Prior(name, **vals).with_frame(frame)
+        except GeoError as e:
+            raise InputError(path, str(e), lineno) from None
+    if header is None:
+        raise InputError(path, "empty file: expected a header row")
+    return out
+
+
+# ---------------------------------------------------------------------------- writer
+def write_dataset(root: str | Path, info: DatasetInfo, queries: Sequence[Query],
+                  gt: Mapping[str, Pose] | None = None, priors: Mapping[str, Prior] | None = None) -> Path:
+    """Write dataset.json, queries.txt and (when given) gt_poses.txt and priors.csv atomically.
+
+    Query images are copied into ``queries/`` when ``image_path`` points elsewhere; mesh and
+    roads files are the caller's (``info.mesh`` names them relative to ``root``). Optional
+    files that are passed as None are left as they are.
+    """
+    root = Path(root)
+    DatasetInfo.from_json(info.to_json(), root / DATASET_JSON)  # same checks as reading
+    names = [q.name for q in queries]
+    if len(set(names)) != len(names):
+        raise ValueError("duplicate query names")
+    for n in names:
+        _check_name(n, root / QUERIES_TXT, None)
+    for what, d in (("gt", gt), ("priors", priors)):
+        unknown = sorted(set(d or {}) - set(names))
+        if unknown:
+            raise ValueError(f"{what} names not among the queries: {unknown[:5]}")
+    (root / QUERIES_DIR).mkdir(parents=True, exist_ok=True)
+    for q in queries:
+        dst = root / QUERIES_DIR / q.name
+        if q.image_path is not None and Path(q.image_path).is_file() and \
+                (not dst.exists() or not dst.samefile(q.image_path)):
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(q.image_path, tmp)
+    write_json_atomic(root / DATASET_JSON, info.to_json())
+    write_text_atomic(root / QUERIES_TXT, "".join(f"{q.name} {q.camera.to_colmap()}\n" for q in queries))
+    if gt is not None:
+        write_poses(root / GT_POSES_TXT, {n: gt[n] for n in names if n in gt})
+    if priors is not None:
+        write_text_atomic(root / PRIORS_CSV, _priors_csv(info, [priors[n] for n in names if n in priors]))
+    return root
+
+
+def _priors_csv(info: DatasetInfo, priors: Sequence[Prior]) -> str:
+    pos = PRIOR_GEO_COLUMNS if info.georeferenced else PRIOR_LOCAL_COLUMNS
+    cols = ("name",) + pos + PRIOR_OTHER_COLUMNS
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")  # quotes a name that holds a comma
+    w.writerow(cols)
+    for p in priors:
+        if getattr(p, pos[0]) is None or getattr(p, pos[1]) is None:
+            raise ValueError(f"prior {p.name!r} has no {pos[0]}/{pos[1]} (the map is "
+                             f"{'georeferenced' if info.georeferenced else 'local'})")
+        vals = [getattr(p, c) for c in cols[1:]]
+        w.writerow([p.name] + ["" if v is None else repr(float(v)) for v in vals])
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------- helpers
+def _json_key_line(text: str | None, key: str | None) -> int | None:
+    """Line of the first ``"key":`` in the JSON text (dataset.json is flat), for error messages."""
+    if not text or not key:
+        return None
+    m = re.search(r'"' + re.escape(key) + r'"\s*:', text)
+    return None if m is None else text.count("\n", 0, m.start()) + 1
+
+
+def _crs_problem(crs: str) -> str | None:
+    import pyproj
+
+    try:
+        GeoFrame(crs)  # parses it and requires a projected CRS
+    except GeoError as e:
+        return f"'crs': {e}"
+    units = {a.unit_name for a in pyproj.CRS.from_user_input(crs).axis_info[:2]}
+    if not units <= {"metre", "meter"}:
+        return f"'crs' {crs!r} has horizontal units {', '.join(sorted(units))}; metres are required"
+    return None
+
+
+def _check_name(name: str, path: Path, line: int | None) -> None:
+    if not name or any(c.isspace() for c in name):
+        raise InputError(path, f"name {name!r} may not be empty or contain whitespace", line)
+    p = PurePosixPath(name)
+    if p.is_absolute() or ".." in p.parts or "\\" in name:
+        raise InputError(path, f"name {name!r} must be a relative path inside queries/ (using '/')", line)
+
+
+def _parse_int(text: str, what: str, path: Path, line: int) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(path, f"{what} must be an integer, got {text!r}", line) from None
+
+
+def _csv_rows(path: Path):
+    """(line number, fields) per CSV line, skipping blank and '#' lines (one record per line)."""
+    for lineno, raw in _text_lines(path):
+        s = raw.strip()
+        if s and not s.startswith("#"):
+            yield lineno, next(csv.reader([raw]))
+
+
+def _text_lines(path: Path):
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # tolerate a BOM from spreadsheet exports
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read: {e}") from None
+    return enumerate(text.splitlines(), start=1)
+
+
+def _check_prior_ranges(v: dict[str, float | None], path: Path, line: int) -> None:
+    if v.get("lat") is not None and not -90 <= v["lat"] <= 90:
+        raise InputError(path, f"lat {v['lat']} is outside [-90, 90]", line)
+    if v.get("lon") is not None and not -180 <= v["lon"] <= 180:
+        raise InputError(path, f"lon {v['lon']} is outside [-180, 180]", line)
+    for c in ("h_acc_m", "v_acc_m"):
+        if v.get(c) is not None and v[c] <= 0:
+            raise InputError(path, f"{c} must be positive, got {v[c]}", line)
+    if v.get("heading_acc_deg") is not None and v["heading_acc_deg"] < 0:
+        raise InputError(path, f"heading_acc_deg must be >= 0, got {v['heading_acc_deg']}", line)
