@@ -1,0 +1,302 @@
+"""Georeferencing: WGS84 <-> projected CRS <-> local frame, headings and ENU directions.
+
+Frames (DATASET.md):
+
+- WGS84: latitude, longitude in degrees, ``alt`` in metres in the *map's* vertical reference.
+  Heights are not transformed: ``crs z = alt`` (priors.csv uses the map's vertical reference).
+- CRS: the map's projected CRS (any string pyproj accepts), x = easting, y = northing.
+- local: ``local = crs - origin`` in float64; geometry is stored as float32 offsets from it.
+
+Angles. A local *yaw* is a grid azimuth (degrees clockwise from local +y = grid north,
+see :mod:`meshloc.pose`). A *heading* is degrees clockwise from TRUE north. The grid
+convergence ``gamma`` at a point is the clockwise angle from true north to grid north, so a
+direction with grid azimuth ``yaw`` has true azimuth::
+
+    heading = yaw + gamma        yaw = heading - gamma
+
+In the northern hemisphere of a transverse Mercator zone meridians converge towards the
+pole, so east of the central meridian a meridian, drawn on the grid, leans west as it goes
+north: true north lies at grid azimuth ``-gamma < 0``, grid north lies clockwise (east) of
+true north and ``gamma ~ (lon - lon0) sin(lat) > 0``; west of it ``gamma < 0`` (Toufeng,
+2 deg west of UTM 51N's 123 E: ``gamma = -0.856 deg``). ``gamma`` is
+computed numerically by projecting a short step along the meridian, which is exact for the
+conformal projections used for maps (UTM, Lambert) and needs no per-projection formula.
+
+Transformers are built lazily and cached on each :class:`GeoFrame` (pyproj transformers
+are not free to build and are not shared between threads, so there is no module cache).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from meshloc.errors import InputError, MeshlocError
+
+# Step along the meridian used to measure convergence and scale (degrees, ~1.1 m): short
+# enough that curvature is negligible (< 1e-7 deg), long enough for float64 CRS coordinates.
+_STEP_DEG = 1e-5
+
+
+class GeoError(MeshlocError, ValueError):
+    """A georeferencing problem: no CRS, an unknown or unsuitable CRS, bad coordinates."""
+
+
+class LatLonAlt(NamedTuple):
+    """WGS84 degrees and height in the map's vertical reference (floats or arrays)."""
+
+    lat: Any
+    lon: Any
+    alt: Any
+
+
+def _as_float_or_array(a: np.ndarray, scalar: bool):
+    return float(a) if scalar else a
+
+
+def enu_basis(lat_deg, lon_deg) -> np.ndarray:
+    """ECEF -> ENU rotation at geodetic lat/lon: rows are east, north, up in ECEF, shape (..., 3, 3).
+
+    ``enu = enu_basis(lat, lon) @ (ecef - ecef_ref)``. Geodetic (ellipsoid-normal) up.
+    """
+    lat, lon = np.broadcast_arrays(np.radians(np.asarray(lat_deg, np.float64)),
+                                   np.radians(np.asarray(lon_deg, np.float64)))
+    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
+    z = np.zeros_like(lat)
+    east = np.stack([-sl, cl, z], -1)
+    north = np.stack([-sp * cl, -sp * sl, cp], -1)
+    up = np.stack([cp * cl, cp * sl, sp], -1)
+    return np.stack([east, north, up], -2)
+
+
+def rotation_z_deg(angle_deg) -> np.ndarray:
+    """Matrix turning horizontal vectors *clockwise* (seen from above, north -> east) by angle."""
+    a = np.radians(np.asarray(angle_deg, np.float64))
+    c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
+    return np.stack([np.stack([c, s, z], -1), np.stack([-s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+@dataclass(frozen=True, eq=False)
+class GeoFrame:
+    """The georeferencing of a map: projected ``crs`` (or None) and float64 ``origin`` in it."""
+
+    crs: str | None = None
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        origin = np.array(self.origin, dtype=np.float64).reshape(-1)
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise GeoError(f"origin must be 3 finite numbers, got {np.asarray(self.origin).tolist()}")
+        origin.setflags(write=False)  # cached transforms depend on it
+        object.__setattr__(self, "origin", origin)
+        if self.crs is not None:
+            if not isinstance(self.crs, str) or not self.crs.strip():
+                raise GeoError(f"crs must be a non-empty string or None, got {self.crs!r}")
+            _ = self._horizontal_crs  # validate now: a typo should fail where it is written
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dataset_json(cls, d: dict, path: str | Path | None = None) -> "GeoFrame":
+        """From a parsed dataset.json (``crs`` may be null, ``origin`` defaults to 0).
+
+        Problems raise :class:`InputError` naming ``path`` when it is given.
+        """
+        try:
+            if not isinstance(d, dict):
+                raise GeoError("dataset.json must hold a JSON object")
+            origin = d.get("origin", [0.0, 0.0, 0.0])
+            if origin is None:
+                origin = [0.0, 0.0, 0.0]
+            try:
+                origin = np.asarray(origin, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise GeoError(f"'origin' must be 3 numbers, got {origin!r}") from None
+            return cls(d.get("crs"), origin)
+        except GeoError as e:
+            if path is None:
+                raise
+            raise InputError(path, str(e)) from None
+
+    def to_json(self) -> dict:
+        return {"crs": self.crs, "origin": self.origin.tolist()}
+
+    # ------------------------------------------------------------------ pyproj objects
+    @property
+    def is_georeferenced(self) -> bool:
+        return self.crs is not None
+
+    def _require_crs(self, what: str) -> None:
+        if self.crs is None:
+            raise GeoError(f"{what} needs a georeferenced map, but this map has no CRS (crs is null)")
+
+    @cached_property
+    def _horizontal_crs(self):
+        """The projected (horizontal) part of the CRS; a compound CRS's vertical part is ignored
+        because heights pass through unchanged."""
+        import pyproj
+        from pyproj.exceptions import CRSError
+
+        self._require_crs("a CRS")
+        try:
+            crs = pyproj.CRS.from_user_input(self.crs)
+        except CRSError as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise GeoError(f"unknown CRS {self.crs!r}: {msg}") from None
+        if crs.is_compound:
+            crs = next((c for c in crs.sub_crs_list if c.is_projected), crs)
+        if not crs.is_projected:
+            raise GeoError(f"CRS {self.crs!r} is not a projected CRS (x/y must be metres east/north)")
+        return crs
+
+    @cached_property
+    def _to_crs(self):
+        import pyproj
+
+        return pyproj.Transformer.from_crs("EPSG:4326", self._horizontal_crs, always_xy=True)
+
+    @cached_property
+    def _from_crs(self):
+        import pyproj
+
+        return pyproj.Transformer.from_crs(self._horizontal_crs, "EPSG:4326", always_xy=True)
+
+    @cached_property
+    def _geodetic_to_ecef(self):
+        import pyproj
+
+        # WGS84 3D geographic -> geocentric; alt is used as the ellipsoidal height here
+        return pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+
+    @cached_property
+    def _ecef_to_geodetic(self):
+        import pyproj
+
+        return pyproj.Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+
+    # ------------------------------------------------------------------ points
+    def crs_to_local(self, xyz) -> np.ndarray:
+        """CRS coordinates (..., 3) -> local float64 (..., 3)."""
+        return np.asarray(xyz, dtype=np.float64) - self.origin
+
+    def local_to_crs(self, xyz) -> np.ndarray:
+        """Local coordinates (..., 3) -> CRS float64 (..., 3)."""
+        return np.asarray(xyz, dtype=np.float64) + self.origin
+
+    def wgs84_to_crs(self, lat, lon, alt=0.0) -> np.ndarray:
+        """WGS84 degrees (+ height) -> CRS (..., 3); scalars give shape (3,). ``z = alt``."""
+        self._require_crs("converting latitude/longitude")
+        lat, lon, alt = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (lat, lon, alt)))
+        if np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 360):
+            raise GeoError("latitude must be in [-90, 90] and longitude in degrees (lat/lon swapped?)")
+        x, y = self._to_crs.transform(lon, lat)
+        out = np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64), alt.astype(np.float64)], -1)
+        if not np.all(np.isfinite(out)):
+            raise GeoError(f"latitude/longitude outside the domain of CRS {self.crs!r}")
+        return out
+
+    def crs_to_wgs84(self, xyz) -> LatLonAlt:
+        """CRS (..., 3) -> WGS84 (lat, lon, alt); floats for a single point."""
+        self._require_crs("converting to latitude/longitude")
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.shape[-1] != 3:
+            raise GeoError(f"expected points with 3 coordinates, got shape {xyz.shape}")
+        scalar = xyz.ndim == 1
+        lon, lat = self._from_crs.transform(xyz[..., 0], xyz[..., 1])
+        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+        alt = xyz[..., 2].copy()
+        return LatLonAlt(*(_as_float_or_array(a, scalar) for a in (lat, lon, alt)))
+
+    def wgs84_to_local(self, lat, lon, alt=0.0) -> np.ndarray:
+        """WGS84 degrees (+ height) -> local float64 (..., 3)."""
+        return self.crs_to_local(self.wgs84_to_crs(lat, lon, alt))
+
+    def local_to_wgs84(self, xyz) -> LatLonAlt:
+        """Local (..., 3) -> WGS84 (lat, lon, alt)."""
+        return self.crs_to_wgs84(self.local_to_crs(xyz))
+
+    # ------------------------------------------------------------------ angles
+    def convergence_deg(self, lat, lon):
+        """Grid convergence at WGS84 lat/lon: clockwise angle from true north to grid north.
+
+        Measured by projecting a short step along the meridian: its grid azimuth is the grid
+        bearing of true north, ``-gamma``. Zero for an ungeoreferenced map (there the local
+        +y axis is the only north there is).
+        """
+        scalar = np.ndim(lat) == 0 and np.ndim(lon) == 0
+        lat, lon = np.broadcast_arrays(np.asarray(lat, np.float64), np.asarray(lon, np.float64))
+        if self.crs is None:
+            return _as_float_or_array(np.zeros(lat.shape), scalar)
+        lo = np.clip(lat - _STEP_DEG / 2, -90, 90)
+        hi = np.clip(lat + _STEP_DEG / 2, -90, 90)
+        x0, y0 = self._to_crs.transform(lon, lo)
+        x1, y1 = self._to_crs.transform(lon, hi)
+        gamma = -np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))
+        return _as_float_or_array(np.asarray(gamma, np.float64), scalar)
+
+    def convergence_at_local(self, xyz):
+        """Grid convergence (degrees) at local point(s) (..., 3)."""
+        if self.crs is None:
+            xyz = np.asarray(xyz, np.float64)
+            return 0.0 if xyz.ndim == 1 else np.zeros(xyz.shape[:-1])
+        lat, lon, _ = self.local_to_wgs84(xyz)
+        return self.convergence_deg(lat, lon)
+
+    def yaw_to_heading(self, yaw_deg, at_local):
+        """Local yaw (grid azimuth) at local point(s) -> heading clockwise from true north, [0, 360)."""
+        h = np.asarray(yaw_deg, np.float64) + self.convergence_at_local(at_local)
+        h = np.mod(h, 360.0)
+        return float(h) if np.ndim(h) == 0 else h
+
+    def heading_to_yaw(self, heading_deg, at_local):
+        """Heading clockwise from true north at local point(s) -> local yaw (grid azimuth), [0, 360)."""
+        y = np.asarray(heading_deg, np.float64) - self.convergence_at_local(at_local)
+        y = np.mod(y, 360.0)
+        return float(y) if np.ndim(y) == 0 else y
+
+    def scale_factor(self, lat, lon):
+        """Point scale factor k of the projection along the meridian (grid metres per ground metre)."""
+        import pyproj
+
+        self._require_crs("a scale factor")
+        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+        lo, hi = lat - _STEP_DEG / 2, lat + _STEP_DEG / 2
+        x0, y0 = self._to_crs.transform(lon, lo)
+        x1, y1 = self._to_crs.transform(lon, hi)
+        _, _, ground = pyproj.Geod(ellps="WGS84").inv(lon, lo, lon, hi)
+        k = np.hypot(np.asarray(x1) - x0, np.asarray(y1) - y0) / np.asarray(ground)
+        return float(k) if np.ndim(k) == 0 else k
+
+    # ------------------------------------------------------------------ ENU
+    def local_to_enu_rotation(self, at_local) -> np.ndarray:
+        """(…, 3, 3) rotation taking local direction vectors to east/north/up at a local point.
+
+        Only the grid convergence is modelled (a rotation about up); the projection's scale
+        factor (|k - 1| < 1e-3 for UTM) and the deflection of the vertical are not.
+        ``v_enu = M @ v_local``; a world->camera rotation becomes ``R_enu = R_local @ M.T``.
+        """
+        return rotation_z_deg(self.convergence_at_local(at_local))
+
+    def local_to_enu(self, xyz, ref: tuple[float, float, float]) -> np.ndarray:
+        """Local points (..., 3) -> topocentric ENU (metres) about WGS84 ``ref = (lat, lon, alt)``.
+
+        Exact through ECEF, treating ``alt`` as the WGS84 ellipsoidal height (as ODM/OpenSfM
+        do); use it to exchange positions with an ENU reconstruction.
+        """
+        lat, lon, alt = self.local_to_wgs84(xyz)
+        ex, ey, ez = self._geodetic_to_ecef.transform(lon, lat, alt)
+        rx, ry, rz = self._geodetic_to_ecef.transform(ref[1], ref[0], ref[2])
+        d = np.stack([np.asarray(ex) - rx, np.asarray(ey) - ry, np.asarray(ez) - rz], -1)
+        return d @ enu_basis(ref[0], ref[1]).T
+
+    def enu_to_local(self, enu, ref: tuple[float, float, float]) -> np.ndarray:
+        """Inverse of :meth:`local_to_enu`."""
+        self._require_crs("ENU conversion")
+        enu = np.asarray(enu, np.float64)
+        rx, ry, rz = self._geodetic_to_ecef.transform(ref[1], ref[0], ref[2])
+        ecef = enu @ enu_basis(ref[0], ref[1]) + np.array([rx, ry, rz])
+        lon, lat, h = self._ecef_to_geodetic.transform(ecef[..., 0], ecef[..., 1], ecef[..., 2])
+        return self.wgs84_to_local(lat, lon, h)
