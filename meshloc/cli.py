@@ -21,6 +21,8 @@ app = typer.Typer(
 COMMAND_MODULES = [
     "meshloc.commands.render",
     "meshloc.commands.dataset",
+    "meshloc.commands.evaluate",
+    "meshloc.commands.indoor",
 ]
 
 for _name in COMMAND_MODULES:
