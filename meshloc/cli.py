@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "meshloc.commands.dataset",
     "meshloc.commands.evaluate",
     "meshloc.commands.indoor",
+    "meshloc.commands.synth",
 ]
 
 for _name in COMMAND_MODULES:

@@ -1,0 +1,50 @@
+"""``meshloc synth ...``: synthetic benchmark data. ``synth city`` writes a generated city.
+
+Heavy modules are imported inside the command so that ``meshloc --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from meshloc.commands import user_errors
+
+synth_app = typer.Typer(help="Generate synthetic benchmark datasets (DATASET.md folders).", no_args_is_help=True)
+
+
+@synth_app.command("city")
+@user_errors
+def city(
+    out: Path = typer.Option(..., "--out", help="Output dataset folder."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same city and queries."),
+    size: int = typer.Option(3, "--size", min=1, max=8, help="Blocks per side of the street grid."),
+    queries: int = typer.Option(24, "--queries", min=1, help="Number of query images."),
+    width: int = typer.Option(640, "--width", min=64, help="Width of the widest query image (pixels)."),
+    texture_ppm: float = typer.Option(24.0, "--texture-ppm", min=2.0,
+                                      help="Facade texels per metre in the query scene (ground: 7/12 of it)."),
+    map_scale: float = typer.Option(0.4, "--map-texture-scale", min=0.05, max=1.0,
+                                    help="Map textures are this fraction of the query resolution."),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace an existing output made with other parameters."),
+) -> None:
+    """Generate a georeferenced city (map mesh, roads.osm, queries, GT poses, GNSS priors).
+
+    The map mesh (mesh/city.glb) is simpler than the scene the queries are rendered from
+    (lower texture resolution, no cars, pedestrians, balconies or street furniture) and the
+    queries add sun and shadows, sky, exposure, white balance, blur, noise and JPEG. An
+    existing folder made with the same parameters is reused.
+    """
+    from meshloc.synth import CityParams, generate_city_dataset
+
+    p = CityParams(seed=seed, size=size, n_queries=queries, image_width=width, texture_ppm=texture_ppm,
+                   ground_ppm=round(texture_ppm * 7 / 12, 4), map_texture_scale=map_scale)
+    res = generate_city_dataset(out, p, overwrite=overwrite, log=typer.echo)
+    if not res.reused:
+        typer.echo(f"wrote {res.root} ({res.n_queries} queries) in {res.seconds:.1f} s; "
+                   f"overview: {res.root / 'meta' / 'overview.png'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(synth_app, name="synth")
