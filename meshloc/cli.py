@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "meshloc.commands.evaluate",
     "meshloc.commands.indoor",
     "meshloc.commands.synth",
+    "meshloc.commands.mesh",
 ]
 
 for _name in COMMAND_MODULES:
