@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "meshloc.commands.indoor",
     "meshloc.commands.synth",
     "meshloc.commands.mesh",
+    "meshloc.commands.map",
 ]
 
 for _name in COMMAND_MODULES:

@@ -1,0 +1,156 @@
+"""``meshloc map plan | build | info``: plan, build (resumable, Dask-parallel) and inspect map folders.
+
+Heavy modules are imported inside the commands so that ``meshloc --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal, Optional
+
+import typer
+
+from meshloc.commands import user_errors
+from meshloc.commands.render import Backend
+
+map_app = typer.Typer(help="Build localization maps: viewpoints, renders, global descriptors, index.",
+                      no_args_is_help=True)
+
+Sampler = Literal["auto", "road", "grid"]
+IndexKind = Literal["auto", "flat", "ivfpq"]
+RoadPreset = Literal["all", "drive", "walk"]
+
+
+def _opt_value(text: str):
+    """A descriptor/index option value: JSON when it parses (numbers, lists, true), else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_options(items: list[str] | None, hint: str) -> dict:
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=hint)
+        out[key.strip()] = _opt_value(value)
+    return out
+
+
+def _config(**kw):
+    from meshloc.mapping import MapConfig
+
+    try:
+        return MapConfig(**kw)
+    except ValueError as e:
+        raise typer.BadParameter(str(e).removeprefix("MapConfig: ")) from None
+
+
+# Options shared by plan and build (typer needs them spelled out per command).
+_SPACING = typer.Option(5.0, "--spacing", help="Metres between viewpoints along the roads.")
+_YAWS = typer.Option(8, "--yaws", min=1, help="Views per point, equally spaced in yaw.")
+_HEIGHT = typer.Option(1.6, "--height", help="Camera height above the ground (m).")
+_PITCH = typer.Option(0.0, "--pitch", help="Camera pitch (deg, up positive; -60 for an oblique drone view).")
+_SAMPLER = typer.Option("auto", "--sampler", help="road (OSM), grid, or auto: road when roads are available.")
+_GRID = typer.Option(None, "--grid-spacing", help="Grid sampler spacing (m; default --spacing).")
+_ROADS = typer.Option(None, "--roads", help="OSM XML file (default: the dataset's roads.osm).")
+_PRESET = typer.Option("all", "--road-preset", help="Which OSM highway classes to sample.")
+_MAXV = typer.Option(None, "--max-views", min=1, help="Keep an evenly spread subset of this many views (quick tests).")
+
+
+@map_app.command("plan")
+@user_errors
+def plan_cmd(
+    dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (DATASET.md layout)."),
+    out: Path = typer.Option(Path("map_plan.png"), "--out", help="Plan view PNG to write."),
+    roads: Optional[Path] = _ROADS, spacing: float = _SPACING, yaws: int = _YAWS, height: float = _HEIGHT,
+    pitch: float = _PITCH, sampler: Sampler = _SAMPLER, grid_spacing: Optional[float] = _GRID,
+    road_preset: RoadPreset = _PRESET, max_views: Optional[int] = _MAXV,
+) -> None:
+    """Print how many views a build would render (and the dropped points) and plot them."""
+    from meshloc.mapping import plan_map
+
+    cfg = _config(spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler,
+                  grid_spacing=grid_spacing, roads=None if roads is None else str(roads), road_preset=road_preset,
+                  max_views=max_views)
+    plan = plan_map(dataset, cfg)
+    typer.echo(f"sampler  {plan.sampler}")
+    if plan.network is not None:
+        typer.echo(f"roads    {len(plan.network)} segments, {plan.network.total_length_m:.0f} m (preset {road_preset})")
+    typer.echo(f"points   {plan.n_points} sampled, {plan.n_points - sum(plan.dropped.values())} kept")
+    typer.echo("dropped  " + ", ".join(f"{k} {v}" for k, v in plan.dropped.items()))
+    sub = f" (subset of {plan.n_views_planned})" if plan.n_views_planned != plan.n_views else ""
+    typer.echo(f"views    {plan.n_views}{sub}")
+    typer.echo(f"wrote {plan.plot(out)}")
+
+
+@map_app.command("build")
+@user_errors
+def build_cmd(
+    dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (DATASET.md layout)."),
+    out: Path = typer.Option(..., "--out", help="Map folder to write (new or empty, or see --resume/--overwrite)."),
+    roads: Optional[Path] = _ROADS, spacing: float = _SPACING, yaws: int = _YAWS, height: float = _HEIGHT,
+    pitch: float = _PITCH, sampler: Sampler = _SAMPLER, grid_spacing: Optional[float] = _GRID,
+    road_preset: RoadPreset = _PRESET, max_views: Optional[int] = _MAXV,
+    camera: str = typer.Option("PINHOLE 640 480 554.26 554.26 320 240", "--camera",
+                               help='COLMAP camera of the rendered views, e.g. "PINHOLE 640 480 554.26 554.26 320 240".'),
+    backend: Backend = typer.Option("embree", "--backend", help="Renderer backend."),
+    descriptor: str = typer.Option("vlad-xfeat", "--descriptor", help="Global descriptor (meshloc.retrieval registry)."),
+    descriptor_opt: Optional[list[str]] = typer.Option(None, "--descriptor-opt",
+                                                       help="Descriptor option KEY=VALUE (repeatable)."),
+    index: IndexKind = typer.Option("auto", "--index", help="FAISS index: flat (exact), ivfpq, or auto by size."),
+    index_opt: Optional[list[str]] = typer.Option(None, "--index-opt", help="Index option KEY=VALUE (repeatable)."),
+    keep_renders: bool = typer.Option(False, "--keep-renders", help="Also store every render as JPEG in renders/."),
+    workers: int = typer.Option(0, "--workers", min=0,
+                                help="0: one process (debugging); N: a local Dask cluster of N processes."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                            help="Use an existing Dask cluster, e.g. tcp://host:8786 "
+                                                 "(workers must see the dataset and map paths)."),
+    chunk_size: int = typer.Option(64, "--chunk-size", min=1, help="Views per task and per chunk file."),
+    fit_views: int = typer.Option(256, "--fit-views", min=1, help="Renders the descriptor is fitted on."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the fit subset."),
+    plugin: Optional[list[str]] = typer.Option(None, "--plugin",
+                                               help="Module to import first, everywhere (custom descriptors)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an unfinished build with the same settings."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the map (or unfinished build) in --out."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Build a map folder: viewpoints, renders, global descriptors, FAISS index, manifest."""
+    from meshloc.mapping import build_map
+
+    if workers and scheduler:
+        raise typer.BadParameter("give --workers or --scheduler, not both", param_hint="--workers/--scheduler")
+    if resume and overwrite:
+        raise typer.BadParameter("give --resume or --overwrite, not both", param_hint="--resume/--overwrite")
+    from meshloc.camera import Camera, CameraError
+
+    try:
+        Camera.from_colmap(camera)
+    except CameraError as e:
+        raise typer.BadParameter(str(e), param_hint="--camera") from None
+    cfg = _config(spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler, grid_spacing=grid_spacing,
+                  roads=None if roads is None else str(roads), road_preset=road_preset, max_views=max_views,
+                  camera=camera, backend=backend, descriptor=descriptor,
+                  descriptor_options=parse_options(descriptor_opt, "--descriptor-opt"), index=index,
+                  index_options=parse_options(index_opt, "--index-opt"), keep_renders=keep_renders,
+                  chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
+                  plugins=tuple(plugin or ()))
+    m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,
+                  log=lambda msg: typer.echo(msg, err=True))
+    typer.echo(m.summary())
+
+
+@map_app.command("info")
+@user_errors
+def info_cmd(map_dir: Path = typer.Argument(..., help="Map folder.")) -> None:
+    """Print the manifest summary of a map: counts, dropped points, descriptor, index, build time, bbox."""
+    from meshloc.mapping import manifest_summary, read_manifest
+
+    typer.echo(manifest_summary(read_manifest(map_dir), map_dir))
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(map_app, name="map")

@@ -1,0 +1,131 @@
+"""Map build settings (:class:`MapConfig`) and the fingerprints that make ``--resume`` safe.
+
+The *config hash* covers everything that changes the content of a map: the sampling and
+rendering settings, the descriptor and its options, the index, the chunk layout, the
+dataset folder and the SHA-256 of its mesh (and roads) files. It leaves out how the work is
+run (``workers``, ``scheduler``, ``plugins``): a map must not depend on them. A resumed build
+refuses to continue when the hash of its settings differs from the interrupted one's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SAMPLERS = ("auto", "road", "grid")
+INDEX_KINDS = ("auto", "flat", "ivfpq")
+DEFAULT_CAMERA = "PINHOLE 640 480 554.26 554.26 320 240"  # 4:3, ~60 deg horizontal field of view
+
+# Settings that say how a build runs, not what it produces (left out of the config hash).
+RUN_FIELDS = ("workers", "scheduler", "plugins")
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Everything :func:`~meshloc.mapping.build_map` needs besides the dataset and the output folder."""
+
+    spacing: float = 5.0  # m between road points
+    yaws: int = 8  # views per point, equally spaced in yaw
+    height: float = 1.6  # m above the ground
+    pitch: float = 0.0  # deg, positive up
+    sampler: str = "auto"  # "road" when roads are available, else "grid"
+    grid_spacing: float | None = None  # m; None = spacing
+    camera: str = DEFAULT_CAMERA  # COLMAP camera string
+    backend: str = "embree"
+    descriptor: str = "vlad-xfeat"
+    descriptor_options: dict[str, Any] = field(default_factory=dict)
+    index: str = "auto"
+    index_options: dict[str, Any] = field(default_factory=dict)
+    keep_renders: bool = False
+    chunk_size: int = 64
+    workers: int = 0  # 0: one process; N: a local Dask cluster of N processes
+    scheduler: str | None = None  # address of an existing Dask scheduler (overrides workers)
+    road_preset: str = "all"
+    roads: str | None = None  # OSM file; None = the dataset's roads.osm
+    fit_views: int = 256  # renders the descriptor is fitted on (when it needs fitting)
+    seed: int = 0
+    max_views: int | None = None  # keep an evenly spread subset of the planned views (quick tests)
+    plugins: tuple[str, ...] = ()  # modules imported first everywhere (custom descriptors/renderers)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "descriptor_options", dict(self.descriptor_options))
+        object.__setattr__(self, "index_options", dict(self.index_options))
+        object.__setattr__(self, "plugins", tuple(self.plugins))
+        if self.roads is not None:
+            object.__setattr__(self, "roads", str(self.roads))
+        problems = []
+        for name in ("spacing", "height"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0):
+                problems.append(f"{name} must be a positive number of metres, got {v!r}")
+        if self.grid_spacing is not None and not self.grid_spacing > 0:
+            problems.append(f"grid_spacing must be positive, got {self.grid_spacing!r}")
+        if not (isinstance(self.yaws, int) and self.yaws >= 1):
+            problems.append(f"yaws must be an integer >= 1, got {self.yaws!r}")
+        if not -90.0 <= float(self.pitch) <= 90.0:
+            problems.append(f"pitch must be within [-90, 90] degrees, got {self.pitch!r}")
+        if self.sampler not in SAMPLERS:
+            problems.append(f"sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        if self.index not in INDEX_KINDS:
+            problems.append(f"index must be one of {', '.join(INDEX_KINDS)}, got {self.index!r}")
+        if not (isinstance(self.chunk_size, int) and self.chunk_size >= 1):
+            problems.append(f"chunk_size must be an integer >= 1, got {self.chunk_size!r}")
+        if not (isinstance(self.workers, int) and self.workers >= 0):
+            problems.append(f"workers must be an integer >= 0, got {self.workers!r}")
+        if not (isinstance(self.fit_views, int) and self.fit_views >= 1):
+            problems.append(f"fit_views must be an integer >= 1, got {self.fit_views!r}")
+        if self.max_views is not None and not (isinstance(self.max_views, int) and self.max_views >= 1):
+            problems.append(f"max_views must be an integer >= 1, got {self.max_views!r}")
+        if problems:
+            raise ValueError("MapConfig: " + "; ".join(problems))
+
+    @property
+    def effective_grid_spacing(self) -> float:
+        return float(self.spacing if self.grid_spacing is None else self.grid_spacing)
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["plugins"] = list(self.plugins)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "MapConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: (tuple(v) if k == "plugins" else v) for k, v in d.items() if k in known})
+
+    def content_json(self) -> dict[str, Any]:
+        """The settings that determine the map's content (what the config hash covers)."""
+        d = self.to_json()
+        for k in RUN_FIELDS:
+            d.pop(k)
+        return d
+
+
+def sha256_file(path: str | Path, block: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def canonical_hash(obj: Any) -> str:
+    """SHA-256 of the canonical JSON of ``obj`` (sorted keys, no whitespace)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def config_hash(config: MapConfig, dataset_dir: str | Path, inputs: dict[str, Any]) -> str:
+    """Hash of the content settings, the dataset folder and the input files' fingerprints."""
+    return canonical_hash({"config": config.content_json(), "dataset": str(Path(dataset_dir).resolve()),
+                           "inputs": inputs})
+
+
+def config_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Human-readable differences between two ``content_json`` dicts ("spacing 5.0 -> 4.0")."""
+    keys = sorted(set(old) | set(new))
+    return [f"{k} {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)]

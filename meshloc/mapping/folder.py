@@ -1,0 +1,254 @@
+"""The map folder on disk and :class:`MapFolder`, its reader.
+
+```
+MAP/
+  manifest.json     written LAST, atomically ("status": "complete"): what the map is
+  views.parquet     one row per view: id (== row of descriptors), x, y, z, yaw, pitch,
+                    lat, lon, alt, heading (+ source, road_id)
+  descriptors.npy   (N, D) float32, L2-normalised rows
+  index.faiss       meshloc.retrieval.FeatureIndex over the descriptors
+  descriptor/       GlobalDescriptor.save() output (descriptor.json + fitted state)
+  renders/          only with keep_renders: {id:07d}.jpg (RGB, JPEG quality 95)
+  work/             an unfinished build (plan, fitted descriptor, chunks); removed when done
+```
+
+A folder without a complete manifest is not a map: :meth:`MapFolder.load` refuses it, so an
+interrupted build can never be used by mistake (``meshloc map build --resume`` finishes it).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from meshloc.errors import InputError
+
+if TYPE_CHECKING:
+    from meshloc.camera import Camera
+    from meshloc.geo import GeoFrame
+    from meshloc.pose import Pose
+    from meshloc.scene import MeshScene
+
+FORMAT = "meshloc-map"
+FORMAT_VERSION = 1
+
+MANIFEST = "manifest.json"
+VIEWS = "views.parquet"
+DESCRIPTORS = "descriptors.npy"
+INDEX = "index.faiss"
+DESCRIPTOR_DIR = "descriptor"
+RENDERS_DIR = "renders"
+WORK_DIR = "work"
+# everything a build may create; --overwrite removes exactly these (manifest first)
+MAP_ENTRIES = (MANIFEST, VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR, RENDERS_DIR, WORK_DIR)
+
+
+def render_name(i: int) -> str:
+    return f"{int(i):07d}.jpg"
+
+
+def read_manifest(root: Path) -> dict[str, Any]:
+    """The manifest of a *complete* map, or InputError saying why the folder is not one."""
+    path = root / MANIFEST
+    if not root.is_dir():
+        raise InputError(root, "map folder not found")
+    if not path.is_file():
+        why = ("its build did not finish (resume it with `meshloc map build --resume`)"
+               if (root / WORK_DIR).exists() else "not a map folder")
+        raise InputError(path, f"no manifest: {why}")
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(path, f"unreadable manifest ({type(e).__name__}: {e})") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise InputError(path, f"not a {FORMAT} manifest")
+    if m.get("format_version") != FORMAT_VERSION:
+        raise InputError(path, f"unknown map format version {m.get('format_version')!r}; "
+                               f"this meshloc reads version {FORMAT_VERSION}")
+    if m.get("status") != "complete":
+        raise InputError(path, f"map build is not complete (status {m.get('status')!r})")
+    return m
+
+
+@dataclass(eq=False)
+class MapFolder:
+    """A complete map, loaded: manifest, views table and descriptor matrix (memory-mapped).
+
+    The descriptor model, FAISS index, spatial index and scene are loaded on first use and
+    kept.
+    """
+
+    root: Path
+    manifest: dict[str, Any]
+    views: Any  # pandas.DataFrame
+    descriptors: np.ndarray
+    _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
+
+    @classmethod
+    def load(cls, root: str | Path) -> "MapFolder":
+        import pandas as pd
+
+        root = Path(root)
+        m = read_manifest(root)
+        n = int(m["counts"]["n_views"])
+        for name in (VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR):
+            if not (root / name).exists():
+                raise InputError(root / name, "missing from the map folder (the map is damaged; rebuild it)")
+        try:
+            views = pd.read_parquet(root / VIEWS)
+        except Exception as e:  # pyarrow raises several types for damaged files
+            raise InputError(root / VIEWS, f"unreadable views table ({type(e).__name__}: {e})") from None
+        missing = [c for c in ("id", "x", "y", "z", "yaw", "pitch") if c not in views.columns]
+        if missing:
+            raise InputError(root / VIEWS, f"views table lacks column(s) {', '.join(missing)}")
+        if len(views) != n or not np.array_equal(views["id"].to_numpy(), np.arange(n)):
+            raise InputError(root / VIEWS, f"expected ids 0..{n - 1} in order ({n} views per the manifest), "
+                                           f"found {len(views)} rows")
+        try:
+            desc = np.load(root / DESCRIPTORS, mmap_mode="r")
+        except (OSError, ValueError) as e:
+            raise InputError(root / DESCRIPTORS, f"unreadable descriptor matrix ({e})") from None
+        dim = int(m["descriptor"]["dim"])
+        if desc.shape != (n, dim) or desc.dtype != np.float32:
+            raise InputError(root / DESCRIPTORS, f"expected ({n}, {dim}) float32 per the manifest, "
+                                                 f"found {desc.shape} {desc.dtype}")
+        return cls(root, m, views, desc)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def camera(self) -> "Camera":
+        from meshloc.camera import Camera
+
+        return Camera.from_colmap(self.manifest["camera"])
+
+    @property
+    def frame(self) -> "GeoFrame":
+        from meshloc.geo import GeoFrame
+
+        return GeoFrame(self.manifest["crs"], np.asarray(self.manifest["origin"], np.float64))
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) float64 view centres in the local frame."""
+        return self.views[["x", "y", "z"]].to_numpy(np.float64)
+
+    def view_pose(self, i: int) -> "Pose":
+        from meshloc.pose import Pose
+
+        r = self.views.iloc[int(i)]
+        return Pose.from_yaw_pitch(np.array([r["x"], r["y"], r["z"]], np.float64), float(r["yaw"]),
+                                   float(r["pitch"]))
+
+    # ------------------------------------------------------------------ cached heavy objects
+    def descriptor(self):
+        """The map's global descriptor (the model and fitted state the map was described with)."""
+        if "descriptor" not in self._cache:
+            from meshloc.retrieval import load_descriptor
+
+            d = load_descriptor(self.root / DESCRIPTOR_DIR)
+            want = self.manifest["descriptor"]
+            got = d.info()
+            for k in ("name", "version", "dim"):
+                if got.get(k) != want.get(k):
+                    raise InputError(self.root / DESCRIPTOR_DIR,
+                                     f"descriptor {k} {got.get(k)!r} differs from the manifest's {want.get(k)!r}")
+            self._cache["descriptor"] = d
+        return self._cache["descriptor"]
+
+    def index(self):
+        if "index" not in self._cache:
+            from meshloc.retrieval import FeatureIndex
+
+            idx = FeatureIndex.load(self.root / INDEX)
+            if idx.ntotal != self.n_views:
+                raise InputError(self.root / INDEX, f"index holds {idx.ntotal} vectors, the map {self.n_views} views")
+            self._cache["index"] = idx
+        return self._cache["index"]
+
+    def spatial(self):
+        if "spatial" not in self._cache:
+            from meshloc.retrieval import SpatialIndex
+
+            self._cache["spatial"] = SpatialIndex(self.xyz)
+        return self._cache["spatial"]
+
+    def load_scene(self, verify: bool = True) -> "MeshScene":
+        """The mesh the map was rendered from, in the map's local frame.
+
+        With ``verify`` every file's SHA-256 must match the manifest's: localizing against a
+        changed mesh would give wrong poses without any error.
+        """
+        if "scene" not in self._cache:
+            from meshloc.mapping.config import sha256_file
+            from meshloc.mapping.plan import load_map_scene
+
+            paths = []
+            for rec in self.manifest["mesh"]:
+                p = Path(rec["path"])
+                if not p.is_file():
+                    raise InputError(p, f"mesh file of the map {self.root} not found")
+                if verify and sha256_file(p) != rec["sha256"]:
+                    raise InputError(p, f"mesh file changed since the map {self.root} was built (SHA-256 differs)")
+                paths.append(p)
+            self._cache["scene"] = load_map_scene(paths, self.frame)[0]
+        return self._cache["scene"]
+
+    def cached_render(self, i: int) -> np.ndarray | None:
+        """The stored RGB render of view ``i`` (built with keep_renders), else None."""
+        p = self.root / RENDERS_DIR / render_name(i)
+        if not p.is_file():
+            return None
+        import cv2
+
+        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(p, "unreadable render image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def summary(self) -> str:
+        return manifest_summary(self.manifest, self.root)
+
+
+def manifest_summary(m: dict[str, Any], root: Path | None = None) -> str:
+    """A few lines for ``meshloc map info``."""
+    c, s, d, ix = m["counts"], m["sampler"], m["descriptor"], m["index"]
+    t = m.get("build_time_s", {})
+    lines = []
+    if root is not None:
+        lines.append(f"map        {root}")
+    lines += [
+        f"dataset    {m['dataset']}",
+        "mesh       " + "; ".join(f"{Path(r['path']).name} ({r.get('faces')} faces, sha256 {r['sha256'][:12]})"
+                                   for r in m["mesh"]),
+        f"frame      crs {m['crs']}, origin {m['origin']}",
+        f"sampler    {s['kind']}: spacing {s.get('spacing') or s.get('grid_spacing')} m, {s['yaws']} yaws, "
+        f"height {s['height']} m, "
+        f"pitch {s['pitch']} deg",
+        f"views      {c['n_views']} from {c['n_points']} points"
+        + (f" (subset of {c['n_views_planned']})" if c.get("n_views_planned", c["n_views"]) != c["n_views"] else ""),
+        "dropped    " + ", ".join(f"{k} {v}" for k, v in c["dropped"].items()),
+        f"camera     {m['camera']}",
+        f"renderer   {m['renderer']}",
+        f"descriptor {d['name']} v{d['version']}, dim {d['dim']}",
+        f"index      {ix['kind']}, {ix.get('ntotal')} vectors",
+        "build      " + ", ".join(f"{k} {v:.1f}s" for k, v in t.items() if isinstance(v, (int, float)))
+        + (f"; {m['views_per_s']:.1f} views/s" if m.get("views_per_s") else ""),
+    ]
+    bb = m.get("bbox", {})
+    if bb.get("local"):
+        lo, hi = bb["local"]
+        lines.append(f"bbox       local x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f}, "
+                     f"z {lo[2]:.1f}..{hi[2]:.1f} m")
+    if bb.get("wgs84"):
+        (la0, lo0), (la1, lo1) = bb["wgs84"]
+        lines.append(f"           lat {la0:.6f}..{la1:.6f}, lon {lo0:.6f}..{lo1:.6f}")
+    lines.append(f"created    {m.get('created')} (meshloc {m.get('meshloc_version')})")
+    return "\n".join(lines)

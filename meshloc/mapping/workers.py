@@ -1,0 +1,220 @@
+"""The render-and-describe side of a map build, run in the main process or in Dask workers.
+
+A :class:`ViewWorker` holds a scene, a renderer and a descriptor. Building them is the
+expensive part (mesh loading, BVH or GL context, model weights: seconds), rendering a chunk
+is not, so each process builds them once and reuses them for every chunk it gets.
+
+Renderers hold GL contexts or Embree BVHs and descriptors hold torch models: none of them
+can be pickled, and none may be shared between processes. They are therefore created
+*inside* each worker, from a small picklable :class:`WorkerSpec` (file paths and settings).
+In Dask the per-process home for them is a :class:`MapWorkerPlugin`: the client registers it
+once per build, Dask runs its ``setup`` in every worker process (also ones that join
+later), the tasks find it by name through ``distributed.get_worker().plugins``, and
+unregistering it at the end of the build releases the renderer in every worker of a
+long-lived cluster. Its lock makes a worker with several threads render one chunk at a time
+(GL contexts and torch models are not thread-safe); a local cluster has one thread per worker.
+
+The descriptor's state (e.g. a fitted VLAD vocabulary) reaches workers *by path*: each
+loads ``load_descriptor(MAP/work/descriptor)``; the folder's fingerprint is part of the
+request so that a refit under the same path is noticed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+JPEG_QUALITY = 95
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """What a worker needs to build its renderer: picklable paths and settings only."""
+
+    key: str  # config hash of the build
+    mesh: tuple[str, ...]  # mesh files, absolute
+    crs: str | None
+    origin: tuple[float, float, float]
+    camera: str  # COLMAP camera string
+    backend: str
+    plugins: tuple[str, ...] = ()
+    keep_renders: bool = False
+
+    @property
+    def plugin_name(self) -> str:
+        return f"meshloc-map-{self.key[:16]}"
+
+
+@dataclass(frozen=True)
+class ViewBatch:
+    """Views to render: ``poses[i] = (x, y, z, yaw, pitch)`` of view ``ids[i]``."""
+
+    chunk: int  # chunk number; -1 for the fit renders
+    ids: np.ndarray  # (n,) int64
+    poses: np.ndarray  # (n, 5) float64
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass
+class ChunkResult:
+    """One chunk, rendered and described."""
+
+    chunk: int
+    ids: np.ndarray  # (n,) int64
+    descriptors: np.ndarray  # (n, D) float32
+    jpegs: list[bytes] | None  # RGB renders as JPEG, with keep_renders
+    render_s: float
+    describe_s: float
+    worker: str = ""
+
+
+def import_plugins(modules: tuple[str, ...] | list[str]) -> None:
+    """Import modules that register custom descriptors / renderers (before those are looked up)."""
+    for m in modules:
+        importlib.import_module(m)
+
+
+def folder_fingerprint(folder: Path) -> str:
+    """SHA-256 over the names and contents of the files in a (small) folder."""
+    h = hashlib.sha256()
+    for p in sorted(q for q in Path(folder).rglob("*") if q.is_file()):
+        h.update(str(p.relative_to(folder)).encode() + b"\0")
+        with open(p, "rb") as f:
+            while block := f.read(1 << 22):
+                h.update(block)
+    return h.hexdigest()
+
+
+class ViewWorker:
+    """Scene + renderer (built here) and the descriptor (loaded on first use, by path)."""
+
+    def __init__(self, spec: WorkerSpec, name: str = "main", scene=None) -> None:
+        import renderers
+        from meshloc.camera import Camera
+        from meshloc.geo import GeoFrame
+        from meshloc.mapping.plan import load_map_scene
+
+        import_plugins(spec.plugins)
+        self.spec = spec
+        self.name = name
+        self.camera = Camera.from_colmap(spec.camera)
+        # ``scene``: the caller's already loaded scene of the same files (single-process builds)
+        self.scene = scene if scene is not None else \
+            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)))[0]
+        self.renderer = renderers.create(spec.backend, self.scene)
+        self._descriptor: tuple[str, Any] | None = None
+
+    def set_descriptor(self, key: str, descriptor) -> None:
+        """Use an already loaded descriptor for fingerprint ``key`` (the single-process build)."""
+        self._descriptor = (key, descriptor)
+
+    def descriptor(self, folder: str, key: str):
+        if self._descriptor is None or self._descriptor[0] != key:
+            from meshloc.retrieval import load_descriptor
+
+            self._descriptor = (key, load_descriptor(Path(folder)))
+        return self._descriptor[1]
+
+    def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:
+        from meshloc.pose import Pose
+
+        t0 = time.perf_counter()
+        images = []
+        for x, y, z, yaw, pitch in np.asarray(batch.poses, np.float64):
+            pose = Pose.from_yaw_pitch(np.array([x, y, z]), float(yaw), float(pitch))
+            images.append(self.renderer.render(self.camera, pose).rgb)
+        return images, time.perf_counter() - t0
+
+    def describe_chunk(self, batch: ViewBatch, folder: str, key: str) -> ChunkResult:
+        images, render_s = self.render(batch)
+        desc = self.descriptor(folder, key)
+        t0 = time.perf_counter()
+        d = np.asarray(desc.describe(images), dtype=np.float32)
+        describe_s = time.perf_counter() - t0
+        if d.shape[0] != len(batch):
+            raise RuntimeError(f"descriptor {desc.name!r} returned {d.shape[0]} rows for {len(batch)} images")
+        jpegs = [encode_jpeg(im) for im in images] if self.spec.keep_renders else None
+        return ChunkResult(batch.chunk, np.asarray(batch.ids, np.int64), d, jpegs, render_s, describe_s, self.name)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def encode_jpeg(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:  # pragma: no cover - only for arrays OpenCV cannot encode
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+# ---------------------------------------------------------------------------- Dask side
+try:
+    from distributed import WorkerPlugin as _WorkerPluginBase
+except ImportError:  # pragma: no cover - dask[distributed] is a dependency
+    _WorkerPluginBase = object
+
+
+class MapWorkerPlugin(_WorkerPluginBase):
+    """Per-worker-process home of a :class:`ViewWorker` for one build (see the module doc)."""
+
+    def __init__(self, spec: WorkerSpec) -> None:
+        self.spec = spec
+        self.name = spec.plugin_name
+        self._view_worker: ViewWorker | None = None
+        self._lock: threading.Lock | None = None
+
+    def __getstate__(self) -> dict:  # only the spec travels; the heavy objects are made in the worker
+        return {"spec": self.spec, "name": self.name}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["spec"])
+
+    def setup(self, worker) -> None:
+        self._lock = threading.Lock()
+        self._worker_name = str(getattr(worker, "address", "worker"))
+
+    def teardown(self, worker) -> None:
+        if self._view_worker is not None:
+            self._view_worker.close()
+            self._view_worker = None
+
+    def run(self, fn):
+        """``fn(view_worker)`` under the lock, building the ViewWorker on first use."""
+        if self._lock is None:  # setup not run (e.g. called outside Dask)
+            self._lock = threading.Lock()
+        with self._lock:
+            if self._view_worker is None:
+                self._view_worker = ViewWorker(self.spec, getattr(self, "_worker_name", "worker"))
+            return fn(self._view_worker)
+
+
+def _plugin(name: str) -> MapWorkerPlugin:
+    from distributed import get_worker
+
+    w = get_worker()
+    try:
+        return w.plugins[name]
+    except KeyError:
+        raise RuntimeError(f"worker {w.address} has no plugin {name!r} (registered by the map build)") from None
+
+
+def dask_render(plugin_name: str, batch: ViewBatch) -> list[np.ndarray]:
+    """Dask task: RGB renders of a batch (for fitting the descriptor)."""
+    return _plugin(plugin_name).run(lambda vw: vw.render(batch)[0])
+
+
+def dask_describe(plugin_name: str, batch: ViewBatch, folder: str, key: str) -> ChunkResult:
+    """Dask task: render and describe one chunk."""
+    return _plugin(plugin_name).run(lambda vw: vw.describe_chunk(batch, folder, key))
