@@ -110,5 +110,96 @@ def zind(
             typer.echo(f"warning: {w}", err=True)
 
 
+
+# ---------------------------------------------------------------------------- database and evaluation
+def _ring_spec(width: int, columns: int | None, bands: int, features: str):
+    from meshloc.indoor.rings import RingSpec
+
+    return RingSpec(width=width, columns=columns or width // 2, bands=bands, features=features)
+
+
+@indoor_app.command("build")
+@user_errors
+def build(
+    tour_dir: Path = typer.Argument(..., help="ZInD tour folder (holds zind_data.json)."),
+    out: Path = typer.Option(..., "--out", help="Output database folder (manifest.json is written last)."),
+    floor: Optional[str] = typer.Option(None, "--floor", help="Floor id (default: the floor with most panoramas)."),
+    spacing: float = typer.Option(0.5, "--spacing", min=0.05, help="Grid spacing in metres."),
+    margin: float = typer.Option(0.3, "--margin", min=0.0, help="Minimum distance of grid points from walls (m)."),
+    width: int = typer.Option(256, "--width", help="Panorama width in pixels (height = width / 2)."),
+    bands: int = typer.Option(32, "--bands", help="Latitude bands of the feature rings."),
+    features: str = typer.Option("stats", "--features", help="Ring features: stats (colour + edges) or edges."),
+    texture: str = typer.Option("labels", "--texture",
+                                help="labels: label colours; colorize: texture from the tour's panoramas."),
+    exclude: Optional[list[str]] = typer.Option(None, "--exclude", help="Panorama names not used for texturing."),
+    keep_panoramas: bool = typer.Option(False, "--keep-panoramas", help="Also write the rendered panoramas."),
+) -> None:
+    """Render the indoor panorama database of a ZInD floor (grid inside the rooms) and write it."""
+    from meshloc.datasets.zind import load_zind_tour
+    from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
+    from meshloc.indoor.evaluate import EvalConfig, read_rgb, texture_scene
+
+    floors = load_zind_tour(tour_dir, floors=[floor] if floor else None)
+    f = max(floors, key=lambda x: len(x.panos))
+    cfg = DatabaseConfig(spacing=spacing, margin=margin, ring=_ring_spec(width, None, bands, features),
+                         height=camera_height_from_poses([p.pose for p in f.panos]), keep_panoramas=keep_panoramas)
+    scene = f.scene
+    note = "label colours"
+    if texture == "colorize":
+        images = {p.name: read_rgb(p.image_path) for p in f.panos}
+        scene, note, _ = texture_scene(scene, f.panos, images, set(exclude or ()), EvalConfig())
+    elif texture != "labels":
+        raise typer.BadParameter(f"--texture must be labels or colorize, got {texture!r}")
+    db = build_database(scene, regions_from_zind(f), cfg)
+    db.manifest["texture"] = note
+    db.manifest["source"] = str(tour_dir)
+    db.save(out)
+    typer.echo(f"{f.floor_id}: {len(db)} panoramas in {len(set(db.room_ids))} rooms ({note}) -> {out}")
+
+
+@indoor_app.command("eval")
+@user_errors
+def eval_cmd(
+    zind: Path = typer.Option(..., "--zind", help="ZInD tour folder (holds zind_data.json)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: report.json, report.md, per_query.csv."),
+    folds: int = typer.Option(4, "--folds", min=2, help="Folds of panoramas (each is the query set once)."),
+    crops: int = typer.Option(4, "--crops", min=1, help="Perspective crops per panorama."),
+    fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view of the crops (degrees)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the fold split and of the crops."),
+    queries: str = typer.Option("crops", "--queries", help="Query kind: crops (panoramas: not evaluated yet)."),
+    spacing: float = typer.Option(0.5, "--spacing", min=0.05, help="Database grid spacing (m)."),
+    width: int = typer.Option(256, "--width", help="Database panorama width (pixels)."),
+    top_k: int = typer.Option(16, "--top-k", min=1, help="Hypotheses kept from retrieval and re-ranked."),
+    refine: str = typer.Option("search", "--refine", help="none, search (render-and-compare), pnp, pnp+search."),
+    gravity: bool = typer.Option(True, "--gravity/--no-gravity",
+                                 help="Give the localizer the crops' pitch and roll (as an IMU would)."),
+    texture: str = typer.Option("colorize", "--texture", help="colorize (from the other folds) or labels."),
+    floor: Optional[str] = typer.Option(None, "--floor", help="Floor id (default: the floor with most panoramas)."),
+    max_queries: Optional[int] = typer.Option(None, "--max-queries", min=1, help="At most this many queries per fold (smoke runs)."),
+) -> None:
+    """Fold protocol on a ZInD tour: texture from the other folds, build the database, localize crops.
+
+    Writes report.json (per stage retrieval / rerank / refine and subset all / textured / untextured: the keys of `meshloc evaluate`, error statistics, ambiguity strata, QPS), report.md and per_query.csv.
+    """
+
+    from meshloc.indoor.database import DatabaseConfig
+    from meshloc.indoor.evaluate import EvalConfig, run_indoor_eval
+    from meshloc.indoor.localize import LocalizeConfig
+    from meshloc.indoor.refine import RefineConfig
+
+    try:
+        cfg = EvalConfig(folds=folds, crops=crops, fov_deg=fov, seed=seed, queries=queries, gravity=gravity,
+                         texture=texture, max_queries_per_fold=max_queries,
+                         database=DatabaseConfig(spacing=spacing, ring=_ring_spec(width, None, 32, "stats")),
+                         localize=LocalizeConfig(top_k=top_k, refine=RefineConfig(mode=refine)))
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
+    from meshloc.indoor.evaluate import REPORT_MD
+
+    typer.echo((out / REPORT_MD).read_text())
+    typer.echo(f"{report['n_queries']} queries in {report['wall_s']:.0f} s -> {out}")
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(indoor_app, name="indoor")

@@ -1,0 +1,309 @@
+"""The indoor panorama database: equirectangular RGB + depth + label renders on a grid.
+
+Grid points lie on a regular grid (``spacing``, default 0.5 m) inside the room polygons, at
+least ``margin`` from every wall (and outside free-standing wall pieces); a room too small
+for the grid gets its single most interior point, so closets are not left out. Every point
+is rendered once, at yaw 0 and the camera height, as an equirectangular panorama
+(``RingSpec.width`` x ``width / 2``), and summarised as a feature ring (:mod:`.rings`).
+
+On disk, like the outdoor map folder (:mod:`meshloc.mapping.folder`)::
+
+    DB/
+      manifest.json     written LAST ("status": "complete"): format, config, counts, timings
+      views.parquet     one row per panorama: id (== row of rings.npy), x, y, z, yaw, pitch, room_id
+      rings.npy         (P, columns, bands * channels) float32 raw rings (before normalisation)
+      panoramas/        only with keep_panoramas: {id:07d}.jpg RGB, {id:07d}_label.png (label + 1)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from meshloc.camera import Camera
+from meshloc.errors import InputError
+from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, pixel_features, pool_ring, smooth_circular, \
+    structure_image
+from meshloc.pose import Pose
+from meshloc.scene import MeshScene
+
+FORMAT = "meshloc-indoor-db"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+VIEWS = "views.parquet"
+RINGS = "rings.npy"
+PANORAMAS = "panoramas"
+
+
+@dataclass(frozen=True, eq=False)
+class RoomRegion:
+    """A room's floor polygon (world metres, any orientation) and its free-standing wall pieces."""
+
+    room_id: str
+    polygon: np.ndarray  # (N, 2)
+    internal: tuple[np.ndarray, ...] = ()
+
+
+@dataclass(frozen=True)
+class DatabaseConfig:
+    spacing: float = 0.5  # m between grid points
+    margin: float = 0.3  # m: grid points keep at least this distance from walls
+    height: float | None = None  # camera height above the floor (m); None: from the data
+    ring: RingSpec = field(default_factory=RingSpec)
+    backend: str = "embree"
+    keep_panoramas: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.spacing > 0:
+            raise ValueError(f"DatabaseConfig: spacing must be positive, got {self.spacing}")
+        if not self.margin >= 0:
+            raise ValueError(f"DatabaseConfig: margin must be >= 0, got {self.margin}")
+        if self.height is not None and not self.height > 0:
+            raise ValueError(f"DatabaseConfig: height must be positive, got {self.height}")
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["ring"] = self.ring.to_json()
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "DatabaseConfig":
+        d = dict(d)
+        d["ring"] = RingSpec(**d.get("ring", {}))
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------- grid
+def regions_from_zind(floor) -> list[RoomRegion]:
+    """Room regions of a :class:`~meshloc.datasets.zind.ZindFloor`."""
+    return [RoomRegion(r.room_id, np.asarray(r.polygon), tuple(r.internal)) for r in floor.rooms]
+
+
+def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon test, (M,) bool."""
+    x, y = pts[:, 0][:, None], pts[:, 1][:, None]
+    x0, y0 = poly[:, 0][None, :], poly[:, 1][None, :]
+    x1, y1 = np.roll(poly[:, 0], -1)[None, :], np.roll(poly[:, 1], -1)[None, :]
+    crosses = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return (np.sum(crosses & (x < xc), axis=1) % 2) == 1
+
+
+def _edge_distance(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Distance of every point to the polygon's boundary, (M,)."""
+    a = poly[None, :, :]
+    b = np.roll(poly, -1, axis=0)[None, :, :]
+    p = pts[:, None, :]
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0, 1)
+    return np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
+
+
+def _free(region: RoomRegion, pts: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(inside and clear of walls by ``margin``, clearance) for points of one region."""
+    poly = np.asarray(region.polygon, np.float64)
+    ok = _inside(poly, pts)
+    clear = _edge_distance(poly, pts)
+    for inner in region.internal:
+        inner = np.asarray(inner, np.float64)
+        ok &= ~_inside(inner, pts)
+        clear = np.minimum(clear, _edge_distance(inner, pts))
+    return ok & (clear >= margin), np.where(ok, clear, -1.0)
+
+
+def grid_points(regions: Sequence[RoomRegion], spacing: float, margin: float) -> tuple[np.ndarray, list[str]]:
+    """(P, 2) grid points and their room ids; see the module notes.
+
+    The grid is anchored at multiples of ``spacing`` in world coordinates, so that a point
+    belongs to the same grid whatever rooms are listed.
+    """
+    pts_out: list[np.ndarray] = []
+    ids: list[str] = []
+    for reg in regions:
+        poly = np.asarray(reg.polygon, np.float64)
+        lo, hi = poly.min(axis=0), poly.max(axis=0)
+        xs = np.arange(math.floor(lo[0] / spacing), math.ceil(hi[0] / spacing) + 1) * spacing
+        ys = np.arange(math.floor(lo[1] / spacing), math.ceil(hi[1] / spacing) + 1) * spacing
+        g = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+        ok, _ = _free(reg, g, margin)
+        sel = g[ok]
+        if len(sel) == 0:
+            # the most interior point of a fine grid (a closet narrower than 2 * margin)
+            step = max(min(spacing, float(np.min(hi - lo))) / 10, 0.02)
+            fx = np.arange(lo[0], hi[0] + step, step)
+            fy = np.arange(lo[1], hi[1] + step, step)
+            fine = np.stack(np.meshgrid(fx, fy), axis=-1).reshape(-1, 2)
+            _, clear = _free(reg, fine, 0.0)
+            if clear.max() > 0:
+                sel = fine[[int(np.argmax(clear))]]
+        pts_out.append(sel)
+        ids += [reg.room_id] * len(sel)
+    pts = np.concatenate(pts_out) if pts_out else np.zeros((0, 2))
+    return pts, ids
+
+
+def face_normals(scene: MeshScene) -> np.ndarray:
+    """(F, 3) unit normals per global face id."""
+    v, f = scene.merged
+    v = v.astype(np.float64)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def render_structure(render, normals: np.ndarray) -> np.ndarray:
+    """Structure-boundary image (:func:`~meshloc.indoor.rings.structure_image`) of a render."""
+    fid = render.face_id
+    nrm = np.where((fid >= 0)[..., None], normals[np.maximum(fid, 0)], 0.0)
+    return structure_image(render.label, render.depth, nrm, render.mask)
+
+
+def panorama_ring(spec: RingSpec, render, normals: np.ndarray) -> Ring:
+    """The (full) ring of a database render."""
+    feats, avail = pixel_features(spec, render.rgb, render.label, render_structure(render, normals))
+    return pool_ring(spec, feats, None, avail)
+
+
+# ---------------------------------------------------------------------------- database
+@dataclass(eq=False)
+class PanoDatabase:
+    """Grid panoramas and their rings; :attr:`index` is built lazily from the normalised rings."""
+
+    config: DatabaseConfig
+    positions: np.ndarray  # (P, 3) camera centres, world metres
+    room_ids: list[str]
+    rings: np.ndarray  # (P, columns, D) raw ring values
+    manifest: dict = field(default_factory=dict)
+    panoramas: list | None = None  # RenderResults when kept (build only)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @property
+    def spec(self) -> RingSpec:
+        return self.config.ring
+
+    @cached_property
+    def stats(self) -> RingStats:
+        return RingStats.fit(self.spec, self.rings)
+
+    @cached_property
+    def index(self) -> RingIndex:
+        normed = self.stats.apply(self.rings)
+        return RingIndex(smooth_circular(normed, self.spec.smooth_columns, axis=1), centered=self.spec.centered)
+
+    def pose(self, i: int, yaw_deg: float = 0.0, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> Pose:
+        return Pose.from_yaw_pitch(self.positions[i], yaw_deg, pitch_deg, roll_deg)
+
+    @cached_property
+    def camera(self) -> Camera:
+        return Camera.equirectangular(self.spec.width, self.spec.height)
+
+    # ------------------------------------------------------------------ disk
+    def save(self, out: str | Path) -> Path:
+        """Write the folder; the manifest goes last so that a partial folder is never loaded."""
+        import pandas as pd
+
+        from meshloc.io_utils import atomic_path, save_npy_atomic, write_json_atomic
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / MANIFEST).unlink(missing_ok=True)
+        views = pd.DataFrame({
+            "id": np.arange(len(self)), "x": self.positions[:, 0], "y": self.positions[:, 1],
+            "z": self.positions[:, 2], "yaw": 0.0, "pitch": 0.0, "room_id": self.room_ids})
+        with atomic_path(out / VIEWS) as tmp:
+            views.to_parquet(tmp, index=False)
+        save_npy_atomic(out / RINGS, self.rings.astype(np.float32))
+        if self.panoramas is not None:
+            import cv2
+
+            (out / PANORAMAS).mkdir(exist_ok=True)
+            for i, r in enumerate(self.panoramas):
+                cv2.imwrite(str(out / PANORAMAS / f"{i:07d}.jpg"), cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR),
+                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+                if r.label is not None:
+                    cv2.imwrite(str(out / PANORAMAS / f"{i:07d}_label.png"), (r.label + 1).astype(np.uint8))
+        man = {"format": FORMAT, "version": FORMAT_VERSION, "status": "complete", "n_views": len(self),
+               "ring_shape": list(self.rings.shape), "config": self.config.to_json(), **self.manifest}
+        write_json_atomic(out / MANIFEST, man)
+        return out
+
+    @classmethod
+    def load(cls, root: str | Path) -> "PanoDatabase":
+        import pandas as pd
+
+        root = Path(root)
+        path = root / MANIFEST
+        if not path.is_file():
+            raise InputError(path, "no manifest: not a complete indoor database (build it with `meshloc indoor build`)")
+        try:
+            man = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(path, f"invalid JSON: {e.msg}", e.lineno) from None
+        if man.get("format") != FORMAT or man.get("status") != "complete":
+            raise InputError(path, f"not a complete {FORMAT} manifest")
+        try:
+            config = DatabaseConfig.from_json(man["config"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(path, f"bad config ({type(e).__name__}: {e})") from None
+        views = pd.read_parquet(root / VIEWS)
+        rings = np.load(root / RINGS)
+        if rings.shape[0] != len(views) or list(rings.shape) != man.get("ring_shape"):
+            raise InputError(root / RINGS, f"shape {rings.shape} disagrees with {VIEWS} ({len(views)} rows) "
+                                           f"and the manifest ({man.get('ring_shape')})")
+        pos = views[["x", "y", "z"]].to_numpy(np.float64)
+        extra = {k: v for k, v in man.items() if k not in ("format", "version", "status", "n_views",
+                                                             "ring_shape", "config")}
+        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra)
+
+
+def camera_height_from_poses(poses: Sequence[Pose]) -> float:
+    """Median camera-centre height of posed panoramas (the floor is z = 0)."""
+    if not poses:
+        raise ValueError("no poses to take the camera height from")
+    return float(np.median([p.center[2] for p in poses]))
+
+
+def build_database(scene: MeshScene, regions: Sequence[RoomRegion], config: DatabaseConfig,
+                   renderer=None, progress: Callable[[int, int], None] | None = None) -> PanoDatabase:
+    """Render the grid panoramas of ``scene`` and compute their rings.
+
+    ``renderer``: a renderer of ``scene`` to reuse (one is made from ``config.backend``
+    otherwise). ``config.height`` must be set (see :func:`camera_height_from_poses`).
+    """
+    if config.height is None:
+        raise ValueError("DatabaseConfig.height is needed to build a database (camera height above the floor)")
+    if renderer is None:
+        import renderers
+
+        renderer = renderers.create(config.backend, scene)
+    t0 = time.perf_counter()
+    xy, ids = grid_points(regions, config.spacing, config.margin)
+    if len(xy) == 0:
+        raise ValueError("no grid point fits inside the rooms (check the polygons, spacing and margin)")
+    pos = np.column_stack([xy, np.full(len(xy), config.height)])
+    normals = face_normals(scene)
+    cam = Camera.equirectangular(config.ring.width, config.ring.height)
+    rings, kept = [], []
+    t_render = 0.0
+    for i, c in enumerate(pos):
+        t1 = time.perf_counter()
+        r = renderer.render(cam, Pose.from_yaw_pitch(c, 0.0))
+        t_render += time.perf_counter() - t1
+        rings.append(panorama_ring(config.ring, r, normals).values)
+        if config.keep_panoramas:
+            kept.append(r)
+        if progress is not None:
+            progress(i + 1, len(pos))
+    man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render},
+           "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
+    return PanoDatabase(config, pos, ids, np.stack(rings).astype(np.float32), man,
+                        kept if config.keep_panoramas else None)

@@ -1,0 +1,119 @@
+"""Generated box rooms for tests and benchmarks: labelled, face-coloured, optionally a poster.
+
+>>> scene, regions = box_rooms([BoxRoom("a", (0, 0), (4, 3)), BoxRoom("b", (10.25, 0), (4, 3), poster=True)])
+
+Walls are tiled into ``tile_m`` panels with seeded random colours (or one ``wall_rgb``); the floor is a two-tone
+checker, the ceiling plain. Two rooms with the same ``seed`` are identical up to their
+position (an ambiguous pair); a ``poster`` is a saturated rectangle 1 cm in front of the
+middle of the room's north wall (label "object") - the one detail that tells them apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from meshloc.indoor.database import RoomRegion
+from meshloc.scene import MeshPart, MeshScene
+
+FLOOR, CEILING, WALL, OBJECT = 0, 1, 2, 6
+
+
+@dataclass(frozen=True)
+class BoxRoom:
+    room_id: str
+    origin: tuple[float, float]  # south-west corner (x, y), metres
+    size: tuple[float, float]  # (x extent, y extent)
+    height: float = 2.5
+    seed: int = 0  # wall colours; same seed = same appearance
+    wall_rgb: tuple[int, int, int] | None = None  # one plain wall colour instead of random tiles
+    poster: bool = False
+    poster_rgb: tuple[int, int, int] = (220, 30, 40)
+    poster_size: tuple[float, float] = (1.0, 0.8)  # width, height (m)
+    # re-colour the north-wall tiles under the poster's rectangle to this Lab chroma (a, b),
+    # keeping each tile's lightness: a detail that lightness edges and labels cannot see
+    tint: tuple[float, float] | None = None
+
+
+class _Soup:
+    def __init__(self) -> None:
+        self.tris: list[np.ndarray] = []
+        self.labels: list[int] = []
+        self.colours: list[tuple[int, int, int]] = []
+
+    def quad(self, a, b, c, d, label: int, rgb) -> None:
+        """Quad a-b-c-d, counter-clockwise seen from the side it faces."""
+        a, b, c, d = (np.asarray(p, np.float64) for p in (a, b, c, d))
+        self.tris += [np.stack([a, b, c]), np.stack([a, c, d])]
+        self.labels += [label, label]
+        self.colours += [tuple(rgb), tuple(rgb)]
+
+
+def iso_luminant(rgb: tuple[int, int, int], a: float, b: float) -> tuple[int, int, int]:
+    """The colour with the CIE lightness of ``rgb`` and the chroma (a, b) (clipped to sRGB)."""
+    import cv2
+
+    L = float(cv2.cvtColor(np.float32([[rgb]]) / 255.0, cv2.COLOR_RGB2LAB)[0, 0, 0])
+    out = cv2.cvtColor(np.float32([[[L, a, b]]]), cv2.COLOR_LAB2RGB)[0, 0]
+    return tuple(int(v) for v in np.clip(np.round(out * 255), 0, 255))
+
+
+def _under_poster(room: BoxRoom, xy: np.ndarray, z: float) -> bool:
+    w, h = room.poster_size
+    return abs(xy[0] - (room.origin[0] + room.size[0] / 2)) < w / 2 and abs(z - 1.5) < h / 2
+
+
+def _room_part(room: BoxRoom, tile_m: float) -> MeshPart:
+    rng = np.random.default_rng(room.seed)
+    s = _Soup()
+    x0, y0 = room.origin
+    X, Y = room.size
+    H = room.height
+    corners = [(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)]  # counter-clockwise
+    for e in range(4):
+        p, q = np.array(corners[e]), np.array(corners[(e + 1) % 4])
+        L = float(np.linalg.norm(q - p))
+        u = (q - p) / L
+        n_s = max(1, int(round(L / tile_m)))
+        n_z = max(1, int(round(H / tile_m)))
+        for i in range(n_s):
+            for j in range(n_z):
+                a = p + u * L * i / n_s
+                b = p + u * L * (i + 1) / n_s
+                z0, z1 = H * j / n_z, H * (j + 1) / n_z
+                rgb = rng.integers(60, 230, 3) if room.wall_rgb is None else room.wall_rgb
+                if room.tint is not None and e == 2 and _under_poster(room, (a + b) / 2, (z0 + z1) / 2):
+                    rgb = iso_luminant(tuple(int(v) for v in rgb), *room.tint)
+                # normal (b - a) x z points out of a ccw room: wind the other way to face inside
+                s.quad((*a, z0), (*a, z1), (*b, z1), (*b, z0), WALL, rgb)
+    nx, ny = max(1, int(round(X / tile_m))), max(1, int(round(Y / tile_m)))
+    for i in range(nx):
+        for j in range(ny):
+            xa, xb = x0 + X * i / nx, x0 + X * (i + 1) / nx
+            ya, yb = y0 + Y * j / ny, y0 + Y * (j + 1) / ny
+            rgb = (150, 118, 84) if (i + j) % 2 else (110, 84, 60)
+            s.quad((xa, ya, 0), (xb, ya, 0), (xb, yb, 0), (xa, yb, 0), FLOOR, rgb)  # normal +z
+            s.quad((xa, ya, H), (xa, yb, H), (xb, yb, H), (xb, ya, H), CEILING, (236, 234, 228))  # normal -z
+    if room.poster:
+        w, h = room.poster_size
+        cx = x0 + X / 2
+        yw = y0 + Y - 0.01  # north wall, facing south (-y)
+        za, zb = 1.5 - h / 2, 1.5 + h / 2
+        s.quad((cx - w / 2, yw, za), (cx + w / 2, yw, za), (cx + w / 2, yw, zb), (cx - w / 2, yw, zb), OBJECT,
+               room.poster_rgb)
+    v = np.concatenate(s.tris).astype(np.float32)
+    f = np.arange(len(v), dtype=np.int32).reshape(-1, 3)
+    fc = np.asarray(s.colours, np.uint8)
+    return MeshPart(room.room_id, v, f, face_colors=fc, face_labels=np.asarray(s.labels, np.int32))
+
+
+def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5) -> tuple[MeshScene, list[RoomRegion]]:
+    """A scene with one closed box per room, and the rooms' regions for the database grid."""
+    parts = [_room_part(r, tile_m) for r in rooms]
+    regions = []
+    for r in rooms:
+        x0, y0 = r.origin
+        X, Y = r.size
+        regions.append(RoomRegion(r.room_id, np.array([(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)])))
+    return MeshScene(parts), regions
