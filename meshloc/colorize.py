@@ -36,6 +36,7 @@ import numpy as np
 
 from meshloc.camera import Camera
 from meshloc.errors import InputError
+from meshloc.images import read_rgb  # noqa: F401 - re-exported (callers use colorize.read_rgb)
 from meshloc.pose import Pose
 from meshloc.scene import MeshPart, MeshScene
 
@@ -135,19 +136,6 @@ class _Samples:
 
 
 # ---------------------------------------------------------------------------- images
-def read_rgb(path: str | Path) -> np.ndarray:
-    """An image file as (H, W, 3) RGB uint8."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(path, "cannot read image (not a format OpenCV decodes)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def _pyramid(img: np.ndarray, min_size: int = 8) -> list[np.ndarray]:
     """2x2 box-averaged levels; an exact halving never mixes the left and right borders (panoramas)."""
     import cv2

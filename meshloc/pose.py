@@ -6,7 +6,9 @@ the samplers are defined in the local world frame (x east, y north, z up):
 - ``yaw``: azimuth of the optical axis in degrees, clockwise from +y (grid north), so
   yaw 0 looks north and yaw 90 looks east — a compass-like grid azimuth.
 - ``pitch``: elevation of the optical axis in degrees, positive looking up.
-- ``roll``: rotation about the optical axis in degrees, positive turns the image clockwise.
+- ``roll``: rotation about the optical axis in degrees; positive turns the camera clockwise
+  as seen from behind it (its right side dips), so the picture's content turns
+  counter-clockwise: a point right of centre on the horizon appears higher.
 """
 
 from __future__ import annotations
@@ -189,12 +191,20 @@ class Pose:
 
 
 def yaw_pitch_roll_to_R(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
-    """World->camera rotation for a camera with the given grid azimuth, elevation and roll."""
+    """World->camera rotation for a camera with the given grid azimuth, elevation and roll.
+
+    Positive roll turns the *camera* clockwise about its optical axis as seen from behind it
+    (its right side dips towards the ground), so the *scene* appears turned counter-clockwise
+    in the image: a horizon point right of the image centre moves up (smaller v), a point
+    above the centre moves left. In camera coordinates X' = cos(r) X + sin(r) Y and
+    Y' = -sin(r) X + cos(r) Y, where (X, Y) are the roll-0 coordinates.
+    """
     y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
     z = np.array([np.sin(y) * np.cos(p), np.cos(y) * np.cos(p), np.sin(p)])  # forward
     x = np.array([np.cos(y), -np.sin(y), 0.0])  # right, horizontal
     ydown = np.cross(z, x)
-    # roll: rotate the image axes about z (positive = image turns clockwise)
+    # roll: turn the camera's axes about z; positive turns right (x) towards down (y), i.e. the
+    # camera frame clockwise as seen from behind it, the picture's content counter-clockwise
     cr, sr = np.cos(r), np.sin(r)
     x2 = cr * x + sr * ydown
     y2 = -sr * x + cr * ydown

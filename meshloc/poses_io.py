@@ -42,14 +42,14 @@ def data_lines(path: Path) -> Iterator[tuple[int, list[str]]]:
             yield lineno, s.split()
 
 
-def parse_number(text: str, what: str, path: Path, line: int) -> float:
-    """A finite float, or an InputError naming the column."""
+def parse_number(text: str, what: str | None, path: Path, line: int) -> float:
+    """A finite float, or an InputError naming the column ``what`` (None: the caller names it)."""
     try:
         v = float(text)
     except ValueError:
-        raise InputError(path, f"non-numeric value {text!r} for {what}", line) from None
+        raise InputError(path, f"non-numeric value {text!r}" + (f" for {what}" if what else ""), line) from None
     if not math.isfinite(v):
-        raise InputError(path, f"{what} is {text!r}; values must be finite", line)
+        raise InputError(path, f"{what or 'value'} is {text!r}; values must be finite", line)
     return v
 
 

@@ -37,7 +37,7 @@ import numpy as np
 from meshloc.errors import InputError
 from meshloc.io_utils import atomic_path
 from meshloc.pose import Pose
-from meshloc.poses_io import data_lines, format_pose, parse_pose, read_poses
+from meshloc.poses_io import data_lines, format_pose, parse_number, parse_pose, read_poses
 
 POSES_FILE = "poses.txt"
 RESULTS_FILE = "results.csv"
@@ -250,13 +250,11 @@ def _parse_int(text: str, col: str, path: Path, line: int) -> int:
 
 
 def _parse_float(text: str, col: str, path: Path, line: int) -> float:
+    """:func:`~meshloc.poses_io.parse_number`, its message led by the column ("column x: ...")."""
     try:
-        v = float(text)
-    except ValueError:
-        raise InputError(path, f"column {col}: expected a number, got {text!r}", line) from None
-    if not math.isfinite(v):
-        raise InputError(path, f"column {col}: value must be finite, got {text!r}", line)
-    return v
+        return parse_number(text, None, path, line)
+    except InputError as e:
+        raise InputError(path, f"column {col}: {e.problem}", line) from None
 
 
 def _parse_funnel(text: str) -> FunnelValue:
@@ -275,7 +273,7 @@ def _parse_funnel(text: str) -> FunnelValue:
 
 def _read_csv_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a BOM from spreadsheet exports is not part of the header
     except FileNotFoundError:
         raise InputError(path, "missing (a results folder holds results.csv and poses.txt)") from None
     except UnicodeDecodeError as e:

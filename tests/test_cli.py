@@ -29,8 +29,10 @@ def invoke(*args: str):
 
 
 def needs_embree():
-    pytest.importorskip("meshloc.mesh", reason="meshloc.mesh not available yet")
-    pytest.importorskip("renderers.embree_backend", reason="embree backend not available yet")
+    """Import what `render --backend embree` needs here, so that a broken module fails the test
+    with its own traceback (instead of a skip or a CLI exit code)."""
+    import meshloc.mesh  # noqa: F401
+    import renderers.embree_backend  # noqa: F401
 
 
 def plane_depth(camera: Camera, pose: Pose, half: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +73,6 @@ def test_console_script_help():
 
 # ---------------------------------------------------------------------------- dataset check
 def test_check_generated_dataset(tmp_path):
-    pytest.importorskip("meshloc.mesh", reason="meshloc.mesh not available yet")
     root, want = make_dataset(tmp_path)
     res = invoke("dataset", "check", root)
     assert res.exit_code == 0, res.output
@@ -114,7 +115,6 @@ def test_check_missing_folder(tmp_path):
 
 @pytest.mark.skipif(not (SHARED / "odm-toufeng").is_dir(), reason="shared data absent")
 def test_check_odm_toufeng():
-    pytest.importorskip("meshloc.mesh", reason="meshloc.mesh not available yet")
     res = invoke("dataset", "check", SHARED / "odm-toufeng")
     assert res.exit_code == 0, res.output
     assert "EPSG:32651" in res.stdout and "1 query:" in res.stdout

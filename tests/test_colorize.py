@@ -25,8 +25,9 @@ from meshloc.colorize import SourceImage, build_atlas, colorize, planar_charts, 
 from meshloc.pose import Pose
 from meshloc.scene import MeshPart, MeshScene
 
-renderers = pytest.importorskip("renderers")
-pytest.importorskip("embreex")
+import renderers
+
+pytest.importorskip("embreex")  # third-party ray caster; in-repo modules are imported plainly
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

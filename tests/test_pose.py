@@ -74,3 +74,29 @@ def test_invalid_poses():
         Pose(np.eye(3), [np.nan, 0, 0])
     with pytest.raises(PoseError):
         Pose.look_at([0, 0, 0], [0, 0, 5])  # parallel to up
+
+
+def test_roll_sign_in_the_image():
+    """Positive roll: the camera turns clockwise seen from behind, so the content turns
+    counter-clockwise in the picture (horizon right of centre goes up, a point above goes left)."""
+    from meshloc.camera import Camera
+
+    cam = Camera.pinhole(640, 480, 500.0)  # fx = fy: an image rotation keeps distances
+    c = np.array([cam.cx, cam.cy])
+    # camera at the origin looking north, level: right = east, up = +z
+    right_on_horizon = np.array([[10.0, 100.0, 0.0]])
+    above_centre = np.array([[0.0, 100.0, 10.0]])
+    for roll in (5.0, 20.0, -20.0):
+        p0, p1 = Pose.from_yaw_pitch([0, 0, 0], 0, 0, 0), Pose.from_yaw_pitch([0, 0, 0], 0, 0, roll)
+        (u0, v0), (u1, v1) = (cam.project(p.transform(right_on_horizon))[0][0] for p in (p0, p1))
+        assert u0 > cam.cx and np.isclose(v0, cam.cy)
+        assert (v1 < cam.cy) == (roll > 0)  # higher in the image (v grows downwards) for positive roll
+        (a0, b0), (a1, b1) = (cam.project(p.transform(above_centre))[0][0] for p in (p0, p1))
+        assert np.isclose(a0, cam.cx) and b0 < cam.cy
+        assert (a1 < cam.cx) == (roll > 0)  # moves left for positive roll
+        # exactly a counter-clockwise turn on screen (v down) by `roll` about the principal point
+        r = np.radians(roll)
+        ccw = np.array([[np.cos(r), np.sin(r)], [-np.sin(r), np.cos(r)]])
+        pts = np.random.default_rng(1).uniform([-30, 50, -20], [30, 150, 20], (20, 3))
+        uv0, uv1 = (cam.project(p.transform(pts))[0] for p in (p0, p1))
+        np.testing.assert_allclose(uv1 - c, (uv0 - c) @ ccw.T, atol=1e-6)

@@ -434,9 +434,19 @@ def test_unlabelled_scene_gives_no_label_and_misses_are_empty(backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_close_twice_is_safe(backend):
+    cam = CAM.scaled(80)
     r = renderers.create(backend, scene_a())
+    before = r.render(cam, POSE_OBLIQUE)
     r.close()
     r.close()
+    if backend == "embree":
+        # no GL context: close releases nothing and the ray caster keeps working
+        after = r.render(cam, POSE_OBLIQUE)
+        assert before.mask.any() and np.array_equal(after.face_id, before.face_id)
+    else:
+        # the GL objects are gone: a render names the closed renderer instead of touching freed GL state
+        with pytest.raises(RuntimeError, match=f"this {backend} renderer is closed"):
+            r.render(cam, POSE_OBLIQUE)
 
 
 def _face_ids_in_worker(backend: str) -> np.ndarray:

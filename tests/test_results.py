@@ -221,3 +221,24 @@ def test_results_from_pose_file(tmp_path: Path) -> None:
     assert [r.name for r in load_results(p)] == ["a.jpg", "b.jpg"]
     with pytest.raises(InputError, match="does not exist"):
         load_results(tmp_path / "missing.txt")
+
+
+def test_float_columns_use_the_shared_number_parser(tmp_path: Path) -> None:
+    p = _write_bad(tmp_path, lambda L: L.__setitem__(1, L[1].replace(",3.25,", ",inf,")))
+    assert ",inf," in p.read_text()
+    with pytest.raises(InputError, match=r"results\.csv:2: column init_prior_dist_m: value is 'inf'; values must be finite"):
+        read_results(tmp_path)
+    _write_bad(tmp_path, lambda L: L.__setitem__(1, L[1].replace(",3.25,", ",3.2.5,")))
+    with pytest.raises(InputError, match=r"results\.csv:2: column init_prior_dist_m: non-numeric value '3\.2\.5'$"):
+        read_results(tmp_path)
+
+
+def test_reads_a_csv_with_byte_order_mark(tmp_path: Path) -> None:
+    res = _sample()
+    write_results(tmp_path, res)
+    p = tmp_path / "results.csv"
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())  # as spreadsheet programs save UTF-8
+    back = read_results(tmp_path)
+    assert [r.name for r in back] == [r.name for r in res]
+    for a, b in zip(res, back):
+        _assert_same(a, b)

@@ -204,17 +204,13 @@ def example_renders():
     """Renders of the built-in example scene from a few places and yaws, and queries from 0.8 m
     and 8 degrees away, photometrically changed. Only views that see mostly geometry (not the
     black void around the 40 m scene) from at least 2.5 m are kept: the others are ambiguous."""
-    try:
-        import renderers
-        from meshloc.camera import Camera
-        from meshloc.examples import example_scene
-        from meshloc.pose import Pose
+    import renderers  # in-repo, with embreex a dependency: a failure here is a test failure
+    from meshloc.camera import Camera
+    from meshloc.examples import example_scene
+    from meshloc.pose import Pose
 
-        r = renderers.create("embree", example_scene(0))
-        cam = Camera("PINHOLE", W, H, (277.0, 277.0, W / 2, H / 2))
-        r.render(cam, Pose.from_yaw_pitch((0, -16, 1.6), 0.0))
-    except Exception as e:  # noqa: BLE001 - the renderer is optional for this test
-        pytest.skip(f"embree renderer unavailable: {type(e).__name__}: {e}")
+    r = renderers.create("embree", example_scene(0))
+    cam = Camera("PINHOLE", W, H, (277.0, 277.0, W / 2, H / 2))
     rng = np.random.default_rng(3)
     db, queries, kept = [], [], []
     for x, y in [(-10, -16), (0, -16), (10, -16), (0, -3), (-17, 0)]:

@@ -213,7 +213,8 @@ def _cast(scene, origin, dirs):
 
 
 def test_passage_sees_next_room_and_closed_rooms_hold_every_ray(synth):
-    pytest.importorskip("renderers.embree_backend", reason="embree backend not available")
+    import renderers.embree_backend  # noqa: F401 - a broken backend must fail here, not skip
+
     _, floor = synth
     pano_a = next(p for p in floor.panos if p.pano_id == "pano_1")
     door_centre = np.array([2.0 * MPC, -0.7 * MPC, pano_a.center[2]])  # door: y 0.5..0.9 units (mirrored)
@@ -261,7 +262,6 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_cli_writes_a_loadable_dataset(synth, tmp_path):
-    pytest.importorskip("meshloc.mesh", reason="meshloc.mesh not available yet")
     from meshloc.cli import app
     from meshloc.datasets import Dataset
     from meshloc.mesh import load_dataset_scene
@@ -384,8 +384,8 @@ def test_rendered_floor_boundary_matches_real_panoramas(tour):
     """
     import cv2
 
-    renderers = pytest.importorskip("renderers")
-    pytest.importorskip("renderers.embree_backend", reason="embree backend not available")
+    import renderers
+    import renderers.embree_backend  # noqa: F401 - a broken backend must fail here, not skip
     W, H = 512, 256
     cam = Camera.equirectangular(W, H)
     shifts = np.arange(-43, 44)  # columns, 0.70 deg each: -30..30 deg

@@ -58,21 +58,16 @@ def parse_origin(text: str):
 
 def write_render(prefix: str | Path, res) -> dict[str, Path]:
     """Write PREFIX_rgb.png, PREFIX_depth.npy (float32 metres, 0 = no hit), PREFIX_mask.png atomically."""
-    import cv2
     import numpy as np
 
-    from meshloc.io_utils import atomic_path, save_npy_atomic
+    from meshloc.images import encode_image
+    from meshloc.io_utils import save_npy_atomic, write_bytes_atomic
 
     prefix = str(prefix)
     paths = {k: Path(f"{prefix}_{k}{ext}") for k, ext in (("rgb", ".png"), ("depth", ".npy"), ("mask", ".png"))}
-    images = {"rgb": cv2.cvtColor(np.ascontiguousarray(res.rgb), cv2.COLOR_RGB2BGR),
-              "mask": np.where(res.mask, 255, 0).astype(np.uint8)}
+    images = {"rgb": res.rgb, "mask": np.where(res.mask, 255, 0).astype(np.uint8)}
     for k, img in images.items():
-        ok, buf = cv2.imencode(".png", img)
-        if not ok:  # pragma: no cover - OpenCV fails only on unsupported arrays
-            raise RuntimeError(f"could not encode {paths[k]}")
-        with atomic_path(paths[k]) as tmp:
-            tmp.write_bytes(buf.tobytes())
+        write_bytes_atomic(paths[k], encode_image(img, ".png"))
     save_npy_atomic(paths["depth"], np.asarray(res.depth, dtype=np.float32))
     return paths
 

@@ -235,12 +235,14 @@ class Dataset:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, root: str | Path) -> "Dataset":
+    def load(cls, root: str | Path, require_images: bool = True) -> "Dataset":
+        """``require_images=False`` accepts queries whose image is missing (the localizer then
+        reports that query as a no_fix and goes on with the others)."""
         root = Path(root)
         if not root.is_dir():
             raise InputError(root, "dataset folder not found")
         info = read_info(root / DATASET_JSON)
-        queries = read_queries(root / QUERIES_TXT, root / QUERIES_DIR)
+        queries = read_queries(root / QUERIES_TXT, root / QUERIES_DIR, require_images=require_images)
         names = {q.name for q in queries}
         gt_path = root / GT_POSES_TXT
         gt = read_poses(gt_path, names) if gt_path.exists() else {}
@@ -251,8 +253,7 @@ class Dataset:
     # ------------------------------------------------------------------ validation
     def validate(self) -> list[str]:
         """Problems that the text files alone do not show, one line each (empty when valid)."""
-        from PIL import Image
-
+        from meshloc.images import image_size
         from meshloc.mesh import MESH_EXTENSIONS, mesh_files
 
         problems: list[str] = []
@@ -272,10 +273,9 @@ class Dataset:
             problems.append(f"{self.root / DATASET_JSON}: roads file {self.roads_path} not found")
         for q in self.queries:
             try:
-                with Image.open(q.image_path) as im:  # reads the header only
-                    size = im.size
-            except Exception as e:  # PIL raises many types for unreadable files
-                problems.append(f"{q.image_path}: cannot read image ({type(e).__name__}: {e})")
+                size = image_size(q.image_path)  # header only; the stored layout, as read_rgb reads it
+            except InputError as e:
+                problems.append(str(e))
                 continue
             if size != q.camera.size:
                 problems.append(f"{q.image_path}: image is {size[0]}x{size[1]} but queries.txt says "
@@ -299,8 +299,8 @@ def read_info(path: str | Path) -> DatasetInfo:
     return DatasetInfo.from_json(obj, path, text)
 
 
-def read_queries(path: str | Path, image_dir: str | Path | None = None) -> list[Query]:
-    """Parse queries.txt; with ``image_dir``, every image must exist there."""
+def read_queries(path: str | Path, image_dir: str | Path | None = None, require_images: bool = True) -> list[Query]:
+    """Parse queries.txt; every image must exist in ``image_dir`` unless ``require_images`` is False."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "not found (every dataset folder needs a queries.txt)")
@@ -327,7 +327,7 @@ def read_queries(path: str | Path, image_dir: str | Path | None = None) -> list[
         except CameraError as e:
             raise InputError(path, str(e), lineno) from None
         image = image_dir / name
-        if not image.is_file():
+        if require_images and not image.is_file():
             raise InputError(path, f"query image {name!r} not found in {image_dir}", lineno)
         seen[name] = lineno
         out.append(Query(name, camera, image))

@@ -289,13 +289,9 @@ def _pano_camera(image: Path) -> Camera:
     """
     if not image.is_file():
         return Camera.equirectangular(2048, 1024)
-    from PIL import Image
+    from meshloc.images import image_size
 
-    try:
-        with Image.open(image) as im:
-            w, h = im.size
-    except Exception as e:  # PIL raises many types for unreadable files
-        raise InputError(image, f"cannot read panorama ({type(e).__name__}: {e})") from None
+    w, h = image_size(image, what="panorama")  # stored layout (EXIF orientation ignored), as read_rgb reads it
     if w != 2 * h:
         raise InputError(image, f"panorama is {w}x{h}, expected a 2:1 equirectangular image")
     return Camera.equirectangular(w, h)
@@ -603,15 +599,17 @@ def plot_floor(floor: ZindFloor, path: str | Path, arrow_m: float = 0.6) -> Path
 
     World +y is up, so the picture has the orientation of ZInD's ``floor_plans/*.png``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # An explicit Agg canvas: pyplot (and matplotlib.use) would switch the process-wide backend.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     from meshloc.io_utils import atomic_path
 
     colors = {k: np.array(v) / 255 for k, v in LABEL_COLORS.items()}
-    fig, ax = plt.subplots(figsize=(10, 10 * _aspect(floor)), dpi=120)
+    fig = Figure(figsize=(10, 10 * _aspect(floor)), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     for room in floor.rooms:
         p = np.vstack([room.polygon, room.polygon[:1]])
         ax.fill(p[:, 0], p[:, 1], color=(0.93, 0.93, 0.9), zorder=0)
@@ -634,10 +632,10 @@ def plot_floor(floor: ZindFloor, path: str | Path, arrow_m: float = 0.6) -> Path
                     arrowprops=dict(arrowstyle="->", color=col, lw=1.2), zorder=4)
         ax.text(x, y - 0.15, pano.pano_id.replace("pano_", ""), fontsize=6, color=col, ha="center",
                 va="top", zorder=5)
-    handles = [plt.Line2D([], [], color=colors[l], lw=4, label=SEMANTIC_LABELS[l]) for l in (DOOR, WINDOW, OPENING)]
-    handles += [plt.Line2D([], [], color="tab:red", marker="o", ls="", label="primary pano"),
-                plt.Line2D([], [], color="tab:blue", marker="o", ls="", label="secondary pano"),
-                plt.Line2D([], [], color="k", marker="o", mfc="none", ls="", label="taken outside its room")]
+    handles = [Line2D([], [], color=colors[l], lw=4, label=SEMANTIC_LABELS[l]) for l in (DOOR, WINDOW, OPENING)]
+    handles += [Line2D([], [], color="tab:red", marker="o", ls="", label="primary pano"),
+                Line2D([], [], color="tab:blue", marker="o", ls="", label="secondary pano"),
+                Line2D([], [], color="k", marker="o", mfc="none", ls="", label="taken outside its room")]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -648,7 +646,6 @@ def plot_floor(floor: ZindFloor, path: str | Path, arrow_m: float = 0.6) -> Path
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", bbox_inches="tight")
-    plt.close(fig)
     return path
 
 

@@ -277,6 +277,30 @@ def weights_from_env(name: str) -> Path | None:
     return path if path.exists() else None
 
 
+def builtin_weights(matcher: Matcher, package: str, subdir: str, fname: str, single_file: bool = False) -> Path:
+    """One of a matcher's weight files: from ``weights`` (a folder holding ``fname``, or the file
+    itself for a ``single_file`` model) or else the copy inside the installed ``package``."""
+    if matcher.weights is not None:
+        if matcher.weights.is_dir():
+            path = matcher.weights / fname
+        elif single_file:
+            path = matcher.weights
+        else:
+            raise FeatureError(
+                f"{matcher.weights}: {matcher.name} takes weights=FOLDER holding {fname} and its other files"
+            )
+        if not path.is_file():
+            raise FeatureError(f"{path}: weights file not found (needed by {matcher.name})")
+        return path
+    path = package_file(package, subdir, fname)
+    if path is None:
+        raise FeatureError(
+            f"{matcher.name}: {fname} not found in the installed package {package!r}; "
+            f"install it or pass weights=FOLDER holding {fname}"
+        )
+    return path
+
+
 def missing_weights_error(name: str, what: str) -> FeatureError:
     return FeatureError(
         f"{name}: needs {what}; pass it with weights=PATH (CLI: --weights PATH) "

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from meshloc._torch import image_tensor, load_strict, read_checkpoint, read_state_dict, resolve_device
 from meshloc.features import (
     FeatureError,
     Features,
@@ -25,7 +26,6 @@ from meshloc.features import (
     to_rgb,
     weights_from_env,
 )
-from meshloc.features._torch import image_tensor, load_checkpoint, load_into, resolve_device
 
 
 class _LocalWeightsMatcher(Matcher):
@@ -39,7 +39,7 @@ class _LocalWeightsMatcher(Matcher):
         if not path.exists():
             raise FeatureError(f"{path}: weights not found (needed by {self.name})")
         self.weights_path: Path = path
-        self._device = resolve_device(self.device)
+        self._device = resolve_device(self.device, FeatureError)
 
     @classmethod
     def is_available(cls) -> bool:
@@ -58,8 +58,10 @@ class LoFTRMatcher(_LocalWeightsMatcher):
         from kornia.feature import LoFTR
 
         model = LoFTR(pretrained=None)  # None: build only, download nothing
-        ckpt = load_checkpoint(self.weights_path)
-        load_into(model, ckpt.get("state_dict", ckpt), self.weights_path, "LoFTR")
+        # zju3dv's files wrap the weights as {"state_dict": {"matcher.<key>": ...}}; LoFTR's own
+        # load_state_dict strips "matcher."
+        state = read_state_dict(self.weights_path, FeatureError)
+        load_strict(model, state, self.weights_path, FeatureError, "LoFTR", allow_missing_buffers=True)
         return model.to(self._device)
 
     def extract(self, image: np.ndarray, mask: np.ndarray | None = None) -> Features:
@@ -108,8 +110,8 @@ class DeDoDeMatcher(_LocalWeightsMatcher):
             desc = sorted(p.glob("dedode_descriptor_B*.pth"))
             if not det or not desc:
                 raise FeatureError(f"{p}: needs dedode_detector_L*.pth and dedode_descriptor_B*.pth")
-            return (load_checkpoint(det[-1]), det[-1]), (load_checkpoint(desc[0]), desc[0])
-        ckpt = load_checkpoint(p)
+            return (read_checkpoint(det[-1], FeatureError), det[-1]), (read_checkpoint(desc[0], FeatureError), desc[0])
+        ckpt = read_checkpoint(p, FeatureError)
         if not {"detector", "descriptor"} <= ckpt.keys():
             raise FeatureError(f"{p}: expected keys 'detector' and 'descriptor', got {sorted(ckpt)[:4]}")
         return (ckpt["detector"], p), (ckpt["descriptor"], p)
@@ -120,8 +122,8 @@ class DeDoDeMatcher(_LocalWeightsMatcher):
 
         model = DeDoDe(detector_model="L", descriptor_model="B", amp_dtype=torch.float32)
         (det, det_path), (desc, desc_path) = self._state_dicts()
-        load_into(model.detector, det, det_path, "DeDoDe detector L")
-        load_into(model.descriptor, desc, desc_path, "DeDoDe descriptor B")
+        load_strict(model.detector, det, det_path, FeatureError, "DeDoDe detector L", allow_missing_buffers=True)
+        load_strict(model.descriptor, desc, desc_path, FeatureError, "DeDoDe descriptor B", allow_missing_buffers=True)
         return model.eval().to(self._device)
 
     def _detect(self, image: np.ndarray):

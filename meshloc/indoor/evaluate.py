@@ -38,6 +38,7 @@ import numpy as np
 
 from meshloc.camera import Camera
 from meshloc.evaluation import evaluate
+from meshloc.images import read_rgb  # also imported from here by meshloc.panoramic and benchmarks
 from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
 from meshloc.indoor.localize import STAGES, IndoorLocalizer, IndoorResult, LocalizeConfig
 from meshloc.pose import Pose
@@ -147,15 +148,6 @@ def fold_split(names: Sequence[str], folds: int, seed: int) -> list[list[str]]:
     """Random, balanced folds: a seeded permutation dealt round-robin."""
     perm = np.random.default_rng(seed).permutation(len(names))
     return [[names[i] for i in sorted(perm[k::folds])] for k in range(folds)]
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    from meshloc.errors import InputError
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(path, "cannot read image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 # ---------------------------------------------------------------------------- texturing

@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 
 from meshloc.errors import MeshlocError
-from meshloc.io_utils import atomic_path, write_json_atomic
+from meshloc.io_utils import save_npz_atomic, write_json_atomic
 
 INFO_FILE = "descriptor.json"
 STATE_FILE = "state.npz"
@@ -119,9 +119,7 @@ class GlobalDescriptor(abc.ABC):
         folder.mkdir(parents=True, exist_ok=True)
         state = self._state()
         if state:
-            with atomic_path(folder / STATE_FILE) as tmp:
-                with open(tmp, "wb") as f:
-                    np.savez(f, **state)
+            save_npz_atomic(folder / STATE_FILE, **state)
         elif (folder / STATE_FILE).exists():
             (folder / STATE_FILE).unlink()
         write_json_atomic(folder / INFO_FILE, self.info())

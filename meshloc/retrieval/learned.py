@@ -48,9 +48,9 @@ class NetworkDescriptor(GlobalDescriptor):
         self.checkpoint = None if checkpoint is None else str(Path(checkpoint).expanduser().resolve())
         self.allow_network = bool(allow_network)
         self.arch = arch
-        from meshloc.retrieval._torch import module_fingerprint, resolve_device
+        from meshloc._torch import module_fingerprint, resolve_device
 
-        self._device = resolve_device(self.device, self.name)
+        self._device = resolve_device(self.device, RetrievalError, self.name)
         self.net = self._load().eval().to(self._device)
         self._fingerprint = module_fingerprint(self.net)
         self.dim = self._output_dim()
@@ -87,12 +87,12 @@ class NetworkDescriptor(GlobalDescriptor):
         return self._fingerprint
 
     def _load(self):
-        from meshloc.retrieval._torch import load_strict, read_state_dict, remap_keys
+        from meshloc._torch import load_strict, read_state_dict, remap_keys
 
         model = self.network(**self.arch)
         if self.checkpoint is not None:
-            state = remap_keys(read_state_dict(Path(self.checkpoint), self.name), self._rewrites())
-            load_strict(model, state, self.checkpoint, self._what())
+            state = remap_keys(read_state_dict(Path(self.checkpoint), RetrievalError, self.name), self._rewrites())
+            load_strict(model, state, self.checkpoint, RetrievalError, self._what())
             return model
         if self.allow_network:
             return self._from_hub(model)
@@ -106,7 +106,7 @@ class NetworkDescriptor(GlobalDescriptor):
         the two definitions are checked against each other."""
         import torch
 
-        from meshloc.retrieval._torch import load_strict, remap_keys
+        from meshloc._torch import load_strict, remap_keys
 
         if self.hub is None:
             raise RetrievalError(f"{self.name}: has no torch.hub source; pass checkpoint=PATH")
@@ -117,13 +117,13 @@ class NetworkDescriptor(GlobalDescriptor):
             raise RetrievalError(f"{self.name}: torch.hub.load({repo!r}, {entry!r}) failed: {type(e).__name__}: "
                                  f"{str(e).splitlines()[0] if str(e) else ''}; pass checkpoint=PATH instead") from None
         state = remap_keys(hub_model.state_dict(), self._rewrites())
-        load_strict(model, state, f"torch.hub {repo}", self._what())
+        load_strict(model, state, f"torch.hub {repo}", RetrievalError, self._what())
         return model
 
     def _describe_batch(self, images: np.ndarray) -> np.ndarray:
         import torch
 
-        from meshloc.retrieval._torch import IMAGENET_MEAN, IMAGENET_STD, batch_tensor
+        from meshloc._torch import IMAGENET_MEAN, IMAGENET_STD, batch_tensor
 
         with torch.inference_mode():
             x = batch_tensor(images, self._device, IMAGENET_MEAN, IMAGENET_STD)

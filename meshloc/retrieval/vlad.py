@@ -119,17 +119,17 @@ class XFeatDense:
         import torch
 
         from meshloc.features.xfeat import XFeatMatcher
-        from meshloc.retrieval._torch import resolve_device
+        from meshloc._torch import resolve_device
 
         self._torch = torch
-        self.device = resolve_device(device, "xfeat")
+        self.device = resolve_device(device, RetrievalError, "xfeat")
         # reuse the matcher's loading (package weights or weights=PATH, strict key check)
         self.net = XFeatMatcher(weights=weights, device=str(self.device)).extractor.net.eval()
 
     def tensors(self, images: np.ndarray):
         """(B, H, W, 3) uint8 with H, W multiples of 8 -> (descriptors (B, h*w, 64) unit rows,
         reliability (B, h*w)) as float tensors on the device; h = H/8, w = W/8, row-major cells."""
-        from meshloc.retrieval._torch import batch_tensor
+        from meshloc._torch import batch_tensor
 
         torch = self._torch
         with torch.inference_mode():
@@ -144,7 +144,7 @@ class XFeatDense:
         return desc.cpu().numpy(), rel.cpu().numpy()
 
     def fingerprint(self) -> str:
-        from meshloc.retrieval._torch import module_fingerprint
+        from meshloc._torch import module_fingerprint
 
         return module_fingerprint(self.net)
 
@@ -162,9 +162,9 @@ class _XFeatDescriptor(GlobalDescriptor):
 
     @property
     def torch_device(self):
-        from meshloc.retrieval._torch import resolve_device
+        from meshloc._torch import resolve_device
 
-        return resolve_device(self.device, self.name)
+        return resolve_device(self.device, RetrievalError, self.name)
 
     @property
     def dense(self) -> XFeatDense:

@@ -28,10 +28,11 @@ from typing import Callable
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.io_utils import atomic_path, write_json_atomic, write_text_atomic
+from meshloc.images import encode_image
+from meshloc.io_utils import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
 from meshloc.synth.city import City, build_city
 from meshloc.synth.params import GENERATOR_VERSION, CityParams, stage_rng
-from meshloc.synth.queries import (QueryPlan, QueryRenderer, PriorErrors, appearance_dict, encode_jpeg, make_priors,
+from meshloc.synth.queries import (QueryPlan, QueryRenderer, PriorErrors, appearance_dict, make_priors,
                                    plan_queries, sample_prior_errors)
 
 MESH_NAME = "mesh/city.glb"
@@ -111,8 +112,7 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
     (root / "queries").mkdir(exist_ok=True)
     for k, plan in enumerate(plans):
         img = qr.render(plan, stage_rng(p.seed, "appearance", k))
-        with atomic_path(root / "queries" / plan.name) as tmp:
-            tmp.write_bytes(encode_jpeg(img, plan.appearance.jpeg_quality))
+        write_bytes_atomic(root / "queries" / plan.name, encode_image(img, ".jpg", plan.appearance.jpeg_quality))
     t_render = time.perf_counter() - t0
     log(f"queries: {len(plans)} planned in {t_plan:.1f} s, rendered in {t_render:.1f} s")
 
@@ -175,14 +175,15 @@ def _write_meta(root: Path, city: City, plans: list[QueryPlan], errors: PriorErr
 
 
 def _overview(path: Path, city: City, plans: list[QueryPlan], priors) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # An explicit Agg canvas: pyplot (and matplotlib.use) would switch the process-wide backend.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import PolyCollection
+    from matplotlib.figure import Figure
 
     L = city.layout
-    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
+    fig = Figure(figsize=(9, 9), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     for st, ln in zip(L.network.streets, L.network.lines):
         xy = np.asarray(ln.buffer(st.half_extent_m).exterior.coords) if st.sidewalk_m > 0 else None
         if xy is not None:
@@ -223,4 +224,3 @@ def _overview(path: Path, city: City, plans: list[QueryPlan], priors) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-    plt.close(fig)

@@ -190,13 +190,6 @@ def camera_pipeline(img: np.ndarray, ap: Appearance, rng: np.random.Generator) -
     return np.clip(np.rint(x * 255), 0, 255).astype(np.uint8)
 
 
-def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:  # pragma: no cover
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
-
-
 # ---------------------------------------------------------------------------- poses
 def _sample_camera(rng: np.random.Generator, image_width: int, hfov: tuple[float, float]) -> Camera:
     w, h = SIZES[int(rng.integers(len(SIZES)))]
