@@ -23,9 +23,11 @@ COMMAND_MODULES = [
     "meshloc.commands.dataset",
     "meshloc.commands.evaluate",
     "meshloc.commands.indoor",
-    "meshloc.commands.synth",
-    "meshloc.commands.mesh",
     "meshloc.commands.map",
+    "meshloc.commands.mesh",
+    "meshloc.commands.localize",
+    "meshloc.commands.synth",
+    "meshloc.commands.ablate",
 ]
 
 for _name in COMMAND_MODULES:

@@ -166,7 +166,7 @@ def eval_cmd(
     crops: int = typer.Option(4, "--crops", min=1, help="Perspective crops per panorama."),
     fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view of the crops (degrees)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the fold split and of the crops."),
-    queries: str = typer.Option("crops", "--queries", help="Query kind: crops (panoramas: not evaluated yet)."),
+    queries: str = typer.Option("crops", "--queries", help="Query kind: crops (perspective crops of the panoramas) or panoramas (the panoramas themselves)."),
     spacing: float = typer.Option(0.5, "--spacing", min=0.05, help="Database grid spacing (m)."),
     width: int = typer.Option(256, "--width", help="Database panorama width (pixels)."),
     top_k: int = typer.Option(16, "--top-k", min=1, help="Hypotheses kept from retrieval and re-ranked."),

@@ -114,6 +114,10 @@ def build_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the fit subset."),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin",
                                                help="Module to import first, everywhere (custom descriptors)."),
+    panorama: bool = typer.Option(False, "--panorama",
+                                  help="One EQUIRECTANGULAR panorama per point instead of --yaws views (replaces "
+                                       "--camera), described as a strip by pano-strip around --descriptor."),
+    panorama_width: int = typer.Option(1024, "--panorama-width", min=64, help="Panorama width with --panorama."),
     resume: bool = typer.Option(False, "--resume", help="Continue an unfinished build with the same settings."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the map (or unfinished build) in --out."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -138,6 +142,10 @@ def build_cmd(
                   index_options=parse_options(index_opt, "--index-opt"), keep_renders=keep_renders,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
                   plugins=tuple(plugin or ()))
+    if panorama:
+        from meshloc.panoramic.coarse import panoramic_map_config
+
+        cfg = panoramic_map_config(cfg, width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,
                   log=lambda msg: typer.echo(msg, err=True))
     typer.echo(m.summary())

@@ -47,7 +47,7 @@ from meshloc.pose import Pose
 THRESHOLDS: tuple[tuple[float, float], ...] = tuple((m, d) for m in (0.1, 0.5, 1.0) for d in (5.0, 10.0, 180.0))
 SUBSETS = ("all", "textured", "untextured")
 TEXTURES = ("colorize", "labels")
-QUERY_KINDS = ("crops",)
+QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.panoramic.indoor.run_panorama_eval
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 PER_QUERY_CSV = "per_query.csv"
@@ -80,8 +80,7 @@ class EvalConfig:
         if not 1 <= self.fov_deg < 179:
             problems.append(f"fov must be in [1, 179) degrees, got {self.fov_deg}")
         if self.queries not in QUERY_KINDS:
-            problems.append(f"queries must be one of {', '.join(QUERY_KINDS)} (full panorama queries are not "
-                            f"evaluated yet), got {self.queries!r}")
+            problems.append(f"queries must be one of {', '.join(QUERY_KINDS)}, got {self.queries!r}")
         if self.texture not in TEXTURES:
             problems.append(f"texture must be one of {', '.join(TEXTURES)}, got {self.texture!r}")
         if not 0 <= self.max_tilt_deg <= 45:
@@ -367,6 +366,10 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
 def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: EvalConfig = EvalConfig(), *,
                     floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
     """The whole protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
+    if config.queries == "panoramas":  # the tour's real panoramas as queries: the panoramic pipeline
+        from meshloc.panoramic.indoor import run_panorama_eval
+
+        return run_panorama_eval(tour_dir, out, config, floor_id=floor_id, log=log)
     import renderers
     from meshloc.datasets.zind import load_zind_tour
     from meshloc.io_utils import write_json_atomic, write_text_atomic

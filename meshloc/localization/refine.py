@@ -1,0 +1,243 @@
+"""Pose refinement: render at an initial pose, match the query to the render, lift, solve PnP.
+
+One *round* renders RGB + depth at a pose with the query's own intrinsics (the pinhole
+equivalent of its camera, scaled by ``render_scale``), matches query <-> render, lifts the
+render keypoints through the depth buffer (:func:`meshloc.lifting.lift_keypoints`) and
+solves the query pose from query keypoints (query pixels, query camera) and the lifted world
+points (:func:`meshloc.pnp.solve_pnp`). ``iterations > 1`` re-renders at the pose just found
+and solves again; the round with the most inliers among the acceptable ones wins.
+
+Pixel thresholds are given at *matching* resolution (what the matcher saw after downscaling
+to ``max_size``) and converted here to query pixels by the coarser of the two images (one
+pixel of a render at half resolution spans two query pixels).
+
+A round is accepted only when it has at least ``min_inliers`` inliers, a median inlier
+reprojection error of at most ``max_reproj_px`` and, with gravity, a down direction within
+``gravity_tol_deg``; otherwise the refinement is a ``no_fix`` with the first failing reason.
+The initial pose is never returned as the estimate.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from meshloc.camera import Camera
+from meshloc.errors import MeshlocError
+from meshloc.features import Features, Matcher, Matches
+from meshloc.lifting import Lifted, lift_keypoints
+from meshloc.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
+from meshloc.pose import Pose
+from renderers.base import Renderer, RenderResult
+
+# Canonical no_fix reasons (a detail follows after ": ").
+NO_CANDIDATES = "no candidates"
+NO_PRIOR = "no prior"
+TOO_FEW_MATCHES = "too few matches"
+TOO_FEW_LIFTED = "too few lifted points"
+PNP_FAILED = "pnp failed"
+TOO_FEW_INLIERS = "too few inliers"
+REPROJ_TOO_HIGH = "reprojection error too high"
+GRAVITY_MISMATCH = "gravity mismatch"
+BAD_INPUT = "bad input"
+
+# A re-render further than this from the previous render pose is not a refinement any more:
+# the solve went wrong, and rendering there would only waste time.
+MAX_STEP_M = 50.0
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    render_scale: float = 1.0  # render at this fraction of the query resolution
+    iterations: int = 1
+    solver: str = "opencv"
+    threshold_px: float = 3.0  # RANSAC inlier threshold, pixels at matching resolution
+    min_inliers: int = 30
+    max_reproj_px: float = 2.0  # median inlier error, pixels at matching resolution
+    gravity_tol_deg: float = 5.0
+    max_rel_jump: float = 0.05  # depth discontinuity test of the lifting
+    ransac_iterations: int = 10000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.render_scale <= 2.0:
+            raise MeshlocError(f"render_scale must be in [0.05, 2], got {self.render_scale}")
+        if self.iterations < 1:
+            raise MeshlocError(f"iterations must be >= 1, got {self.iterations}")
+        if self.solver not in SOLVERS:
+            raise MeshlocError(f"unknown PnP solver {self.solver!r}; expected one of {', '.join(SOLVERS)}")
+        if self.min_inliers < 4:
+            raise MeshlocError(f"min_inliers must be >= 4 (P3P needs 4 points), got {self.min_inliers}")
+        for name in ("threshold_px", "max_reproj_px", "gravity_tol_deg"):
+            if not getattr(self, name) > 0:
+                raise MeshlocError(f"{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(eq=False)
+class Round:
+    """One render -> match -> lift -> PnP round."""
+
+    render_pose: Pose
+    render_camera: Camera
+    render: RenderResult
+    matches: Matches  # kpts0 in query pixels, kpts1 in render pixels
+    lifted: Lifted | None
+    pnp: PnPResult | None
+    reason: str | None  # None: acceptable
+    gravity_err_deg: float | None = None
+
+    @property
+    def n_inliers(self) -> int:
+        return 0 if self.pnp is None or self.pnp.pose is None else self.pnp.n_inliers
+
+    @property
+    def inliers(self) -> np.ndarray:
+        """(len(matches),) bool: the PnP inliers among the matches."""
+        out = np.zeros(len(self.matches), dtype=bool)
+        if self.pnp is not None and self.pnp.pose is not None and self.lifted is not None:
+            out[np.flatnonzero(self.lifted.valid)] = self.pnp.inliers
+        return out
+
+
+@dataclass(eq=False)
+class Refinement:
+    """The outcome: ``pose`` is None exactly when ``reason`` says why."""
+
+    pose: Pose | None
+    reason: str | None
+    rounds: list[Round]
+    best: Round | None  # the round that gave ``pose`` (or the most informative failure)
+    threshold_px: float  # the PnP threshold used, query pixels
+    times: dict[str, float] = field(default_factory=dict)  # render, match, lift, pnp (summed)
+
+    @property
+    def n_matches(self) -> int:
+        return 0 if self.best is None else len(self.best.matches)
+
+    @property
+    def n_lifted(self) -> int:
+        return 0 if self.best is None or self.best.lifted is None else self.best.lifted.n_valid
+
+    @property
+    def n_inliers(self) -> int:
+        return 0 if self.best is None else self.best.n_inliers
+
+    @property
+    def reproj_median_px(self) -> float | None:
+        if self.best is None or self.best.pnp is None or self.best.pnp.pose is None:
+            return None
+        return self.best.pnp.reproj_median_px
+
+
+def matching_scale(width: int, height: int, max_size: int) -> float:
+    """Original pixels per matching pixel for an image the matcher downscales to ``max_size``."""
+    side = max(width, height)
+    return side / min(side, max_size)
+
+
+def render_camera_for(query_camera: Camera, render_scale: float) -> Camera:
+    """The query's pinhole intrinsics at ``render_scale`` of its resolution (same field of view)."""
+    pin = query_camera.pinhole_equivalent()
+    if render_scale == 1.0:
+        return pin
+    w = max(16, int(round(pin.width * render_scale)))
+    h = max(16, int(round(pin.height * render_scale)))
+    return pin.scaled(w, h)
+
+
+def query_pixel_scale(query_camera: Camera, render_camera: Camera, max_size: int) -> float:
+    """Query pixels per matching pixel of the coarser image (query or render)."""
+    s_query = matching_scale(query_camera.width, query_camera.height, max_size)
+    s_render = matching_scale(render_camera.width, render_camera.height, max_size) * (
+        query_camera.width / render_camera.width)
+    return max(s_query, s_render)
+
+
+def _accept(pnp: PnPResult, cfg: RefineConfig, scale: float, gravity: np.ndarray | None,
+            n_lifted: int) -> tuple[str | None, float | None]:
+    """(reason or None, gravity error) for a solved round."""
+    if pnp.pose is None:
+        why = (pnp.reason or "no hypothesis").removeprefix(PNP_FAILED).lstrip(": ") or "no hypothesis"
+        return f"{PNP_FAILED}: {why} ({n_lifted} lifted points)", None
+    if pnp.n_inliers < cfg.min_inliers:
+        return f"{TOO_FEW_INLIERS}: {pnp.n_inliers} < {cfg.min_inliers}", None
+    if pnp.reproj_median_px > cfg.max_reproj_px * scale:
+        return (f"{REPROJ_TOO_HIGH}: median {pnp.reproj_median_px:.2f} px > "
+                f"{cfg.max_reproj_px * scale:.2f} px"), None
+    g_err = None
+    if gravity is not None:
+        g_err = gravity_error_deg(pnp.pose, gravity)
+        if g_err > cfg.gravity_tol_deg:
+            return f"{GRAVITY_MISMATCH}: {g_err:.1f} deg > {cfg.gravity_tol_deg:g} deg", g_err
+    return None, g_err
+
+
+def _round_key(r: Round) -> tuple:
+    """Sort key of rounds: acceptable first, then more inliers, then solved ones (more informative)."""
+    return (r.reason is None, r.n_inliers, r.pnp is not None)
+
+
+def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, renderer: Renderer,
+                matcher: Matcher, config: RefineConfig = RefineConfig(), *,
+                query_features: Features | None = None, gravity: np.ndarray | None = None) -> Refinement:
+    """Refine ``init_pose`` (world -> camera) of the query by render-and-match rounds.
+
+    ``query_image`` is RGB uint8 with the size of ``query_camera`` (a non-panoramic COLMAP
+    camera; distortion is handled by the PnP solver, the render uses the pinhole equivalent).
+    ``query_features``: the query's features from ``matcher`` if already extracted.
+    ``gravity``: the measured down direction (world -z) in the camera frame.
+    """
+    if query_camera.is_panorama:
+        raise MeshlocError("refinement needs a perspective query camera, got EQUIRECTANGULAR")
+    if query_image.shape[:2] != (query_camera.height, query_camera.width):
+        raise MeshlocError(f"query image is {query_image.shape[1]}x{query_image.shape[0]} but its camera says "
+                           f"{query_camera.width}x{query_camera.height}")
+    times = {"extract": 0.0, "render": 0.0, "match": 0.0, "lift": 0.0, "pnp": 0.0}
+    rcam = render_camera_for(query_camera, config.render_scale)
+    scale = query_pixel_scale(query_camera, rcam, matcher.max_size)
+    threshold = config.threshold_px * scale
+    if query_features is None:
+        t0 = time.perf_counter()
+        query_features = matcher.extract(query_image)
+        times["extract"] += time.perf_counter() - t0
+
+    rounds: list[Round] = []
+    pose = init_pose
+    for _ in range(config.iterations):
+        t0 = time.perf_counter()
+        ren = renderer.render(rcam, pose)
+        t1 = time.perf_counter()
+        times["render"] += t1 - t0
+        if not ren.mask.any():
+            rounds.append(Round(pose, rcam, ren, Matches.empty(), None, None,
+                                f"{TOO_FEW_MATCHES}: the render at the initial pose shows no geometry"))
+            break
+        matches = matcher.match_features(query_features, matcher.extract(ren.rgb))
+        t2 = time.perf_counter()
+        times["match"] += t2 - t1
+        if len(matches) < config.min_inliers:
+            rounds.append(Round(pose, rcam, ren, matches, None, None,
+                                f"{TOO_FEW_MATCHES}: {len(matches)} < {config.min_inliers}"))
+            break
+        lifted = lift_keypoints(matches.kpts1, ren.depth, rcam, pose, max_rel_jump=config.max_rel_jump)
+        t3 = time.perf_counter()
+        times["lift"] += t3 - t2
+        if lifted.n_valid < config.min_inliers:
+            rounds.append(Round(pose, rcam, ren, matches, lifted, None,
+                                f"{TOO_FEW_LIFTED}: {lifted.n_valid} of {len(matches)} < {config.min_inliers}"))
+            break
+        v = lifted.valid
+        pnp = solve_pnp(matches.kpts0[v], lifted.points3d[v], query_camera, solver=config.solver,
+                        threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
+        times["pnp"] += time.perf_counter() - t3
+        reason, g_err = _accept(pnp, config, scale, gravity, lifted.n_valid)
+        rounds.append(Round(pose, rcam, ren, matches, lifted, pnp, reason, g_err))
+        if pnp.pose is None or np.linalg.norm(pnp.pose.center - pose.center) > MAX_STEP_M:
+            break
+        pose = pnp.pose
+
+    best = max(rounds, key=_round_key)  # max keeps the earliest of equals
+    est = best.pnp.pose if best.reason is None and best.pnp is not None else None
+    return Refinement(est, best.reason, rounds, best, threshold, times)

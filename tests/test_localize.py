@@ -1,0 +1,455 @@
+"""The outdoor localizer: refinement, strategies, honest no_fix, results folder, CLI.
+
+The world is the built-in example scene (textured ground and boxes), georeferenced, with a
+map built by :func:`meshloc.mapping.build_map` on an 8 m grid (320x240 views, 8 yaws). Queries
+are rendered from the same scene a little off mapped views (up to 0.8 m, 8 deg yaw, 3 deg
+pitch) with a photometric change (gamma, gain, noise); priors are the true centres plus 2 m
+Gaussian noise. Accuracy is measured against the rendering poses, which the localizer never
+sees. "Far" queries look at the sky, or at the scene from 30-40 m up where no map view is.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from meshloc.camera import Camera
+from meshloc.errors import InputError, MeshlocError
+from meshloc.geo import GeoFrame
+from meshloc.localization.refine import RefineConfig, refine_pose
+from meshloc.localization.strategies import (
+    STRATEGIES, LfrScore, best_lfr, snn_candidates, snn_rerank, verified_count, views_near, yaw_difference_deg,
+)
+from meshloc.localize import (
+    LocalizationError, Localizer, LocalizerConfig, QueryPackage, torch_threads, viz_file_name,
+)
+from meshloc.pose import Pose
+from meshloc.results import read_results
+
+CRS = "EPSG:32633"
+ORIGIN = (391000.0, 5820000.0, 34.0)
+CAMERA = "PINHOLE 320 240 277.13 277.13 160 120"  # ~60 deg horizontal field of view
+DESCRIPTOR = "vlad-xfeat"
+DESCRIPTOR_OPTIONS = {"input_size": [320, 240], "n_clusters": 16, "pca_dim": 64}  # small: a short fit
+FAR = {  # name: (centre, yaw, pitch)
+    "far_sky.png": ((0.0, -15.0, 1.6), 0.0, 75.0),
+    "far_top.png": ((0.0, 0.0, 40.0), 0.0, -70.0),
+    "far_side.png": ((-25.0, 0.0, 30.0), 90.0, -45.0),
+}
+N_NEAR = 8
+BASE = dict(threads=1, max_keypoints=1024)  # one torch thread: much faster on shared cores
+
+runner = CliRunner()
+
+
+def appearance(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A real-vs-rendered gap: another gamma and gain, sensor noise."""
+    out = 255 * (rgb.astype(np.float64) / 255) ** 0.85 * 0.95 + rng.normal(0, 3, rgb.shape)
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def save_rgb(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def write_world_dataset(root: Path, queries: list, gt: dict, priors: dict) -> Path:
+    from meshloc.datasets import DatasetInfo, write_dataset
+    from meshloc.examples import example_scene
+    from meshloc.mesh import save_scene
+    from meshloc.scene import MeshScene
+
+    (root / "mesh").mkdir(parents=True, exist_ok=True)
+    scene = MeshScene(example_scene().parts, origin=np.array(ORIGIN), crs=CRS)
+    save_scene(scene, root / "mesh" / "scene.glb")
+    info = DatasetInfo(name="localize-test", kind="outdoor", crs=CRS, origin=ORIGIN, mesh=("mesh/scene.glb",))
+    write_dataset(root, info, queries, gt, priors)
+    return root
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """(dataset folder, map folder, {name: (image, gt pose, prior xyz or None)})."""
+    import renderers
+    from meshloc.datasets import Prior, Query
+    from meshloc.mapping import MapConfig, MapFolder, build_map
+
+    root = tmp_path_factory.mktemp("loc")
+    ds = write_world_dataset(root / "ds", [], {}, {})
+    cfg = MapConfig(sampler="grid", grid_spacing=8.0, yaws=8, camera=CAMERA, descriptor=DESCRIPTOR,
+                    descriptor_options=DESCRIPTOR_OPTIONS, keep_renders=True, chunk_size=64, fit_views=48)
+    build_map(ds, root / "map", cfg, progress=False)
+    m = MapFolder.load(root / "map")
+    cam = Camera.from_colmap(CAMERA)
+    frame = GeoFrame(CRS, np.array(ORIGIN))
+    rng = np.random.default_rng(3)
+    data: dict[str, tuple[np.ndarray, Pose, np.ndarray | None]] = {}
+    with renderers.create("embree", m.load_scene()) as r:
+        order = rng.permutation(m.n_views)
+        for i in order:  # views that see buildings nearby, perturbed
+            if sum(n.startswith("near") for n in data) == N_NEAR:
+                break
+            ren = r.render(cam, m.view_pose(int(i)))
+            if ren.mask.mean() < 0.8 or not 4.0 < np.median(ren.depth[ren.mask]) < 20.0:
+                continue  # sees the sky, or only a wall at arm's length
+            v = m.views.iloc[int(i)]
+            c = np.array([v.x, v.y, v.z]) + np.r_[rng.uniform(-0.8, 0.8, 2), rng.uniform(-0.15, 0.15)]
+            pose = Pose.from_yaw_pitch(c, v.yaw + rng.uniform(-8, 8), rng.uniform(-3, 3))
+            data[f"near{len(data)}.png"] = (appearance(r.render(cam, pose).rgb, rng), pose,
+                                            c + np.r_[rng.normal(0, 2.0, 2), 0.0])
+        for name, (c, yaw, pitch) in FAR.items():
+            pose = Pose.from_yaw_pitch(np.array(c), yaw, pitch)
+            data[name] = (appearance(r.render(cam, pose).rgb, rng), pose, np.array(c))
+    assert sum(n.startswith("near") for n in data) == N_NEAR
+    queries, gt, priors = [], {}, {}
+    for name, (img, pose, prior) in data.items():
+        save_rgb(root / "img" / name, img)
+        queries.append(Query(name, cam, root / "img" / name))
+        gt[name] = pose
+        priors[name] = Prior.from_local(name, prior, frame, h_acc_m=2.0)
+    from meshloc.datasets import read_info, write_dataset
+
+    write_dataset(ds, read_info(ds / "dataset.json"), queries, gt, priors)  # the mesh stays as mapped
+    return ds, root / "map", data
+
+
+@pytest.fixture(scope="module")
+def map_folder(world):
+    from meshloc.mapping import MapFolder
+
+    return MapFolder.load(world[1])
+
+
+def near_names(data) -> list[str]:
+    return [n for n in data if n.startswith("near")]
+
+
+def within(pose: Pose | None, gt: Pose, m: float, deg: float) -> bool:
+    if pose is None:
+        return False
+    dt, dr = pose.error(gt)
+    return dt <= m and dr <= deg
+
+
+# ------------------------------------------------------------------------------ refinement
+@pytest.fixture(scope="module")
+def example():
+    import renderers
+    from meshloc.examples import example_scene
+
+    with renderers.create("embree", example_scene()) as r:
+        yield r
+
+
+@pytest.mark.parametrize("matcher", ["sift", "xfeat-lighterglue"])
+def test_refinement_recovers_the_rendering_pose(example, matcher):
+    """Query rendered at P, initialised 0.5 m / 3 deg off: refines to < 5 cm / 0.5 deg."""
+    from meshloc import features
+
+    cam = Camera.from_fov(640, 480, 60)
+    truth = Pose.from_yaw_pitch([0.0, -15.0, 1.6], 5.0, 0.0)
+    img = appearance(example.render(cam, truth).rgb, np.random.default_rng(0))
+    init = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], 7.5, 1.5).R, truth.center + [0.3, 0.35, 0.15])
+    dt0, dr0 = init.error(truth)
+    assert 0.45 < dt0 < 0.55 and 2.5 < dr0 < 3.5
+    m = features.create(matcher, max_size=1000)
+    with torch_threads(1):
+        ref = refine_pose(img, cam, init, example, m, RefineConfig(iterations=2))
+    assert ref.reason is None and ref.pose is not None
+    dt, dr = ref.pose.error(truth)
+    assert dt < 0.05 and dr < 0.5, (dt, dr)
+    assert len(ref.rounds) == 2 and ref.n_inliers >= 30
+    assert ref.rounds[1].render_pose is ref.rounds[0].pnp.pose  # the second round renders at the first estimate
+    assert set(ref.times) >= {"render", "match", "lift", "pnp"}
+
+
+def test_refinement_at_half_render_resolution_scales_the_threshold(example):
+    """A render at half the query size: matches are still in query pixels, threshold doubles."""
+    from meshloc import features
+    from meshloc.localization.refine import query_pixel_scale, render_camera_for
+
+    cam = Camera.from_fov(480, 360, 60)
+    rc = render_camera_for(cam, 0.5)
+    assert rc.size == (240, 180) and rc.fx == pytest.approx(cam.fx / 2)
+    assert query_pixel_scale(cam, rc, 1000) == pytest.approx(2.0)
+    assert query_pixel_scale(Camera.from_fov(2000, 1500, 60), Camera.from_fov(2000, 1500, 60), 1000) == 2.0
+    truth = Pose.from_yaw_pitch([0.0, -15.0, 1.6], 5.0, 0.0)
+    img = appearance(example.render(cam, truth).rgb, np.random.default_rng(1))
+    init = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], 7.0, 1.0).R, truth.center + [0.3, 0.3, 0.1])
+    ref = refine_pose(img, cam, init, example, features.create("sift"), RefineConfig(render_scale=0.5, iterations=2))
+    assert ref.threshold_px == pytest.approx(2 * RefineConfig().threshold_px)
+    assert ref.best.render.rgb.shape[:2] == (180, 240)
+    assert ref.pose is not None and within(ref.pose, truth, 0.1, 0.5)
+
+
+def test_refinement_gives_no_fix_for_an_empty_render_and_a_wrong_gravity(example):
+    from meshloc import features
+
+    cam = Camera.from_fov(320, 240, 60)
+    truth = Pose.from_yaw_pitch([0.0, -15.0, 1.6], 5.0, 0.0)
+    img = example.render(cam, truth).rgb
+    m = features.create("sift")
+    sky = refine_pose(img, cam, Pose.from_yaw_pitch([0.0, -15.0, 1.6], 5.0, 80.0), example, m)
+    assert sky.pose is None and sky.reason.startswith("too few matches")
+    # gravity: world down in the camera frame is R @ (0, 0, -1); tilted by 20 deg it must fail
+    down = truth.R @ np.array([0.0, 0.0, -1.0])
+    ok = refine_pose(img, cam, truth, example, m, gravity=down)
+    assert ok.pose is not None and ok.best.gravity_err_deg < 1.0
+    a = np.radians(20.0)
+    axis = np.cross(down, [1.0, 0.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    tilted = down * np.cos(a) + np.cross(axis, down) * np.sin(a)
+    assert np.degrees(np.arccos(np.clip(tilted @ down, -1, 1))) == pytest.approx(20.0)
+    bad = refine_pose(img, cam, truth, example, m, gravity=tilted)
+    assert bad.pose is None and bad.reason.startswith("gravity mismatch")
+
+
+# ------------------------------------------------------------------------------ strategy pieces
+def test_snn_widens_until_views_are_found():
+    pts = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 15.0], [100.0, 0.0]])
+
+    def radius(xy, r):
+        d = np.linalg.norm(pts - xy, axis=1)
+        ids = np.flatnonzero(d <= r)
+        return ids[np.argsort(d[ids])]
+
+    ids, r = snn_candidates(radius, np.array([0.5, 0.0]), (5, 10, 20))
+    assert r == 5 and ids.tolist() == [0]
+    ids, r = snn_candidates(radius, np.array([3.5, 9.0]), (5, 10, 20))
+    assert r == 10 and sorted(ids.tolist()) == [0, 1, 2]
+    ids, r = snn_candidates(radius, np.array([60.0, 0.0]), (5, 10, 20))
+    assert r is None and len(ids) == 0
+    ids, _ = snn_candidates(radius, np.array([3.5, 9.0]), (5, 10, 20), max_candidates=2)
+    assert len(ids) == 2
+
+
+def test_snn_rerank_keeps_the_nearest_in_retrieval_order_on_ties():
+    xy = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [80.0, 0.0]])
+    out = snn_rerank(np.array([4, 2, 1, 0, 3, -1]), xy, np.array([0.0, 0.0]), keep=3, max_dist=50.0)
+    assert out.tolist() == [1, 0, 3]  # 1 before 0: retrieval order among equal distances
+    assert snn_rerank(np.array([4]), xy, np.array([0.0, 0.0]), keep=3, max_dist=50.0).tolist() == []
+
+
+def test_best_lfr_prefers_verified_then_raw_then_rank():
+    s = [LfrScore(5, 40, 20), LfrScore(6, 50, 30), LfrScore(7, 60, 30), LfrScore(8, 60, 30)]
+    assert best_lfr(s).view_id == 7
+    assert best_lfr([]) is None
+
+
+def test_verified_count_counts_epipolar_inliers():
+    rng = np.random.default_rng(0)
+    cam = Camera.from_fov(640, 480, 60)
+    X = rng.uniform([-5, -3, 8], [5, 3, 20], (150, 3))
+    p0 = Pose.identity()
+    p1 = Pose.from_center(cv2.Rodrigues(np.array([0.02, 0.14, 0.01]))[0], [1.0, 0.2, 0.1])
+    u0, _ = cam.project(p0.transform(X))
+    u1, _ = cam.project(p1.transform(X))
+    n_out = 50
+    u1[:n_out] = rng.uniform([0, 0], [640, 480], (n_out, 2))  # wrong matches
+    n = verified_count(u0, u1, 1.0)
+    assert 95 <= n <= 110  # 100 true matches (a random pair may fall within 1 px of its line)
+    assert verified_count(u0[:5], u1[:5], 1.0) == 0
+
+
+def test_funnel_helpers():
+    assert yaw_difference_deg(350, 10) == pytest.approx(20)
+    assert yaw_difference_deg(0, 180) == pytest.approx(180)
+    xyz = np.array([[0.0, 0, 0], [20, 0, 0]])
+    yaw = np.array([0.0, 90.0])
+    assert views_near(xyz, yaw, np.array([0, 1]), np.array([5.0, 0, 0]), 30.0, 10, 45)
+    assert not views_near(xyz, yaw, np.array([0]), np.array([5.0, 0, 0]), 60.0, 10, 45)
+    assert not views_near(xyz, yaw, np.array([1]), np.array([5.0, 0, 0]), 90.0, 10, 45)
+
+
+def test_config_validation_and_cli_lists():
+    from meshloc.commands.localize import SOLVER_NAMES, STRATEGY_NAMES
+    from meshloc.pnp import SOLVERS
+
+    assert tuple(STRATEGY_NAMES) == STRATEGIES
+    assert set(SOLVER_NAMES) == set(SOLVERS)
+    for bad in (dict(strategy="nope"), dict(top_k=0), dict(snn_radii=(10, 5)), dict(min_inliers=3),
+                dict(iterations=0), dict(solver="x"), dict(threads=0)):
+        with pytest.raises(MeshlocError):
+            LocalizerConfig(**bad)
+
+
+# ------------------------------------------------------------------------------ end to end
+def test_gfr_snnr_lfr_xfeat_lighterglue_localizes_most_and_never_the_far_ones(world, map_folder, tmp_path):
+    ds, _, data = world
+    out = tmp_path / "res"
+    with Localizer(map_folder, LocalizerConfig(strategy="gfr-snnr-lfr", matcher="xfeat-lighterglue", **BASE)) as loc:
+        results = loc.localize_dataset(ds, out, progress=False)
+    by = {r.name: r for r in results}
+    assert set(by) == set(data)
+    near = near_names(data)
+    good = [n for n in near if within(by[n].pose, data[n][1], 0.5, 2.0)]
+    assert len(good) >= 0.75 * len(near), {n: (by[n].status, by[n].reason) for n in near}
+    for n in FAR:
+        assert by[n].status == "no_fix", (n, by[n].n_inliers)
+    frame = GeoFrame(CRS, np.array(ORIGIN))
+    for r in results:
+        assert r.init_pose is not None or r.reason.startswith("no candidates")
+        if r.status == "ok":
+            assert r.n_inliers >= LocalizerConfig().min_inliers
+            # the estimate is refined, not the map view's pose
+            assert r.pose.error(r.init_pose)[0] > 1e-3
+            assert r.pose.error(map_folder.view_pose(r.init_view_id))[0] > 1e-3
+            lat, lon, alt = frame.local_to_wgs84(r.pose.center)
+            assert (r.lat, r.lon, r.alt) == pytest.approx((lat, lon, alt), abs=1e-9)
+            assert r.heading_deg == pytest.approx(frame.yaw_to_heading(r.pose.yaw_pitch_roll[0], r.pose.center))
+            prior = data[r.name][2]
+            view_xy = map_folder.xyz[r.init_view_id, :2]
+            assert r.init_prior_dist_m == pytest.approx(np.linalg.norm(view_xy - prior[:2]), abs=1e-6)
+            for stage in ("describe", "retrieve", "prior_filter", "extract", "lfr", "render", "match", "lift", "pnp"):
+                assert stage in r.times
+            assert r.t_init_s >= r.times["lfr"] and r.t_refine_s >= r.times["pnp"]
+            assert r.funnel["n_candidates"] == 5
+            assert isinstance(r.funnel["gt_in_topk_25m"], bool) and "gt_chosen_10m" in r.funnel
+    # the folder round trips and `meshloc evaluate` scores it the same way
+    back = {r.name: r for r in read_results(out)}
+    for n, r in by.items():
+        assert back[n].status == r.status and back[n].reason == r.reason and back[n].n_inliers == r.n_inliers
+        if r.pose is not None:
+            assert back[n].pose.error(r.pose)[0] < 1e-6
+    from meshloc.cli import app
+
+    res = runner.invoke(app, ["evaluate", "--dataset", str(ds), "--results", str(out), "--thresholds", "0.5,2"])
+    assert res.exit_code == 0, res.output
+    import json
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    n_within = sum(within(by[n].pose, data[n][1], 0.5, 2.0) for n in data)
+    assert metrics["recall"][0] == pytest.approx(n_within / len(data), abs=1e-4)
+    run = json.loads((out / "run.json").read_text())
+    assert run["n_ok"] == sum(r.status == "ok" for r in results) and run["config"]["strategy"] == "gfr-snnr-lfr"
+
+
+@pytest.mark.parametrize("matcher", ["sift", "xfeat"])
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_every_strategy_runs(world, map_folder, strategy, matcher):
+    _, _, data = world
+    names = near_names(data)[:2] + ["far_top.png"]
+    cfg = LocalizerConfig(strategy=strategy, matcher=matcher, **BASE)
+    with Localizer(map_folder, cfg) as loc:
+        for n in names:
+            img, gt, prior = data[n]
+            r = loc.localize(img, Camera.from_colmap(CAMERA), prior=prior, name=n, gt_pose=gt)
+            assert r.status in ("ok", "no_fix") and (r.status == "ok") == (r.reason is None)
+            if n.startswith("far") and strategy != "oracle":
+                assert r.status == "no_fix"
+            if strategy == "oracle":  # refinement from the ground truth: the pose is found
+                assert r.init_pose is gt and r.init_view_id is None
+                if n.startswith("near"):
+                    assert within(r.pose, gt, 0.25, 1.0), r.reason
+            stages = set(r.times)
+            assert ("describe" in stages) == (strategy in ("gfr", "gfr-lfr", "gfr-snnr-lfr"))
+            assert ("prior_filter" in stages) == (strategy in ("snn-lfr", "gfr-snnr-lfr"))
+            if r.init_view_id is not None or strategy == "oracle":
+                assert ("lfr" in stages) == (strategy.endswith("lfr"))
+            if r.status == "ok":
+                assert r.n_inliers >= cfg.min_inliers
+                assert r.pose.error(r.init_pose)[0] > 1e-4 or r.pose.error(r.init_pose)[1] > 1e-3
+
+
+def test_bad_inputs_are_clear_errors_and_the_dataset_run_goes_on(world, map_folder, tmp_path):
+    from meshloc.datasets import Prior, Query
+
+    ds, _, data = world
+    frame = GeoFrame(CRS, np.array(ORIGIN))
+    cam = Camera.from_colmap(CAMERA)
+    good = near_names(data)[0]
+    img, gt, prior = data[good]
+    imgs = tmp_path / "img"
+    save_rgb(imgs / "good.png", img)
+    save_rgb(imgs / "noprior.png", img)
+    save_rgb(imgs / "outside.png", img)
+    save_rgb(imgs / "small.png", cv2.resize(img, (300, 200)))
+    save_rgb(imgs / "gone.png", img)
+    queries = [Query(n, cam, imgs / n) for n in ("good.png", "gone.png", "small.png", "noprior.png", "outside.png")]
+    priors = {n: Prior.from_local(n, prior, frame) for n in ("good.png", "gone.png", "small.png")}
+    priors["outside.png"] = Prior.from_local("outside.png", [5000.0, 5000.0, 1.6], frame)
+    bad = write_world_dataset(tmp_path / "bad", queries, {n: gt for n in ("good.png", "outside.png")}, priors)
+    (bad / "queries" / "gone.png").unlink()
+
+    cfg = LocalizerConfig(strategy="gfr-snnr-lfr", matcher="sift", **BASE)
+    with Localizer(map_folder, cfg) as loc:
+        results = {r.name: r for r in loc.localize_dataset(bad, tmp_path / "res", progress=False)}
+        assert results["good.png"].status == "ok" and within(results["good.png"].pose, gt, 0.5, 2.0)
+        assert results["gone.png"].reason.startswith("bad input") and "not found" in results["gone.png"].reason
+        assert results["small.png"].reason.startswith("bad input") and "300x200" in results["small.png"].reason
+        assert results["noprior.png"].reason.startswith("no prior")
+        assert results["outside.png"].reason.startswith("no candidates")
+        assert all(r.pose is None for n, r in results.items() if n != "good.png")
+        # the single-query API raises instead
+        with pytest.raises(InputError, match="not found"):
+            loc.localize(bad / "queries" / "gone.png", cam, prior=prior)
+        with pytest.raises(InputError, match="300x200"):
+            loc.localize(bad / "queries" / "small.png", cam, prior=prior)
+        with pytest.raises(LocalizationError, match="needs a prior"):
+            loc.localize(img, cam, prior=None)
+        r = loc.localize(img, cam, prior=[5000.0, 5000.0], name="far")
+        assert r.status == "no_fix" and r.reason.startswith("no candidates")
+        with pytest.raises(MeshlocError, match="unknown"):
+            loc.localize_dataset(bad, tmp_path / "res2", progress=False, names=["unknown.png"])
+    with Localizer(map_folder, LocalizerConfig(strategy="oracle", matcher="sift", **BASE)) as loc:
+        with pytest.raises(LocalizationError, match="ground-truth"):
+            loc.localize(img, cam, name="x")
+
+
+def test_a_map_with_another_descriptor_is_refused(map_folder):
+    with pytest.raises(InputError, match=f"built with descriptor '{DESCRIPTOR}'.*'gem-xfeat'"):
+        Localizer(map_folder, LocalizerConfig(descriptor="gem-xfeat", matcher="sift"))
+    Localizer(map_folder, LocalizerConfig(descriptor=DESCRIPTOR, matcher="sift")).close()
+
+
+def test_a_dataset_in_another_frame_is_refused(world, map_folder, tmp_path):
+    from meshloc.datasets import DatasetInfo, write_dataset
+
+    ds = tmp_path / "other"
+    shutil.copytree(world[0] / "mesh", ds / "mesh")
+    write_dataset(ds, DatasetInfo(name="o", kind="outdoor", crs=None, origin=(0, 0, 0), mesh=("mesh/scene.glb",)), [])
+    with Localizer(map_folder, LocalizerConfig(matcher="sift")) as loc:
+        with pytest.raises(InputError, match="frame"):
+            loc.localize_dataset(ds, tmp_path / "r", progress=False)
+
+
+def test_cli_localize_writes_results_and_match_images(world, tmp_path):
+    from meshloc.cli import app
+
+    ds, map_dir, data = world
+    names = near_names(data)[:2] + ["far_sky.png"]
+    out = tmp_path / "res"
+    res = runner.invoke(app, ["localize", "--map", str(map_dir), "--dataset", str(ds), "--out", str(out),
+                              "--strategy", "snn-lfr", "--matcher", "sift", "--viz", "--quiet", "--threads", "1",
+                              "--queries", ",".join(names), "--iterations", "2", "--min-inliers", "20"])
+    assert res.exit_code == 0, res.output
+    assert "queries localized" in res.output
+    back = {r.name: r for r in read_results(out)}
+    assert set(back) == set(names) and back["far_sky.png"].status == "no_fix"
+    for n in names:
+        png = cv2.imread(str(out / "viz" / viz_file_name(n)))
+        refined = back[n].status == "ok" or back[n].n_matches > 0
+        assert png is not None and png.shape[0] == 240 + 28
+        if refined:  # query | render side by side
+            assert png.shape[1] == 2 * 320
+    bad = runner.invoke(app, ["localize", "--map", str(map_dir), "--dataset", str(ds), "--out", str(out),
+                              "--descriptor", "gem-xfeat"])
+    assert bad.exit_code == 2 and "descriptor" in bad.output
+
+
+def test_query_package_checks_its_inputs():
+    cam = Camera.from_colmap(CAMERA)
+    img = np.zeros((240, 320, 3), np.uint8)
+    QueryPackage("q", img, cam, gravity=[0, 0, 2])
+    with pytest.raises(InputError, match="RGB uint8"):
+        QueryPackage("q", img.astype(np.float32), cam)
+    with pytest.raises(InputError, match="gravity"):
+        QueryPackage("q", img, cam, gravity=[0, 0, 0])
+    with pytest.raises(InputError, match="EQUIRECTANGULAR"):
+        QueryPackage("q", np.zeros((100, 200, 3), np.uint8), Camera.equirectangular(200))
+    assert viz_file_name("a/b.c.jpg") == "a__b.c.png"
