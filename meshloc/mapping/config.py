@@ -10,11 +10,11 @@ refuses to continue when the hash of its settings differs from the interrupted o
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from meshloc.io_utils import canonical_hash, sha256_file  # noqa: F401  (re-exported for mapping)
 
 SAMPLERS = ("auto", "road", "grid")
 INDEX_KINDS = ("auto", "flat", "ivfpq")
@@ -103,20 +103,6 @@ class MapConfig:
         for k in RUN_FIELDS:
             d.pop(k)
         return d
-
-
-def sha256_file(path: str | Path, block: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def canonical_hash(obj: Any) -> str:
-    """SHA-256 of the canonical JSON of ``obj`` (sorted keys, no whitespace)."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def config_hash(config: MapConfig, dataset_dir: str | Path, inputs: dict[str, Any]) -> str:

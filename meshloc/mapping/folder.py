@@ -206,12 +206,9 @@ class MapFolder:
         p = self.root / RENDERS_DIR / render_name(i)
         if not p.is_file():
             return None
-        import cv2
+        from meshloc.images import read_rgb
 
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(p, "unreadable render image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return read_rgb(p)
 
     def summary(self) -> str:
         return manifest_summary(self.manifest, self.root)

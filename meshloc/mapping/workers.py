@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from meshloc.images import encode_image
+
 JPEG_QUALITY = 95
 
 
@@ -142,21 +144,11 @@ class ViewWorker:
         describe_s = time.perf_counter() - t0
         if d.shape[0] != len(batch):
             raise RuntimeError(f"descriptor {desc.name!r} returned {d.shape[0]} rows for {len(batch)} images")
-        jpegs = [encode_jpeg(im) for im in images] if self.spec.keep_renders else None
+        jpegs = [encode_image(im, ".jpg", JPEG_QUALITY) for im in images] if self.spec.keep_renders else None
         return ChunkResult(batch.chunk, np.asarray(batch.ids, np.int64), d, jpegs, render_s, describe_s, self.name)
 
     def close(self) -> None:
         self.renderer.close()
-
-
-def encode_jpeg(rgb: np.ndarray) -> bytes:
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:  # pragma: no cover - only for arrays OpenCV cannot encode
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 # ---------------------------------------------------------------------------- Dask side
