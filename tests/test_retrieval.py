@@ -490,3 +490,20 @@ def test_spatial_index_against_brute_force():
     assert list(i_pad[2:]) == [-1, -1] and np.isinf(d_pad[2:]).all()
     with pytest.raises(RetrievalError, match="3 coordinates"):
         sp3.knn([0.0, 0.0], 1)
+
+
+def test_saved_panorama_descriptor_loads_in_a_fresh_process(tmp_path):
+    """'pano-strip' lives in meshloc.panoramic; a saved one must load without importing it first."""
+    import subprocess
+    import sys
+
+    from meshloc.retrieval import create_descriptor
+
+    d = create_descriptor("pano-strip", descriptor="gem-xfeat", width=128)
+    d.save(tmp_path / "desc")
+    code = ("import sys; from meshloc.retrieval import load_descriptor;"
+            "assert 'meshloc.panoramic.coarse' not in sys.modules;"
+            f"d = load_descriptor({str(tmp_path / 'desc')!r}); print(d.name, d.dim)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["pano-strip", str(d.dim)]

@@ -37,11 +37,23 @@ DESCRIPTORS: dict[str, type[GlobalDescriptor]] = {
 }
 DEFAULT_DESCRIPTOR = "vlad-xfeat"
 
+# Descriptors defined outside this package register themselves when their module is imported;
+# name them here so that a saved map loads in a process that never imported that module.
+LAZY_DESCRIPTORS: dict[str, str] = {"pano-strip": "meshloc.panoramic.coarse"}
+
+
+def _ensure_registered(name: str) -> None:
+    if name not in DESCRIPTORS and name in LAZY_DESCRIPTORS:
+        import importlib
+
+        importlib.import_module(LAZY_DESCRIPTORS[name])
+
 
 def create_descriptor(name: str, **options: Any) -> GlobalDescriptor:
     """Build the descriptor ``name`` with its keyword options (see each class)."""
     from meshloc.retrieval.base import build
 
+    _ensure_registered(name)
     return build(DESCRIPTORS, name, options)
 
 
@@ -49,8 +61,16 @@ def load_descriptor(folder: str | Path, **runtime: Any) -> GlobalDescriptor:
     """Rebuild a saved descriptor (``descriptor.json`` + ``state.npz``) and check it computes the
     same thing: refuses an unknown name, another version, other weights or a different dim.
     ``runtime`` may override only device / batch_size / checkpoint / allow_network / weights."""
+    import json
+
     from meshloc.retrieval.base import load
 
+    info = Path(folder) / "descriptor.json"
+    if info.is_file():
+        try:
+            _ensure_registered(json.loads(info.read_text()).get("name", ""))
+        except (ValueError, AttributeError):
+            pass  # load() reports the malformed file with its name
     return load(DESCRIPTORS, folder, runtime)
 
 
