@@ -133,6 +133,17 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def merged(path: Path, rows: list[dict], merge: bool) -> list[dict]:
+    """With ``merge``, keep the rows of an earlier run that this run did not redo."""
+    if not merge or not path.is_file():
+        return rows
+    import json
+
+    key = lambda r: (r["strategy"], r["matcher"], r.get("iterations", 1))  # noqa: E731
+    new = {key(r) for r in rows}
+    return [r for r in json.loads(path.read_text()).get("rows", []) if key(r) not in new] + rows
+
+
 def environment(threads: int | None) -> dict:
     return {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
             "load_avg_1m": os.getloadavg()[0], "torch_threads": threads, "max_size": 1000}
@@ -205,9 +216,14 @@ def synth(args) -> None:
     gate = None
     if not args.no_gate:
         gate = inlier_gate(WORK / "map", city, args.gate_matchers or args.matchers, args.threads)
+    path = RESULTS / "localize.json"
+    if gate is None and args.merge and path.is_file():
+        import json
+
+        gate = json.loads(path.read_text()).get("gate")
+    rows = merged(path, rows, args.merge)
     doc = {"scene": "synth city seed 0, size 1, 1000 px queries", "environment": environment(args.threads),
            "rows": rows, "gate": gate}
-    path = RESULTS / "localize.json"
     write_json_atomic(path, doc)
     print(table(rows))
     print(f"wrote {path}")
@@ -252,10 +268,11 @@ def toufeng(args) -> None:
     rows = run_grid(WORK / "toufeng_map", TOUFENG, args.strategies, args.matchers, base, WORK / "toufeng_results",
                     args.iterations)
     gt = ds.gt[q.name]
+    path = RESULTS / "localize_toufeng.json"
+    rows = merged(path, rows, args.merge)
     doc = {"scene": "odm-toufeng 100_0005_0140, EXIF GNSS prior", "environment": environment(args.threads),
            "map": {"views": m.n_views, "config": cfg.to_json(), "build_time_s": m.manifest.get("build_time_s")},
            "prior_error_m": float(np.linalg.norm(prior.local_xyz - gt.center)), "rows": rows}
-    path = RESULTS / "localize_toufeng.json"
     write_json_atomic(path, doc)
     print(f"prior error {doc['prior_error_m']:.2f} m")
     for r in rows:
@@ -276,6 +293,7 @@ def main() -> None:
     ap.add_argument("--iterations", default="1", help="comma-separated, e.g. 1,2")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on shared cores)")
     ap.add_argument("--no-gate", action="store_true")
+    ap.add_argument("--merge", action="store_true", help="keep the other rows of the existing JSON")
     args = ap.parse_args()
     args.matchers = [s for s in args.matchers.split(",") if s]
     args.gate_matchers = [s for s in args.gate_matchers.split(",") if s]

@@ -63,7 +63,22 @@ class LocalizationError(MeshlocError):
 
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """Settings of :class:`Localizer`; pixel thresholds are at matching resolution."""
+    """Settings of :class:`Localizer`; pixel thresholds are at matching resolution.
+
+    Defaults and why (figures from ``benchmarks/localize.py``):
+
+    - ``min_inliers=30``: refinements started from map views that cannot overlap the query
+      (48 per matcher on the generated city) reach at most 17 PnP inliers with XFeat and
+      XFeat-LighterGlue and 6 with SIFT; from the true pose the 10th percentile is 132
+      (XFeat) and 200 (LighterGlue), and the real drone query has 140-780. 30 leaves a
+      margin of 1.75x over the worst wrong case.
+    - ``max_reproj_px=2.0`` (median over the inliers): inliers are all within
+      ``threshold_px=3``; correct XFeat poses have medians of 1.1-1.7 px, SIFT 0.2-1.1 px.
+    - ``render_scale=None``: render at the resolution the matcher sees (``max_size``);
+      more pixels would be rendered only to be downscaled again.
+    - ``iterations=1`` as the issue asks; 2 re-renders at the first estimate and fixed both
+      first-round poses that were off by 1.7-2.9 m on the generated city (at ~0.8 s more).
+    """
 
     strategy: str = "gfr-snnr-lfr"
     matcher: str = "xfeat-lighterglue"
@@ -78,12 +93,12 @@ class LocalizerConfig:
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     render_scale: float | None = None  # None: render at matching resolution (min(1, max_size / side))
-    iterations: int = 1
-    solver: str = "opencv"
+    iterations: int = 1  # render-match-solve rounds; the round with most inliers wins
+    solver: str = "opencv"  # "opencv" (USAC MAGSAC++ + LM), "opencv-epnp", "poselib"
     min_inliers: int = 30
-    threshold_px: float = 3.0
-    max_reproj_px: float = 2.0
-    gravity_tol_deg: float = 5.0
+    threshold_px: float = 3.0  # RANSAC inlier threshold
+    max_reproj_px: float = 2.0  # largest accepted median inlier error
+    gravity_tol_deg: float = 5.0  # with gravity: largest accepted angle between measured and estimated down
     backend: str | None = None  # None: the renderer the map was built with
     descriptor: str | None = None  # expected global descriptor; None: the map's
     weights: str | None = None  # matcher weights for matchers that need them
@@ -300,8 +315,7 @@ class Localizer:
                               query_features=init.query_features, gravity=q.gravity)
             t_refine = time.perf_counter() - t0
             for k, v in ref.times.items():
-                if v or k != "extract":
-                    times[k] = times.get(k, 0.0) + v
+                times[k] = times.get(k, 0.0) + v
         result = self._result(q, init, ref, times, t_init, t_refine)
         return Localization(result, image, camera, init, ref)
 

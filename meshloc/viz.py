@@ -19,12 +19,12 @@ if TYPE_CHECKING:
 
 GREEN = (40, 220, 60)
 RED = (230, 40, 40)
-TITLE_H = 28
+TITLE_H = 28  # title bar height for images up to ~800 px high; it grows with larger ones
 
 
 def match_image(query: np.ndarray, render: np.ndarray | None, kpts_query: np.ndarray | None = None,
                 kpts_render: np.ndarray | None = None, inliers: np.ndarray | None = None, title: str = "",
-                max_lines: int = 400, seed: int = 0) -> np.ndarray:
+                max_lines: int = 300, seed: int = 0) -> np.ndarray:
     """(H + title, W_q + W_r', 3) uint8 RGB. Keypoints are COLMAP pixel coordinates of each image.
 
     At most ``max_lines`` inlier lines are drawn (a fixed random subset) so the image stays
@@ -59,12 +59,14 @@ def match_image(query: np.ndarray, render: np.ndarray | None, kpts_query: np.nda
             cv2.line(canvas, _pt(kq[i]), _pt(kr[i]), GREEN, lw, cv2.LINE_AA)
             cv2.circle(canvas, _pt(kq[i]), lw + 1, GREEN, -1, cv2.LINE_AA)
             cv2.circle(canvas, _pt(kr[i]), lw + 1, GREEN, -1, cv2.LINE_AA)
-    bar = np.full((TITLE_H, canvas.shape[1], 3), 255, np.uint8)
-    cv2.putText(bar, title[:200], (6, TITLE_H - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    th = max(TITLE_H, int(round(h * 0.035)))
+    bar = np.full((th, canvas.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, title[:200], (6, th - int(th * 0.32)), cv2.FONT_HERSHEY_SIMPLEX, th / 56, (0, 0, 0),
+                max(1, th // 28), cv2.LINE_AA)
     return np.concatenate([bar, canvas], axis=0)
 
 
-def localization_image(loc: "Localization", max_lines: int = 400) -> np.ndarray:
+def localization_image(loc: "Localization", max_lines: int = 300) -> np.ndarray:
     """The match image of a localized query: its best refinement round, or the query alone."""
     res = loc.result
     status = "ok" if res.status == "ok" else f"no_fix ({res.reason})"

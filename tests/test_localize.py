@@ -453,3 +453,24 @@ def test_query_package_checks_its_inputs():
     with pytest.raises(InputError, match="EQUIRECTANGULAR"):
         QueryPackage("q", np.zeros((100, 200, 3), np.uint8), Camera.equirectangular(200))
     assert viz_file_name("a/b.c.jpg") == "a__b.c.png"
+
+
+def test_match_image_draws_inliers_between_corresponding_pixels():
+    from meshloc.viz import GREEN, RED, TITLE_H, match_image
+
+    q = np.zeros((80, 100, 3), np.uint8)
+    r = np.zeros((40, 50, 3), np.uint8)  # half size: drawn at twice its size beside the query
+    kq = np.array([[10.5, 20.5], [60.5, 70.5]])
+    kr = np.array([[30.25, 10.25], [5.25, 5.25]])  # render pixel (30, 10) -> canvas (100 + 60, 20)
+    img = match_image(q, r, kq, kr, np.array([True, False]), title="t")
+    assert img.shape == (80 + TITLE_H, 200, 3)
+    def near(px, colour):  # anti-aliased drawing: close to the colour
+        return np.abs(px.astype(int) - colour).max() < 40
+
+    row = 20 + TITLE_H
+    assert near(img[row, 100], GREEN)  # the inlier line passes the seam at its height
+    assert near(img[row, 160], GREEN) and near(img[row, 10], GREEN)
+    assert near(img[70 + TITLE_H, 60], RED)  # the outlier is a dot, no line
+    assert img[TITLE_H + 40:TITLE_H + 60, 70:150].max() == 0
+    alone = match_image(q, None, title="no render")
+    assert alone.shape == (80 + TITLE_H, 100, 3)

@@ -110,7 +110,7 @@ class Refinement:
     rounds: list[Round]
     best: Round | None  # the round that gave ``pose`` (or the most informative failure)
     threshold_px: float  # the PnP threshold used, query pixels
-    times: dict[str, float] = field(default_factory=dict)  # render, match, lift, pnp (summed)
+    times: dict[str, float] = field(default_factory=dict)  # [extract,] render, match, lift, pnp (summed)
 
     @property
     def n_matches(self) -> int:
@@ -194,14 +194,15 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     if query_image.shape[:2] != (query_camera.height, query_camera.width):
         raise MeshlocError(f"query image is {query_image.shape[1]}x{query_image.shape[0]} but its camera says "
                            f"{query_camera.width}x{query_camera.height}")
-    times = {"extract": 0.0, "render": 0.0, "match": 0.0, "lift": 0.0, "pnp": 0.0}
+    times: dict[str, float] = {}
     rcam = render_camera_for(query_camera, config.render_scale)
     scale = query_pixel_scale(query_camera, rcam, matcher.max_size)
     threshold = config.threshold_px * scale
-    if query_features is None:
+    if query_features is None:  # "extract" is timed only when it happens here
         t0 = time.perf_counter()
         query_features = matcher.extract(query_image)
-        times["extract"] += time.perf_counter() - t0
+        times["extract"] = time.perf_counter() - t0
+    times.update(render=0.0, match=0.0, lift=0.0, pnp=0.0)
 
     rounds: list[Round] = []
     pose = init_pose
