@@ -156,7 +156,8 @@ def read_query_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "query image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    # ignore EXIF rotation: queries.txt gives the size of the stored pixels (as dataset validation reads it)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise InputError(path, "cannot read the query image (not an image format OpenCV reads)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
