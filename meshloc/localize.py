@@ -150,17 +150,14 @@ class QueryPackage:
 
 
 def read_query_image(path: str | Path) -> np.ndarray:
-    """RGB uint8 image; InputError naming the file when it is missing or unreadable."""
-    import cv2
+    """RGB uint8 image in its stored layout (EXIF rotation ignored, as dataset validation reads
+    sizes); InputError naming the file when it is missing or unreadable."""
+    from meshloc.images import read_rgb
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "query image not found")
-    # ignore EXIF rotation: queries.txt gives the size of the stored pixels (as dataset validation reads it)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if img is None:
-        raise InputError(path, "cannot read the query image (not an image format OpenCV reads)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return read_rgb(path)
 
 
 def check_query_image(image: np.ndarray, camera: Camera, where: str | Path | None = None) -> None:
