@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshloc.examples import noise_texture  # noqa: E402
-from meshloc.io_utils import write_json_atomic  # noqa: E402
+from meshloc.synth.primitives import noise_texture  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
 from meshloc.retrieval import DESCRIPTORS, available, create_descriptor  # noqa: E402
 
 # name -> list of (options, input sizes)

@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meshloc import features  # noqa: E402
-from meshloc.io_utils import write_json_atomic  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "features.json"
 SIZES = [(640, 480), (1000, 750)]

@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshloc.io_utils import write_json_atomic  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
 from meshloc.retrieval import FeatureIndex  # noqa: E402
 
 K = 10

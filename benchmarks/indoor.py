@@ -4,7 +4,7 @@
     python benchmarks/indoor.py --quick         # fewer queries, coarser database
     python benchmarks/indoor.py --synthetic     # generated box rooms (no shared data needed)
 
-On the ZInD tour the mesh is textured from the panoramas of folds 1..3 (meshloc.colorize)
+On the ZInD tour the mesh is textured from the panoramas of folds 1..3 (meshloc.meshes.colorize)
 and the queries are perspective crops (90 deg, 320x240, gravity known) of fold 0's
 panoramas; without the shared data it falls back to the synthetic rooms. Writes
 benchmarks/results/indoor.json (settings, database build times, per-stage seconds per
@@ -26,15 +26,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import renderers  # noqa: E402
-from meshloc.camera import Camera  # noqa: E402
+from meshloc.geometry.camera import Camera  # noqa: E402
 from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, \
     regions_from_zind  # noqa: E402
-from meshloc.indoor.evaluate import EvalConfig, fold_split, make_crops, read_rgb, texture_scene  # noqa: E402
+from meshloc.evaluation.indoor import EvalConfig, fold_split, make_crops, read_rgb, texture_scene  # noqa: E402
 from meshloc.indoor.localize import IndoorLocalizer, LocalizeConfig  # noqa: E402
 from meshloc.indoor.refine import RefineConfig  # noqa: E402
-from meshloc.indoor.synthetic import BoxRoom, box_rooms  # noqa: E402
-from meshloc.io_utils import write_json_atomic  # noqa: E402
-from meshloc.pose import Pose  # noqa: E402
+from meshloc.synth.rooms import BoxRoom, box_rooms  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
+from meshloc.geometry.pose import Pose  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "indoor.json"
 ZIND = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"

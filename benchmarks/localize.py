@@ -37,7 +37,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshloc.io_utils import write_json_atomic  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
 
 WORK = ROOT / "out" / "bench_localize"
 RESULTS = ROOT / "benchmarks" / "results"
@@ -56,8 +56,8 @@ def stats(xs) -> dict:
 def run_grid(map_dir: Path, ds_dir: Path, strategies, matchers, base: dict, out_root: Path,
              iterations=(1,)) -> list[dict]:
     from meshloc.datasets import Dataset
-    from meshloc.evaluation import evaluate
-    from meshloc.localize import Localizer, LocalizerConfig
+    from meshloc.evaluation.metrics import evaluate
+    from meshloc.localization.localizer import Localizer, LocalizerConfig
 
     gt = Dataset.load(ds_dir).gt
     rows = []
@@ -157,7 +157,7 @@ def inlier_gate(map_dir: Path, ds_dir: Path, matchers, threads: int | None, n_wr
     from meshloc.datasets import Dataset
     from meshloc.localization.refine import RefineConfig, refine_pose
     from meshloc.localization.strategies import yaw_difference_deg
-    from meshloc.localize import read_query_image, torch_threads
+    from meshloc.localization.localizer import read_query_image, torch_threads
     from meshloc.mapping import MapFolder
 
     import renderers

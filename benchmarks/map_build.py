@@ -41,8 +41,8 @@ OUT = ROOT / "benchmarks" / "results" / "map_build.json"
 def make_dataset(root: Path) -> Path:
     """The example scene as a (non-georeferenced) DATASET.md folder: grid sampler only."""
     from meshloc.datasets import DatasetInfo, write_dataset
-    from meshloc.examples import example_scene
-    from meshloc.mesh import save_scene
+    from meshloc.synth.primitives import example_scene
+    from meshloc.meshes.io import save_scene
 
     (root / "mesh").mkdir(parents=True, exist_ok=True)
     save_scene(example_scene(seed=1), root / "mesh" / "scene.glb")
@@ -52,7 +52,7 @@ def make_dataset(root: Path) -> Path:
 
 
 def bench_build(dataset: Path, work: Path, args, workers: int) -> dict:
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
     from meshloc.mapping import MapConfig, build_map
 
     cam = Camera.from_fov(args.width, args.width * 3 // 4, 60.0)
@@ -113,7 +113,7 @@ def main() -> None:
         b["max_abs_diff_vs_first"] = float(np.abs(b.pop("descriptors") - ref).max())
     info["load_avg_end"] = list(os.getloadavg())
 
-    from meshloc.io_utils import write_json_atomic
+    from meshloc.util.files import write_json_atomic
 
     write_json_atomic(OUT, {"machine": info, "map_build": builds,
                             "args": {k: v for k, v in vars(args).items()}})

@@ -4,7 +4,7 @@
         [--matchers orb,sift,xfeat] [--budget 128] [--threads 1]
 
 The database is driven north on one lane (a panorama every 3 m), the queries south on the
-other lane (180 degrees off, 2 m aside, appearance change; :mod:`meshloc.panoramic.street`).
+other lane (180 degrees off, 2 m aside, appearance change; :mod:`meshloc.synth.street`).
 Per query: ``describe`` (whole-panorama strip -> gem-xfeat vector), ``coarse`` (top-20
 search), then per matcher variant ``fine_query`` (face split + features of the query),
 ``fine_per_candidate`` (features of one candidate's faces + face matching + F-matrix
@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from meshloc.io_utils import write_json_atomic, write_text_atomic  # noqa: E402
+from meshloc.util.files import write_json_atomic, write_text_atomic  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "panoramic.json"
 TOLERANCE_M = 2.5
@@ -49,12 +49,12 @@ def _median(xs) -> float | None:
 
 def run(args, width: int) -> dict:
     import renderers
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
     from meshloc.localization.refine import RefineConfig
     from meshloc.panoramic import (FaceReranker, FineConfig, PanoramaDatabase, StripSpec, compare,
                                    create_panorama_descriptor, estimate_pose, merge_rankings, positives_by_distance)
     from meshloc.panoramic.recall import recall_json
-    from meshloc.panoramic.street import StreetParams, build_street, render_query
+    from meshloc.synth.street import StreetParams, build_street, render_query
 
     street = build_street(StreetParams(seed=args.seed, n_queries=args.queries))
     cam = Camera.equirectangular(width)

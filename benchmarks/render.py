@@ -26,10 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import renderers  # noqa: E402
-from meshloc.camera import Camera  # noqa: E402
-from meshloc.io_utils import write_json_atomic  # noqa: E402
-from meshloc.pose import Pose  # noqa: E402
-from meshloc.scene import MeshPart, MeshScene  # noqa: E402
+from meshloc.geometry.camera import Camera  # noqa: E402
+from meshloc.util.files import write_json_atomic  # noqa: E402
+from meshloc.geometry.pose import Pose  # noqa: E402
+from meshloc.geometry.scene import MeshPart, MeshScene  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "render.json"
 TERRAIN_M = 400.0  # terrain side in metres

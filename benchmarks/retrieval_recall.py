@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshloc.io_utils import write_json_atomic
+from meshloc.util.files import write_json_atomic
 
 WORK = ROOT / "out" / "bench"
 RESULTS = ROOT / "benchmarks" / "results" / "retrieval_recall.json"
@@ -89,7 +89,7 @@ def chance_recall(good: np.ndarray, k: int) -> float:
 # ---------------------------------------------------------------------------- inputs
 def city_and_map(work: Path, seed: int, size: int, spacing: float, yaws: int, width: int, height: int,
                  hfov: float, overwrite: bool):
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
     from meshloc.mapping import MapConfig, build_map
     from meshloc.synth import CityParams, generate_city_dataset
 
@@ -109,8 +109,8 @@ def clear_line(renderer, start: np.ndarray, end: np.ndarray, margin: float = 0.4
     One ray through the centre of a 3x3 pinhole at ``start`` aimed at ``end``: a query moved
     off the road into a wall, tree trunk or pole would see that surface closer than its offset.
     """
-    from meshloc.camera import Camera
-    from meshloc.pose import Pose
+    from meshloc.geometry.camera import Camera
+    from meshloc.geometry.pose import Pose
 
     d = end - start
     dist = float(np.linalg.norm(d[:2]))
@@ -124,7 +124,7 @@ def clear_line(renderer, start: np.ndarray, end: np.ndarray, margin: float = 0.4
 def perturbed_queries(mf, renderer, n: int, rng: np.random.Generator, offset=(1.0, 3.0), dyaw=(5.0, 20.0),
                       height=(1.4, 1.9), min_coverage: float = 0.05) -> tuple[QuerySet, dict]:
     """Renders of the map scene at ``n`` unmapped viewpoints near random map views."""
-    from meshloc.pose import Pose
+    from meshloc.geometry.pose import Pose
 
     cam = mf.camera
     map_height = float(mf.manifest["sampler"]["height"])
@@ -158,7 +158,7 @@ def perturbed_queries(mf, renderer, n: int, rng: np.random.Generator, offset=(1.
 def real_queries(dataset_dir: Path, frame) -> tuple[QuerySet, set[str]]:
     """The synth city's query images at their GT poses, and the names of the hard ones."""
     from meshloc.datasets import Dataset
-    from meshloc.images import read_rgb
+    from meshloc.util.images import read_rgb
 
     ds = Dataset.load(dataset_dir)
     if ds.frame.crs != frame.crs or not np.allclose(ds.frame.origin, frame.origin):

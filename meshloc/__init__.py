@@ -1,8 +1,8 @@
 """meshloc: visual localization against 3D meshes by render-and-match."""
 
-from meshloc.camera import Camera, CameraError
-from meshloc.pose import Pose, PoseError
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.camera import Camera, CameraError
+from meshloc.geometry.pose import Pose, PoseError
+from meshloc.geometry.scene import MeshPart, MeshScene
 
 __version__ = "0.1.0"
 

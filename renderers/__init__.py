@@ -1,7 +1,12 @@
-"""Rendering backends behind one interface (see :mod:`renderers.base`).
+"""Rendering backends behind one interface, and Embree ray casting as a service of its own.
 
->>> r = renderers.create("embree", scene)   # or "pyrender", "moderngl"
+Stands alone: imports nothing from meshloc. A renderer takes a camera (COLMAP model, size,
+parameters: :class:`~renderers.camera.CameraModel`), a world -> camera transform (anything
+with ``R`` and ``t``, or a 4x4 matrix) and mesh arrays (:class:`~renderers.mesh.Mesh`).
+
+>>> r = renderers.create("embree", mesh)    # or "pyrender", "moderngl"
 >>> out = r.render(camera, pose)            # RenderResult: rgb, depth, mask, face_id, label
+>>> hits = renderers.RayCaster(mesh).intersect(origins, directions)
 """
 
 from __future__ import annotations
@@ -10,6 +15,9 @@ import importlib
 import os
 
 from renderers.base import LIGHTING_MODES, Renderer, RenderResult
+from renderers.cache import LRUCache
+from renderers.camera import CameraModel, Rigid
+from renderers.mesh import Mesh, MeshPart, face_normals
 
 # name -> "module:Class"; imported lazily so that a missing GL stack only breaks its backend.
 BACKENDS: dict[str, str] = {
@@ -32,9 +40,19 @@ def backend_class(name: str) -> type[Renderer]:
     return getattr(importlib.import_module(mod), cls)
 
 
-def create(name: str, scene, **kwargs) -> Renderer:
-    """Build a renderer for ``scene``; heavy state (context, BVH) is made here, once."""
-    return backend_class(name)(scene, **kwargs)
+def create(name: str, mesh: Mesh, **kwargs) -> Renderer:
+    """Build a renderer for ``mesh``; heavy state (context, BVH) is made here, once."""
+    return backend_class(name)(mesh, **kwargs)
 
 
-__all__ = ["BACKENDS", "LIGHTING_MODES", "Renderer", "RenderResult", "backend_class", "create"]
+def __getattr__(name: str):
+    # RayCaster needs embreex; import it only when asked for.
+    if name == "RayCaster":
+        from renderers.raycast import RayCaster
+
+        return RayCaster
+    raise AttributeError(name)
+
+
+__all__ = ["BACKENDS", "LIGHTING_MODES", "LRUCache", "CameraModel", "Mesh", "MeshPart", "RayCaster", "Renderer",
+           "RenderResult", "Rigid", "backend_class", "create", "face_normals"]

@@ -15,23 +15,23 @@ from __future__ import annotations
 
 import abc
 import math
-from collections import OrderedDict
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable, Hashable, TypeVar
+from typing import Callable, TypeVar
 
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene
+from renderers.camera import CameraModel, Rigid
+from renderers.mesh import Mesh
 from renderers.base import Renderer, RenderResult
+from renderers.cache import LRUCache
 
 # Geometry closer to the camera than this is clipped by the GL backends.
 DEFAULT_NEAR_MIN_M = 0.02
 # "lit" mode: shade = AMBIENT + (1 - AMBIENT) * |cos(normal, ray)| (two-sided headlight).
 AMBIENT = 0.25
 MAX_FACES_RGB_ID = 2**24 - 1  # ids colour-encoded as id + 1 in 24 bits
+V = TypeVar("V")
 
 # OpenCV camera axes (x right, y down, z forward) -> OpenGL eye axes (x right, y up, z back).
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -49,7 +49,7 @@ CUBE_ROTATIONS = np.array([
 
 
 # ---------------------------------------------------------------------------- matrices
-def gl_projection(camera: Camera, near: float, far: float) -> np.ndarray:
+def gl_projection(camera: CameraModel, near: float, far: float) -> np.ndarray:
     """4x4 OpenGL projection for an undistorted pinhole camera, COLMAP pixel convention.
 
     Window x = u and window y = H - v, so pixel (row i, col j) is rasterised at
@@ -68,12 +68,12 @@ def gl_projection(camera: Camera, near: float, far: float) -> np.ndarray:
     return P
 
 
-def gl_view(pose: Pose) -> np.ndarray:
+def gl_view(pose: Rigid) -> np.ndarray:
     """4x4 world -> OpenGL eye transform for a world->camera (OpenCV axes) pose."""
     return CV_TO_GL @ pose.matrix
 
 
-def clip_planes(camera: Camera, pose: Pose, bounds: np.ndarray,
+def clip_planes(camera: CameraModel, pose: Rigid, bounds: np.ndarray,
                 near_min: float = DEFAULT_NEAR_MIN_M) -> tuple[float, float] | None:
     """Tight (near, far) z-planes enclosing the scene box in front of a pinhole camera.
 
@@ -102,21 +102,10 @@ def clip_planes(camera: Camera, pose: Pose, bounds: np.ndarray,
 
 
 # ---------------------------------------------------------------------------- scene tables
-def appearance(part: MeshPart) -> str:
-    """Which colour source a part uses: 'texture', 'vertex', 'face' or 'none' (grey)."""
-    if part.texture is not None and part.uv is not None:
-        return "texture"
-    if part.colors is not None:
-        return "vertex"
-    if part.face_colors is not None:
-        return "face"
-    return "none"
-
-
 class FaceTable:
     """Per-face float64 tables of a scene, built lazily once per renderer."""
 
-    def __init__(self, scene: MeshScene) -> None:
+    def __init__(self, scene: Mesh) -> None:
         self.scene = scene
 
     @cached_property
@@ -129,12 +118,8 @@ class FaceTable:
 
     @cached_property
     def _planes(self) -> tuple[np.ndarray, np.ndarray]:
-        v = self.vertices
-        f = self.faces
-        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
-        n = np.where(ln > 0, n / np.where(ln > 0, ln, 1), 0.0)  # degenerate faces: zero normal
-        return n, np.einsum("ij,ij->i", n, v[f[:, 0]])
+        n = self.scene.normals
+        return n, np.einsum("ij,ij->i", n, self.vertices[self.faces[:, 0]])
 
     @property
     def normals(self) -> np.ndarray:
@@ -288,7 +273,7 @@ def finish(table: FaceTable, lighting: str, rgb: np.ndarray, depth: np.ndarray, 
     return RenderResult(rgb=rgb, depth=depth, mask=mask, face_id=face_id, label=label)
 
 
-def empty_result(camera: Camera, has_labels: bool) -> RenderResult:
+def empty_result(camera: CameraModel, has_labels: bool) -> RenderResult:
     H, W = camera.height, camera.width
     return RenderResult(
         rgb=np.zeros((H, W, 3), np.uint8), depth=np.zeros((H, W), np.float32),
@@ -297,37 +282,12 @@ def empty_result(camera: Camera, has_labels: bool) -> RenderResult:
     )
 
 
-def world_dirs(rays_cam: np.ndarray, pose: Pose) -> np.ndarray:
+def world_dirs(rays_cam: np.ndarray, pose: Rigid) -> np.ndarray:
     """Camera-frame rays (..., 3) -> world directions R^T d (same length)."""
     return rays_cam @ pose.R
 
 
 # ---------------------------------------------------------------------------- lookups
-K = TypeVar("K", bound=Hashable)
-V = TypeVar("V")
-
-
-class SmallCache(OrderedDict):
-    """A per-renderer LRU cache (cameras, framebuffers) with a fixed number of entries."""
-
-    def __init__(self, size: int = 8, on_evict: Callable[[object], None] | None = None) -> None:
-        super().__init__()
-        self.size = size
-        self.on_evict = on_evict
-
-    def get_or_make(self, key: K, make: Callable[[], V]) -> V:
-        if key in self:
-            self.move_to_end(key)
-            return self[key]
-        val = make()
-        self[key] = val
-        while len(self) > self.size:
-            _, old = self.popitem(last=False)
-            if self.on_evict is not None:
-                self.on_evict(old)
-        return val
-
-
 @dataclass(frozen=True)
 class EquirectLookup:
     """Where every equirectangular pixel lies on the six cube faces."""
@@ -341,7 +301,7 @@ class EquirectLookup:
     cos: np.ndarray  # (H, W) z of the ray in its face's frame (z-depth -> ray distance)
 
 
-def equirect_lookup(camera: Camera, face_size: int) -> EquirectLookup:
+def equirect_lookup(camera: CameraModel, face_size: int) -> EquirectLookup:
     rays = camera.rays()
     rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
     in_faces = np.einsum("kij,hwj->hwki", CUBE_ROTATIONS, rays)  # (H, W, 6, 3)
@@ -359,14 +319,14 @@ def equirect_lookup(camera: Camera, face_size: int) -> EquirectLookup:
 class DistortionLookup:
     """Where each pixel of a distorted camera lies in a covering undistorted pinhole view."""
 
-    pinhole: Camera  # undistorted camera that covers the distorted image
+    pinhole: CameraModel  # undistorted camera that covers the distorted image
     u: np.ndarray  # (H, W) float64 COLMAP pixel coordinates in ``pinhole``
     v: np.ndarray
     valid: np.ndarray  # (H, W) bool: inside ``pinhole`` and the undistortion converged
     rays: np.ndarray  # (H, W, 3) exact camera rays of the distorted pixels, z = 1
 
 
-def distortion_lookup(camera: Camera, max_scale: float = 3.0) -> DistortionLookup:
+def distortion_lookup(camera: CameraModel, max_scale: float = 3.0) -> DistortionLookup:
     """Undistort every pixel centre and fit the pinhole (same focal) that contains them all.
 
     The covering view is capped at ``max_scale`` times the image size (strong barrel
@@ -386,7 +346,7 @@ def distortion_lookup(camera: Camera, max_scale: float = 3.0) -> DistortionLooku
     hi_u = min(math.ceil(up[converged].max()) + 1, math.ceil(W + pad * W))
     lo_v = max(math.floor(vp[converged].min()) - 1, math.floor(-pad * H))
     hi_v = min(math.ceil(vp[converged].max()) + 1, math.ceil(H + pad * H))
-    pin = Camera("PINHOLE", hi_u - lo_u, hi_v - lo_v, (camera.fx, camera.fy, camera.cx - lo_u, camera.cy - lo_v))
+    pin = CameraModel("PINHOLE", hi_u - lo_u, hi_v - lo_v, (camera.fx, camera.fy, camera.cx - lo_u, camera.cy - lo_v))
     u, v = up - lo_u, vp - lo_v
     valid = converged & (u >= 0) & (u < pin.width) & (v >= 0) & (v < pin.height)
     return DistortionLookup(pin, u.reshape(H, W), v.reshape(H, W), valid.reshape(H, W), rays.reshape(H, W, 3))
@@ -414,36 +374,36 @@ class RasterRenderer(Renderer):
 
     exact_depth: bool = False
 
-    def __init__(self, scene: MeshScene, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
+    def __init__(self, scene: Mesh, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
                  cube_scale: float = 1.0) -> None:
         super().__init__(scene, lighting)
         self.table = FaceTable(scene)
         self.near_min = float(near_min)
         self.cube_scale = float(cube_scale)
-        self._lookups = SmallCache(8)
+        self._lookups = LRUCache(8)
 
     @abc.abstractmethod
-    def _raster(self, camera: Camera, pose: Pose, near: float, far: float) -> Raster:
+    def _raster(self, camera: CameraModel, pose: Rigid, near: float, far: float) -> Raster:
         """Rasterise an undistorted PINHOLE view."""
 
     def _cached(self, key: tuple, make: Callable[[], V]) -> V:
         return self._lookups.get_or_make(key, make)
 
-    def _render(self, camera: Camera, pose: Pose) -> RenderResult:
+    def _render(self, camera: CameraModel, pose: Rigid) -> RenderResult:
         if camera.is_panorama:
             return self._render_equirect(camera, pose)
         if camera.has_distortion:
             return self._render_distorted(camera, pose)
         return self._render_pinhole(camera.pinhole_equivalent(), pose)
 
-    def _raster_or_empty(self, camera: Camera, pose: Pose) -> Raster:
+    def _raster_or_empty(self, camera: CameraModel, pose: Rigid) -> Raster:
         planes = clip_planes(camera, pose, self.scene.bounds, self.near_min)
         if planes is None:
             H, W = camera.height, camera.width
             return Raster(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32), np.full((H, W), -1, np.int32))
         return self._raster(camera, pose, *planes)
 
-    def _render_pinhole(self, camera: Camera, pose: Pose) -> RenderResult:
+    def _render_pinhole(self, camera: CameraModel, pose: Rigid) -> RenderResult:
         r = self._raster_or_empty(camera, pose)
         rays = lambda: world_dirs(self._cached(("rays", camera), camera.rays), pose)  # noqa: E731
         depth = r.depth
@@ -451,7 +411,7 @@ class RasterRenderer(Renderer):
             depth = refine_depth(self.table, r.face_id, r.depth, pose.center, rays())
         return finish(self.table, self.lighting, r.rgb, depth, r.face_id, rays)
 
-    def _render_distorted(self, camera: Camera, pose: Pose) -> RenderResult:
+    def _render_distorted(self, camera: CameraModel, pose: Rigid) -> RenderResult:
         import cv2
 
         lk = self._cached(("dist", camera), lambda: distortion_lookup(camera))
@@ -471,15 +431,15 @@ class RasterRenderer(Renderer):
         H, W = camera.height, camera.width
         return finish(self.table, self.lighting, rgb, depth.reshape(H, W), fid.reshape(H, W), lambda: dirs)
 
-    def _render_equirect(self, camera: Camera, pose: Pose) -> RenderResult:
+    def _render_equirect(self, camera: CameraModel, pose: Rigid) -> RenderResult:
         S = max(8, math.ceil(camera.width / 4 * self.cube_scale))
         lk = self._cached(("equi", camera, S), lambda: equirect_lookup(camera, S))
-        face_cam = Camera("PINHOLE", S, S, (S / 2, S / 2, S / 2, S / 2))
+        face_cam = CameraModel("PINHOLE", S, S, (S / 2, S / 2, S / 2, S / 2))
         rgb6 = np.zeros((6, S, S, 3), np.uint8)
         z6 = np.zeros((6, S, S), np.float32)
         id6 = np.full((6, S, S), -1, np.int32)
         for k, Rk in enumerate(CUBE_ROTATIONS):
-            r = self._raster_or_empty(face_cam, Pose(Rk @ pose.R, Rk @ pose.t))
+            r = self._raster_or_empty(face_cam, Rigid(Rk @ pose.R, Rk @ pose.t))
             rgb6[k], z6[k], id6[k] = r.rgb, r.depth, r.face_id
         H, W = camera.height, camera.width
         dirs = world_dirs(lk.rays, pose)

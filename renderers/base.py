@@ -1,6 +1,6 @@
 """The renderer interface shared by every backend.
 
-A renderer is built once per :class:`~meshloc.scene.MeshScene` (GL context, GPU buffers or
+A renderer is built once per :class:`~renderers.mesh.Mesh` (GL context, GPU buffers or
 BVH made in ``__init__``) and then renders many (camera, pose) pairs. Construct renderers
 inside the process that uses them (e.g. in a Dask worker), never pickle one.
 
@@ -11,7 +11,7 @@ Outputs (:class:`RenderResult`), for a camera of size W x H:
 - ``depth``: (H, W) float32 metres: z-depth along the optical axis for pinhole cameras, ray
   distance from the centre for EQUIRECTANGULAR. 0 where nothing was hit.
 - ``mask``: (H, W) bool, True where a surface was hit.
-- ``face_id``: (H, W) int32 global face id (see MeshScene), -1 where missed.
+- ``face_id``: (H, W) int32 global face id (see Mesh), -1 where missed.
 - ``label``: (H, W) int32 semantic label per pixel when the scene has labels, else None.
 
 Pixel (row i, col j) samples the ray through the pixel centre (j + 0.5, i + 0.5) (COLMAP).
@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.pose import Pose
-from meshloc.scene import MeshScene
+from renderers.camera import CameraModel, Rigid
+from renderers.mesh import Mesh
 
 LIGHTING_MODES = ("albedo", "lit")
 
@@ -41,8 +40,9 @@ class RenderResult:
     label: np.ndarray | None
     seconds: float = 0.0
 
-    def points_world(self, camera: Camera, pose: Pose) -> np.ndarray:
+    def points_world(self, camera, pose) -> np.ndarray:
         """(H, W, 3) world point per pixel (NaN where missed), from depth and the camera rays."""
+        camera, pose = CameraModel.of(camera), Rigid.of(pose)
         rays = camera.rays()
         if camera.is_panorama:
             rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
@@ -58,20 +58,22 @@ class Renderer(abc.ABC):
 
     name: str = "base"
 
-    def __init__(self, scene: MeshScene, lighting: str = "albedo") -> None:
+    def __init__(self, scene: Mesh, lighting: str = "albedo") -> None:
         if lighting not in LIGHTING_MODES:
             raise ValueError(f"unknown lighting {lighting!r}; expected one of {LIGHTING_MODES}")
         self.scene = scene
         self.lighting = lighting
 
-    def render(self, camera: Camera, pose: Pose) -> RenderResult:
+    def render(self, camera, pose) -> RenderResult:
+        """Render ``camera`` (a :class:`CameraModel` or anything with model, width, height and
+        params) at ``pose`` (world -> camera: an object with R and t, or a 4x4 matrix)."""
         t0 = time.perf_counter()
-        res = self._render(camera, pose)
+        res = self._render(CameraModel.of(camera), Rigid.of(pose))
         res.seconds = time.perf_counter() - t0
         return res
 
     @abc.abstractmethod
-    def _render(self, camera: Camera, pose: Pose) -> RenderResult:
+    def _render(self, camera: CameraModel, pose: Rigid) -> RenderResult:
         ...
 
     def close(self) -> None:

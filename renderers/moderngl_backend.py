@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from renderers import _ensure_headless
-from meshloc.camera import Camera
-from meshloc.pose import Pose
-from meshloc.scene import MeshScene
-from renderers._common import DEFAULT_NEAR_MIN_M, Raster, RasterRenderer, SmallCache, appearance, gl_projection, gl_view
+from renderers.cache import LRUCache
+from renderers.camera import CameraModel, Rigid
+from renderers.mesh import Mesh
+from renderers._common import DEFAULT_NEAR_MIN_M, Raster, RasterRenderer, gl_projection, gl_view
 
 _ensure_headless()
 import moderngl  # noqa: E402
@@ -98,12 +98,12 @@ class ModernGLRenderer(RasterRenderer):
 
     name = "moderngl"
 
-    def __init__(self, scene: MeshScene, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
+    def __init__(self, scene: Mesh, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
                  cube_scale: float = 1.0, mipmaps: bool = True) -> None:
         super().__init__(scene, lighting, near_min=near_min, cube_scale=cube_scale)
         self.ctx = moderngl.create_standalone_context(backend="egl", require=330)
         self._closed = False
-        self._fbos = SmallCache(4, on_evict=lambda objs: [o.release() for o in objs])
+        self._fbos = LRUCache(4, on_evict=lambda objs: [o.release() for o in objs])
         with self.ctx:
             self._programs = {m: self.ctx.program(vertex_shader=_source(_VERT, m), fragment_shader=_source(_FRAG, m))
                               for m in (0, 1, 2)}
@@ -111,7 +111,7 @@ class ModernGLRenderer(RasterRenderer):
 
     def _upload(self, part, mipmaps: bool) -> _GLPart:
         ctx = self.ctx
-        kind = appearance(part)
+        kind = part.appearance
         mode = _MODES[kind]
         prog = self._programs[mode]
         pos = ctx.buffer(np.ascontiguousarray(part.vertices, np.float32).tobytes())
@@ -155,7 +155,7 @@ class ModernGLRenderer(RasterRenderer):
 
         return self._fbos.get_or_make((W, H), make)[0]
 
-    def _raster(self, camera: Camera, pose: Pose, near: float, far: float) -> Raster:
+    def _raster(self, camera: CameraModel, pose: Rigid, near: float, far: float) -> Raster:
         if self._closed:
             raise RuntimeError("this moderngl renderer is closed")
         W, H = camera.width, camera.height

@@ -18,11 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from renderers import _ensure_headless
-from meshloc.camera import Camera
-from meshloc.pose import Pose
-from meshloc.scene import MeshScene
+from renderers.camera import CameraModel, Rigid
+from renderers.mesh import Mesh
 from renderers._common import (CV_TO_GL, DEFAULT_NEAR_MIN_M, MAX_FACES_RGB_ID, Raster, RasterRenderer,
-                               appearance, gl_projection)
+                               gl_projection)
 
 _ensure_headless()
 import pyrender  # noqa: E402
@@ -103,7 +102,7 @@ class PyrenderRenderer(RasterRenderer):
 
     name = "pyrender"
 
-    def __init__(self, scene: MeshScene, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
+    def __init__(self, scene: Mesh, lighting: str = "albedo", near_min: float = DEFAULT_NEAR_MIN_M,
                  cube_scale: float = 1.0, exact_depth: bool = True) -> None:
         super().__init__(scene, lighting, near_min=near_min, cube_scale=cube_scale)
         if scene.n_faces > MAX_FACES_RGB_ID:
@@ -127,7 +126,7 @@ class PyrenderRenderer(RasterRenderer):
 
     @staticmethod
     def _colour_primitive(part) -> "pyrender.Primitive":
-        kind = appearance(part)
+        kind = part.appearance
         if kind == "texture":
             img = np.ascontiguousarray(np.asarray(part.texture)[..., :3])
             tex = pyrender.Texture(source=img, source_channels="RGB")
@@ -146,12 +145,12 @@ class PyrenderRenderer(RasterRenderer):
         col = np.repeat(encode_ids(part.face_offset + np.arange(part.n_faces)), 3, axis=0)
         return pyrender.Primitive(positions=pos, color_0=col, material=_material())
 
-    def _raster(self, camera: Camera, pose: Pose, near: float, far: float) -> Raster:
+    def _raster(self, camera: CameraModel, pose: Rigid, near: float, far: float) -> Raster:
         if self._offscreen is None:
             raise RuntimeError("this pyrender renderer is closed")
         self._camera.P = gl_projection(camera, near, far)
         self._camera.znear, self._camera.zfar = near, far
-        self._scene.set_pose(self._cam_node, pose.inverse().matrix @ CV_TO_GL)  # camera -> world, GL axes
+        self._scene.set_pose(self._cam_node, pose.inverse_matrix() @ CV_TO_GL)  # camera -> world, GL axes
         self._offscreen.viewport_width, self._offscreen.viewport_height = camera.width, camera.height
         self._show(colour=True)
         rgb, _ = self._offscreen.render(self._scene, flags=_FLAGS)

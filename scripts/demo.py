@@ -48,9 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-screenshot", action="store_true", help="skip the headless-Chromium screenshot")
     args = ap.parse_args(argv)
 
-    from meshloc.ablation import AblationSpec, funnel_text, run_ablation
+    from meshloc.evaluation.ablation import AblationSpec, funnel_text, run_ablation
     from meshloc.errors import MeshlocError
-    from meshloc.localize import LocalizerConfig
+    from meshloc.localization.localizer import LocalizerConfig
     from meshloc.mapping import MapConfig, build_map
     from meshloc.synth import CityParams, generate_city_dataset
 

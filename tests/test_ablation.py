@@ -6,7 +6,7 @@ change and noise, so that SIFT and ORB localize some of them. A colour-histogram
 descriptor (registered here, no fit) keeps the map build to a few seconds.
 
 Expectations are independent of the ablation code: table numbers against
-:func:`meshloc.evaluation.evaluate` on each run's folder, the work counters against a spy on
+:func:`meshloc.evaluation.metrics.evaluate` on each run's folder, the work counters against a spy on
 the descriptor and renderer, marks against hand-made numbers, and the cached grid against
 the same grid with sharing off.
 """
@@ -24,15 +24,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from meshloc.ablation import (
+from meshloc.evaluation.ablation import (
     AblationSpec, AblationTable, Column, TableRow, mark_best, row_values, run_ablation, select_queries,
     table_columns,
 )
-from meshloc.evaluation import evaluate
-from meshloc.geo import GeoFrame
-from meshloc.localize import LocalizerConfig
-from meshloc.poses_io import read_poses
-from meshloc.results import read_results
+from meshloc.evaluation.metrics import evaluate
+from meshloc.geometry.geo import GeoFrame
+from meshloc.localization.localizer import LocalizerConfig
+from meshloc.datasets.poses import read_poses
+from meshloc.datasets.results import read_results
 from meshloc.retrieval import DESCRIPTORS
 from meshloc.retrieval.base import GlobalDescriptor
 
@@ -94,13 +94,13 @@ def make_tiny(root: Path) -> tuple[Path, Path]:
     import cv2
 
     import renderers
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
     from meshloc.datasets import DatasetInfo, Prior, Query, write_dataset
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
     from meshloc.mapping import MapConfig, build_map
-    from meshloc.mesh import save_scene
-    from meshloc.pose import Pose
-    from meshloc.scene import MeshScene
+    from meshloc.meshes.io import save_scene
+    from meshloc.geometry.pose import Pose
+    from meshloc.geometry.scene import MeshScene
 
     ds = root / "tiny"
     (ds / "mesh").mkdir(parents=True)
@@ -161,7 +161,7 @@ class Spies:
     def install(self, mp: pytest.MonkeyPatch) -> None:
         import renderers
         from meshloc import features
-        from meshloc.ablation import content_key
+        from meshloc.evaluation.ablation import content_key
 
         spies, real_create, real_features = self, renderers.create, features.create
 
@@ -280,7 +280,7 @@ def test_shared_work_is_done_once(grids):
     # the query image's features: once per query and matcher (twice per matcher without sharing)
     import cv2
 
-    from meshloc.ablation import content_key
+    from meshloc.evaluation.ablation import content_key
 
     ds = Path(json.loads((grids[True][1] / "table.json").read_text())["dataset"])
     qkeys = {content_key(cv2.cvtColor(cv2.imread(str(ds / "queries" / name)), cv2.COLOR_BGR2RGB))
@@ -364,7 +364,7 @@ def test_spec_rows_order_and_settings():
 
 
 def test_cli_default_strategies_are_the_library_defaults():
-    from meshloc.ablation import DEFAULT_STRATEGIES
+    from meshloc.evaluation.ablation import DEFAULT_STRATEGIES
     from meshloc.commands.ablate import DEFAULT_STRATEGIES as CLI_DEFAULT
 
     assert tuple(CLI_DEFAULT.split(",")) == DEFAULT_STRATEGIES
@@ -451,7 +451,7 @@ def test_row_values_and_columns():
 
 
 def test_funnel_text():
-    from meshloc.ablation import funnel_text
+    from meshloc.evaluation.ablation import funnel_text
 
     spec = AblationSpec(strategies=("gfr-snnr-lfr", "gfr"), matchers=("orb",))
     snnr, gfr = spec.runs()

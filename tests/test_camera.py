@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera, CameraError
+from meshloc.geometry.camera import Camera, CameraError
 
 CAMERAS = [
     "SIMPLE_PINHOLE 640 480 500 320 240",

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.cli import app
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_datasets import make_dataset  # noqa: E402  (shared generator of a small dataset)
@@ -31,7 +31,7 @@ def invoke(*args: str):
 def needs_embree():
     """Import what `render --backend embree` needs here, so that a broken module fails the test
     with its own traceback (instead of a skip or a CLI exit code)."""
-    import meshloc.mesh  # noqa: F401
+    import meshloc.meshes.io  # noqa: F401
     import renderers.embree_backend  # noqa: F401
 
 

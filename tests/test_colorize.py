@@ -1,4 +1,4 @@
-"""Colouring a mesh from posed images (meshloc.colorize, `meshloc mesh colorize`).
+"""Colouring a mesh from posed images (meshloc.meshes.colorize, `meshloc mesh colorize`).
 
 The synthetic scenes are painted with a known colour function of the 3D position: source
 images are that function evaluated at the surface point of every pixel (geometry from an
@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from meshloc import colorize as col
-from meshloc.camera import Camera
-from meshloc.colorize import SourceImage, build_atlas, colorize, planar_charts, shelf_pack, single_atlas
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.meshes import colorize as col
+from meshloc.geometry.camera import Camera
+from meshloc.meshes.colorize import SourceImage, build_atlas, colorize, planar_charts, shelf_pack, single_atlas
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshPart, MeshScene
+from meshloc.util.images import read_rgb
 
 import renderers
 
@@ -386,7 +387,7 @@ def test_occlusion_in_texture_mode_and_single_atlas(occluded):
 # ---------------------------------------------------------------------------- CLI
 def write_room_dataset(root: Path, sources: list[SourceImage]) -> None:
     from meshloc.datasets import DatasetInfo, Query, write_dataset
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
 
     save_scene(MeshScene([room_part()]), root / "mesh" / "room.ply")
     (root / "queries").mkdir(parents=True)
@@ -400,7 +401,7 @@ def write_room_dataset(root: Path, sources: list[SourceImage]) -> None:
 def test_cli_colorize(tmp_path, room_sources):
     from meshloc.cli import app
     from meshloc.commands import mesh as mesh_cmd
-    from meshloc.mesh import load_scene
+    from meshloc.meshes.io import load_scene
 
     assert typing.get_args(mesh_cmd.Mode) == col.MODES
     assert typing.get_args(mesh_cmd.Blend) == col.BLENDS
@@ -449,13 +450,13 @@ def test_zind_leave_one_out_predicts_the_held_out_panorama():
     srcs = []
     for p in floor.panos:
         cam = p.camera.scaled(width)
-        img = p.image_path if p is held else cv2.resize(col.read_rgb(p.image_path), cam.size, interpolation=cv2.INTER_AREA)
+        img = p.image_path if p is held else cv2.resize(read_rgb(p.image_path), cam.size, interpolation=cv2.INTER_AREA)
         srcs.append(SourceImage(p.name, cam, p.pose, img))
     out, stats = colorize(floor.scene, srcs, texel_size_m=0.1, exclude={held.name})
     assert held.name not in stats.used and len(stats.used) == len(floor.panos) - 1
     assert stats.coverage > 0.85
     cam = held.camera.scaled(256)
-    real = cv2.cvtColor(cv2.resize(col.read_rgb(held.image_path), cam.size, interpolation=cv2.INTER_AREA),
+    real = cv2.cvtColor(cv2.resize(read_rgb(held.image_path), cam.size, interpolation=cv2.INTER_AREA),
                         cv2.COLOR_RGB2GRAY)
     # compare away from the nadir (tripod) and the zenith
     rows = np.zeros((cam.height, cam.width), bool)

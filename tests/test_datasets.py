@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.datasets import Dataset, DatasetInfo, Prior, Query, write_dataset
 from meshloc.errors import InputError
-from meshloc.geo import GeoFrame
-from meshloc.pose import Pose
-from meshloc.poses_io import read_poses, write_poses
+from meshloc.geometry.geo import GeoFrame
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.poses import read_poses, write_poses
 
 ORIGIN = (292500.0, 2730800.0, 10.0)
 CRS = "EPSG:32651"

@@ -14,9 +14,9 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from meshloc.commands import evaluate as evaluate_cmd
-from meshloc.evaluation import evaluate, funnel_sentence, funnel_summary
-from meshloc.pose import Pose
-from meshloc.results import QueryResult, write_results
+from meshloc.evaluation.metrics import evaluate, funnel_sentence, funnel_summary
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult, write_results
 
 EXPECTED_KEYS = ["n_queries", "n_no_fix", "thresholds", "recall", "outliers", "median_t_m", "median_r_deg",
                  "rmse_t_m", "rmse_r_deg", "t_init_s_median", "t_refine_s_median"]

@@ -199,7 +199,7 @@ def test_ratio_mutual_match_against_brute_force():
 
 
 def test_mutual_nn_against_brute_force():
-    from meshloc._torch import mutual_nn
+    from meshloc.util.torch_helpers import mutual_nn
 
     rng = np.random.default_rng(2)
     d0 = rng.normal(size=(200, 16))

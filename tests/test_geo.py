@@ -7,7 +7,7 @@ import pyproj
 import pytest
 
 from meshloc.errors import InputError
-from meshloc.geo import GeoError, GeoFrame, enu_basis, rotation_z_deg
+from meshloc.geometry.geo import GeoError, GeoFrame, enu_basis, rotation_z_deg
 
 GEOD = pyproj.Geod(ellps="WGS84")
 

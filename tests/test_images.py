@@ -1,4 +1,4 @@
-"""meshloc.images: stored pixel layout despite an EXIF orientation tag, header size, encoding."""
+"""meshloc.util.images: stored pixel layout despite an EXIF orientation tag, header size, encoding."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from meshloc.camera import Camera
-from meshloc.colorize import SourceImage
+from meshloc.geometry.camera import Camera
+from meshloc.meshes.colorize import SourceImage
 from meshloc.errors import InputError
-from meshloc.images import encode_image, image_size, read_rgb
-from meshloc.pose import Pose
+from meshloc.util.images import encode_image, image_size, read_rgb
+from meshloc.geometry.pose import Pose
 
 W, H = 48, 32  # stored layout: landscape
 EXIF_ORIENTATION = 0x0112

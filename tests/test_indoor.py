@@ -1,6 +1,6 @@
 """Indoor localization: ring correlation, circular descriptors, re-ranking, refinement, database.
 
-Synthetic rooms come from :mod:`meshloc.indoor.synthetic` (tiled, seeded colours); renders
+Synthetic rooms come from :mod:`meshloc.synth.rooms` (tiled, seeded colours); renders
 use the Embree backend. The ZInD smoke run is in benchmarks/indoor.py and in the slow,
 shared-data test at the end.
 """
@@ -13,19 +13,19 @@ import numpy as np
 import pytest
 
 import renderers
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.indoor.circular import CircularSpec, circular_descriptor, descriptor_from_polar, polar_samples, \
     ring_spectrum
-from meshloc.indoor.database import DatabaseConfig, PanoDatabase, RoomRegion, build_database, face_normals, \
+from meshloc.indoor.database import DatabaseConfig, PanoDatabase, RoomRegion, build_database, \
     grid_points, panorama_ring
 from meshloc.indoor.localize import IndoorLocalizer, LocalizeConfig
 from meshloc.indoor.refine import RefineConfig
 from meshloc.indoor.rerank import RerankConfig, ambiguity, posterior
 from meshloc.indoor.rings import RingIndex, RingSpec, RingStats, find_peaks, masked_ncc_direct, query_ring, \
     relative_rotation, smooth_circular
-from meshloc.indoor.synthetic import BoxRoom, box_rooms
-from meshloc.pose import Pose, yaw_pitch_roll_to_R
+from meshloc.synth.rooms import BoxRoom, box_rooms
+from meshloc.geometry.pose import Pose, yaw_pitch_roll_to_R
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ZIND_TOUR = SHARED / "zind" / "sample_tour" / "000"
@@ -103,7 +103,7 @@ def test_query_yaw_recovered_within_one_column(room):
     spec = RingSpec(width=256, columns=128)
     c = np.array([2.3, 1.8, 1.5])
     pano = r.render(Camera.equirectangular(spec.width, spec.height), Pose.from_yaw_pitch(c, 0.0))
-    rings = panorama_ring(spec, pano, face_normals(scene)).values[None]
+    rings = panorama_ring(spec, pano, scene.normals).values[None]
     stats = RingStats.fit(spec, rings)
     index = RingIndex(stats.apply(rings))
     rng = np.random.default_rng(5)
@@ -241,7 +241,7 @@ def test_refine_search_reports_no_fix_for_an_unrelated_image(room):
     scene, _, r = room
     cam = Camera.from_fov(160, 120, 90)
     noise = np.random.default_rng(0).integers(0, 255, (120, 160, 3)).astype(np.uint8)
-    out = refine_search(noise, cam, Pose.from_yaw_pitch([2, 2, 1.5], 0.0), r, face_normals(scene),
+    out = refine_search(noise, cam, Pose.from_yaw_pitch([2, 2, 1.5], 0.0), r, scene.normals,
                         SearchConfig(min_score=0.3, max_evals=10))
     assert out.pose is None and "alignment" in out.reason
 
@@ -253,8 +253,8 @@ def test_refine_search_reports_no_fix_for_an_unrelated_image(room):
 def test_indoor_eval_smoke_on_zind(tmp_path):
     import json
 
-    from meshloc.indoor.evaluate import REPORT_JSON, THRESHOLDS, EvalConfig, run_indoor_eval
-    from meshloc.evaluation import JSON_KEYS
+    from meshloc.evaluation.indoor import REPORT_JSON, THRESHOLDS, EvalConfig, run_indoor_eval
+    from meshloc.evaluation.metrics import JSON_KEYS
 
     cfg = EvalConfig(folds=2, crops=1, texture="labels", max_queries_per_fold=1,
                      database=DatabaseConfig(spacing=1.5, ring=RingSpec(width=128, columns=64, bands=8)),

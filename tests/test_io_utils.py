@@ -1,4 +1,4 @@
-"""meshloc.io_utils: atomic writes (umask respected, never changed; nothing left behind) and hashes."""
+"""meshloc.util.files: atomic writes (umask respected, never changed; nothing left behind) and hashes."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from meshloc import io_utils
-from meshloc.io_utils import (atomic_path, canonical_hash, save_npz_atomic, sha256_file, write_bytes_atomic,
+from meshloc.util import files as io_utils
+from meshloc.util.files import (atomic_path, canonical_hash, save_npz_atomic, sha256_file, write_bytes_atomic,
                               write_text_atomic)
 
 
@@ -28,7 +28,7 @@ def test_atomic_write_never_touches_the_umask(tmp_path, monkeypatch):
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
 def test_permissions_follow_the_umask(tmp_path, umask):
     # in a child process: setting the umask here would affect the whole test run
-    code = ("import os, sys; os.umask(int(sys.argv[2], 8)); from meshloc.io_utils import write_bytes_atomic; "
+    code = ("import os, sys; os.umask(int(sys.argv[2], 8)); from meshloc.util.files import write_bytes_atomic; "
             "write_bytes_atomic(sys.argv[1], b'data')")
     target = tmp_path / "f.bin"
     subprocess.run([sys.executable, "-c", code, str(target), oct(umask)[2:]], check=True)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera
-from meshloc.lifting import LiftReason, lift_keypoints
-from meshloc.pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.lifting import LiftReason, lift_keypoints
+from meshloc.geometry.pose import Pose
 
 
 def plane_depth(camera: Camera, pose: Pose, normal, offset, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

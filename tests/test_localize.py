@@ -18,18 +18,18 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError, MeshlocError
-from meshloc.geo import GeoFrame
+from meshloc.geometry.geo import GeoFrame
 from meshloc.localization.refine import RefineConfig, refine_pose
 from meshloc.localization.strategies import (
     STRATEGIES, LfrScore, best_lfr, snn_candidates, snn_rerank, verified_count, views_near, yaw_difference_deg,
 )
-from meshloc.localize import (
+from meshloc.localization.localizer import (
     LocalizationError, Localizer, LocalizerConfig, QueryPackage, torch_threads, viz_file_name,
 )
-from meshloc.pose import Pose
-from meshloc.results import read_results
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import read_results
 
 CRS = "EPSG:32633"
 ORIGIN = (391000.0, 5820000.0, 34.0)
@@ -60,9 +60,9 @@ def save_rgb(path: Path, rgb: np.ndarray) -> None:
 
 def write_world_dataset(root: Path, queries: list, gt: dict, priors: dict) -> Path:
     from meshloc.datasets import DatasetInfo, write_dataset
-    from meshloc.examples import example_scene
-    from meshloc.mesh import save_scene
-    from meshloc.scene import MeshScene
+    from meshloc.synth.primitives import example_scene
+    from meshloc.meshes.io import save_scene
+    from meshloc.geometry.scene import MeshScene
 
     (root / "mesh").mkdir(parents=True, exist_ok=True)
     scene = MeshScene(example_scene().parts, origin=np.array(ORIGIN), crs=CRS)
@@ -140,7 +140,7 @@ def within(pose: Pose | None, gt: Pose, m: float, deg: float) -> bool:
 @pytest.fixture(scope="module")
 def example():
     import renderers
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
 
     with renderers.create("embree", example_scene()) as r:
         yield r
@@ -268,7 +268,7 @@ def test_funnel_helpers():
 
 def test_config_validation_and_cli_lists():
     from meshloc.commands.localize import SOLVER_NAMES, STRATEGY_NAMES
-    from meshloc.pnp import SOLVERS
+    from meshloc.geometry.pnp import SOLVERS
 
     assert tuple(STRATEGY_NAMES) == STRATEGIES
     assert set(SOLVER_NAMES) == set(SOLVERS)
@@ -456,7 +456,7 @@ def test_query_package_checks_its_inputs():
 
 
 def test_match_image_draws_inliers_between_corresponding_pixels():
-    from meshloc.viz import GREEN, RED, TITLE_H, match_image
+    from meshloc.evaluation.viz import GREEN, RED, TITLE_H, match_image
 
     q = np.zeros((80, 100, 3), np.uint8)
     r = np.zeros((40, 50, 3), np.uint8)  # half size: drawn at twice its size beside the query

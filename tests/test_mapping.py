@@ -24,7 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 from meshloc.errors import InputError
-from meshloc.geo import GeoFrame
+from meshloc.geometry.geo import GeoFrame
 from meshloc.mapping import MapConfig, MapFolder, build_map, fit_subset, plan_map
 from meshloc.retrieval import DESCRIPTORS
 from meshloc.retrieval.base import GlobalDescriptor
@@ -126,12 +126,12 @@ ROAD_LINES = [((-18, -15), (1, -15)), ((1, -15), (30, -15)), ((1, -15), (1, 18))
 
 
 def _scene():
-    from meshloc.examples import example_scene, textured_quad
+    from meshloc.synth.primitives import example_scene, textured_quad
 
     scene = example_scene(seed=3)
     sign = textured_quad("sign", np.array([(28, 0, 3), (30, 0, 3), (30, 0, 6), (28, 0, 6)], float),
                          np.full((8, 8, 3), 200, np.uint8))
-    from meshloc.scene import MeshScene
+    from meshloc.geometry.scene import MeshScene
 
     return MeshScene(scene.parts + [sign], origin=np.array(ORIGIN), crs=CRS)
 
@@ -150,7 +150,7 @@ def write_osm(path: Path, frame: GeoFrame) -> Path:
 
 def make_dataset(root: Path, roads: bool = True) -> Path:
     from meshloc.datasets import DatasetInfo, write_dataset
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
 
     root.mkdir(parents=True, exist_ok=True)
     (root / "mesh").mkdir(exist_ok=True)
@@ -277,7 +277,7 @@ def test_cli_plan_prints_counts_and_writes_png(dataset, tmp_path):
 # ---------------------------------------------------------------------------- build
 def _render(dataset: Path, m: MapFolder, ids):
     import renderers
-    from meshloc.mesh import load_dataset_scene
+    from meshloc.meshes.io import load_dataset_scene
 
     r = renderers.create("embree", load_dataset_scene(dataset))
     return [r.render(m.camera, m.view_pose(i)).rgb for i in ids]
@@ -473,7 +473,7 @@ def test_half_written_maps_do_not_load(reference, tmp_path):
 def test_toufeng_drone_grid_map(tmp_path):
     import renderers
     from meshloc.datasets import Dataset
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     cam = Dataset.load(TOUFENG).queries[0].camera.scaled(342)
     cfg = MapConfig(sampler="grid", grid_spacing=40.0, height=80.0, pitch=-60.0, yaws=4, camera=cam.to_colmap(),

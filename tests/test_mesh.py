@@ -13,8 +13,8 @@ from trimesh.visual import ColorVisuals, TextureVisuals
 from trimesh.visual.material import PBRMaterial, SimpleMaterial
 
 from meshloc.errors import InputError
-from meshloc.mesh import load_dataset_scene, load_scene, save_scene
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.meshes.io import load_dataset_scene, load_scene, save_scene
+from meshloc.geometry.scene import MeshPart, MeshScene
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ODM = SHARED / "odm-toufeng"
@@ -147,7 +147,7 @@ def test_glb_primitives_become_parts_with_transforms_textures_and_name_labels(tm
     ("Wall_01", 2), ("SM_floor", 0), ("WallNorth", 2), ("roomCeiling", 1), ("doors", 3), ("Opening.002", 5),
     ("WINDOW", 4), ("wallpaper", None), ("indoor", None), ("floorplan", None), ("Object_3", None)])
 def test_labels_from_names(name, label):
-    from meshloc.mesh import _label_from_names, _unlabelled_name
+    from meshloc.meshes.io import _label_from_names, _unlabelled_name
 
     assert _label_from_names(name) == label
     assert _label_from_names(_unlabelled_name(name)) is None  # what save_scene writes for label -1

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.datasets.rig import Rig, RigCamera, read_rigs, write_rigs
 from meshloc.errors import InputError
 from meshloc.features import Features, Matches
@@ -18,7 +18,7 @@ from meshloc.panoramic import (CandidateScore, FaceLayout, FaceSampler, Panorama
                                positives_by_distance, positives_by_frames, recall_at_n, resample_face)
 from meshloc.panoramic.faces import face_rotation
 from meshloc.panoramic.fine import FacePair, QueryView, QueryViews
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -104,7 +104,7 @@ def test_face_resampling_matches_a_direct_render():
     import cv2
 
     import renderers
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
 
     pano = Camera.equirectangular(512)
     pose = Pose.from_yaw_pitch([1.0, -14.0, 1.6], 30.0)
@@ -286,7 +286,7 @@ def test_generalized_pose_recovers_a_synthetic_rig_under_outliers(kind):
     into the query views), 40 % of them replaced by random pixels: estimate_pose must find
     the query rig pose and flag exactly the true matches as inliers."""
     import renderers
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
 
     rng = np.random.default_rng(3)
     db_cam = Camera.equirectangular(1024)
@@ -345,7 +345,7 @@ def test_generalized_pose_recovers_a_synthetic_rig_under_outliers(kind):
 # ---------------------------------------------------------------------------- generated street
 @pytest.fixture(scope="module")
 def street():
-    from meshloc.panoramic.street import StreetParams, build_street
+    from meshloc.synth.street import StreetParams, build_street
 
     return build_street(StreetParams(seed=0, n_queries=12))
 
@@ -397,7 +397,7 @@ def test_street_forward_database_backward_queries_fine_beats_coarse(street):
     import renderers
     from meshloc.panoramic import compare
     from meshloc.panoramic.recall import recall_json
-    from meshloc.panoramic.street import render_query
+    from meshloc.synth.street import render_query
 
     loc, cam = _localizer(street, 512, range(len(street.db_poses)))
     coarse, fine, offsets = [], [], []
@@ -425,7 +425,7 @@ def test_end_to_end_metric_pose_and_no_fix_far_away(street):
     """A query panorama with an appearance change -> coarse -> fine -> pose within 0.5 m / 2 deg;
     a 4-camera rig at the same place too; a panorama of another street (not in the map) -> no_fix."""
     import renderers
-    from meshloc.panoramic.street import StreetParams, build_street, render_query
+    from meshloc.synth.street import StreetParams, build_street, render_query
 
     frames = range(3, 10)
     loc, cam = _localizer(street, 1024, frames)
@@ -460,12 +460,12 @@ def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
     builder); the folder reloads as a PanoramaDatabase whose stored vectors are those of the
     panoramas it re-renders, and a query panorama is localized against it."""
     import renderers
-    from meshloc.datasets.folder import DatasetInfo, Query, write_dataset
+    from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
     from meshloc.mapping import MapConfig, MapFolder
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
     from meshloc.panoramic import FaceReranker, PanoramaDatabase, PanoramicLocalizer
     from meshloc.panoramic.coarse import panoramic_map_config
-    from meshloc.panoramic.street import render_query
+    from meshloc.synth.street import render_query
 
     root = tmp_path / "street"
     (root / "mesh").mkdir(parents=True)
@@ -511,9 +511,9 @@ def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
 
     # the dataset as a whole: the panorama of queries.txt and a 4-camera rig of rigs.txt
     from meshloc.datasets.rig import Rig, RigCamera, write_rigs
-    from meshloc.evaluation import evaluate
+    from meshloc.evaluation.metrics import evaluate
     from meshloc.panoramic.pose import localize_dataset
-    from meshloc.results import read_results
+    from meshloc.datasets.results import read_results
 
     rig_cam = Camera.from_fov(240, 180, 90.0)
     cams = [RigCamera(f"rig/{k}.png", rig_cam, Pose(face_rotation(90.0 * k), [0.0, 0.0, 0.2])) for k in range(4)]
@@ -538,11 +538,11 @@ def test_indoor_fold_protocol_with_panorama_queries():
     from dataclasses import dataclass
 
     import renderers
-    from meshloc.indoor.evaluate import EvalConfig
-    from meshloc.indoor.synthetic import BoxRoom, box_rooms
+    from meshloc.evaluation.indoor import EvalConfig
+    from meshloc.synth.rooms import BoxRoom, box_rooms
     from meshloc.panoramic import FineConfig
-    from meshloc.panoramic.indoor import PanoramaEvalConfig, evaluate_folds, markdown, summarize
-    from meshloc.panoramic.street import appearance_change
+    from meshloc.evaluation.panoramas import PanoramaEvalConfig, evaluate_folds, markdown, summarize
+    from meshloc.synth.street import appearance_change
 
     @dataclass
     class Pano:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera
-from meshloc.pnp import (SOLVERS, RigView, gravity_consistent, gravity_error_deg, reprojection_errors,
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pnp import (SOLVERS, RigView, gravity_consistent, gravity_error_deg, reprojection_errors,
                          solve_generalized_pnp, solve_pnp, solve_pnp_bearings)
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 THR = 4.0
 PINHOLE = Camera("PINHOLE", 640, 480, (520.0, 515.0, 318.3, 243.1))

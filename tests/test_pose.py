@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from meshloc.pose import Pose, PoseError, quat_to_rotmat, rotmat_to_quat, yaw_pitch_roll_to_R
+from meshloc.geometry.pose import Pose, PoseError, quat_to_rotmat, rotmat_to_quat, yaw_pitch_roll_to_R
 
 
 def random_pose(rng) -> Pose:
@@ -79,7 +79,7 @@ def test_invalid_poses():
 def test_roll_sign_in_the_image():
     """Positive roll: the camera turns clockwise seen from behind, so the content turns
     counter-clockwise in the picture (horizon right of centre goes up, a point above goes left)."""
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
 
     cam = Camera.pinhole(640, 480, 500.0)  # fx = fy: an image rotation keeps distances
     c = np.array([cam.cx, cam.cy])

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import renderers
-from meshloc.camera import Camera
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshPart, MeshScene
 from renderers._common import AMBIENT, clip_planes, gl_projection, gl_view
 
 BACKENDS = ["embree", "moderngl", "pyrender"]
@@ -190,7 +190,7 @@ def test_face_id_colour_code_roundtrip():
 
 
 def test_raycaster_ground_heights(sa):
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     rc = RayCaster(sa)
     xy = np.array([[5.0, -5.0], [-1.5, 1.7], [11.0, 0.0], [0.0, 0.0]])

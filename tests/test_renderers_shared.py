@@ -16,8 +16,8 @@ import pytest
 cv2 = pytest.importorskip("cv2")
 
 import renderers  # noqa: E402
-from meshloc.camera import Camera  # noqa: E402
-from meshloc.pose import Pose  # noqa: E402
+from meshloc.geometry.camera import Camera  # noqa: E402
+from meshloc.geometry.pose import Pose  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DATASET = DATA / "odm-toufeng"
@@ -67,7 +67,7 @@ def query():
 
 @pytest.fixture(scope="module")
 def scene():
-    from meshloc.mesh import load_dataset_scene
+    from meshloc.meshes.io import load_dataset_scene
 
     return load_dataset_scene(DATASET)
 

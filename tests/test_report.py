@@ -22,10 +22,10 @@ from PIL import Image
 
 from test_ablation import make_tiny, tiny_spec  # noqa: E402  (tests/ is on sys.path under pytest)
 
-from meshloc.ablation import run_ablation
-from meshloc.evaluation import evaluate
-from meshloc.poses_io import read_poses
-from meshloc.results import read_results
+from meshloc.evaluation.ablation import run_ablation
+from meshloc.evaluation.metrics import evaluate
+from meshloc.datasets.poses import read_poses
+from meshloc.datasets.results import read_results
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")

@@ -11,8 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from meshloc.errors import InputError
-from meshloc.pose import Pose
-from meshloc.results import (
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import (
     QueryResult, load_results, read_results, results_from_poses, write_results,
 )
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from meshloc.errors import MeshlocError
-from meshloc.examples import noise_texture
+from meshloc.synth.primitives import noise_texture
 from meshloc.retrieval import (DESCRIPTORS, FeatureIndex, RetrievalError, SpatialIndex, available, check_compatible,
                                create_descriptor, load_descriptor)
 from meshloc.retrieval.vlad import PCAWhitening, VladXFeat, assign_words, gem_signed, vlad_aggregate, vlad_batch
@@ -205,9 +205,9 @@ def example_renders():
     and 8 degrees away, photometrically changed. Only views that see mostly geometry (not the
     black void around the 40 m scene) from at least 2.5 m are kept: the others are ambiguous."""
     import renderers  # in-repo, with embreex a dependency: a failure here is a test failure
-    from meshloc.camera import Camera
-    from meshloc.examples import example_scene
-    from meshloc.pose import Pose
+    from meshloc.geometry.camera import Camera
+    from meshloc.synth.primitives import example_scene
+    from meshloc.geometry.pose import Pose
 
     r = renderers.create("embree", example_scene(0))
     cam = Camera("PINHOLE", W, H, (277.0, 277.0, W / 2, H / 2))
@@ -294,7 +294,7 @@ def two_images(size, seed=5):
 
 def cosplace_layout(state):
     """Our torchvision names -> the authors' nn.Sequential(children) indices, DataParallel-wrapped."""
-    from meshloc.retrieval.backbones import RESNET_CHILD_NAMES
+    from meshloc.retrieval.nets.backbones import RESNET_CHILD_NAMES
 
     out = {}
     for k, v in state.items():
@@ -342,7 +342,7 @@ def test_learned_descriptor_loads_checkpoint_and_matches_model(tmp_path, name, a
 def test_netvlad_layer_with_hard_assignment_is_vlad():
     """NetVLAD initialised as in the paper (w_k = 2a c_k, b_k = -a |c_k|^2) with a large a assigns
     each location to its nearest centroid: it must then equal our VLAD (no power norm)."""
-    from meshloc.retrieval.backbones import NetVLADLayer
+    from meshloc.retrieval.nets.backbones import NetVLADLayer
 
     rng = np.random.default_rng(8)
     cent = unit_rows(rng.standard_normal((6, 16)))
@@ -359,7 +359,7 @@ def test_netvlad_layer_with_hard_assignment_is_vlad():
 
 
 def test_gem_and_sinkhorn_reference_properties():
-    from meshloc.retrieval.backbones import GeM, log_sinkhorn
+    from meshloc.retrieval.nets.backbones import GeM, log_sinkhorn
 
     x = torch.rand(2, 3, 4, 5) + 0.1
     gem = GeM(p=3.0)

@@ -15,8 +15,8 @@ from math import comb
 import numpy as np
 import pytest
 
-from meshloc.camera import Camera
-from meshloc.pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
 
 CAMERA = Camera.from_fov(128, 96, 60.0)
 N_QUERIES = 20
@@ -59,9 +59,9 @@ def _free(xy, boxes, margin: float = 0.5) -> bool:
 @pytest.fixture(scope="module")
 def small_map(tmp_path_factory):
     from meshloc.datasets import DatasetInfo, write_dataset
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
     from meshloc.mapping import MapConfig, build_map
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
 
     root = tmp_path_factory.mktemp("recall") / "scene"
     (root / "mesh").mkdir(parents=True)
@@ -85,7 +85,7 @@ def small_map(tmp_path_factory):
 def queries(small_map):
     """(images, centres (N, 3), yaws (N,), source view ids) of perturbed renders of the map scene."""
     import renderers
-    from meshloc.examples import example_scene
+    from meshloc.synth.primitives import example_scene
 
     scene = small_map.load_scene()
     boxes = _footprints(example_scene(seed=0))  # the file keeps the geometry, not the part names

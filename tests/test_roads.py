@@ -13,8 +13,8 @@ import pytest
 import shapely
 
 from meshloc.errors import InputError
-from meshloc.roads import PRESETS, load_roads
-from meshloc.viewpoints import sample_road_points, sample_road_points_indexed
+from meshloc.mapping.roads import PRESETS, load_roads
+from meshloc.mapping.viewpoints import sample_road_points, sample_road_points_indexed
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 HELSINKI = DATA / "osm" / "helsinki.osm"

@@ -100,7 +100,7 @@ def test_osm_loads_with_osmnx_and_nodes_lie_on_the_centrelines(sets):
     layout = make_layout(small(3))
     net = layout.network
     info = json.loads((sets["a"] / "dataset.json").read_text())
-    # an independent projection (pyproj directly, not meshloc.geo) back to the local frame
+    # an independent projection (pyproj directly, not meshloc.geometry.geo) back to the local frame
     to_utm = pyproj.Transformer.from_crs("EPSG:4326", info["crs"], always_xy=True)
     ids = list(G.nodes)
     lon = np.array([G.nodes[n]["x"] for n in ids])
@@ -122,7 +122,7 @@ def test_osm_loads_with_osmnx_and_nodes_lie_on_the_centrelines(sets):
     classes = {d["highway"] for _, _, d in G.edges(data=True)}
     assert classes == {"residential", "primary", "footway"}
     # meshloc's own road loader sees the same total length as the generator
-    from meshloc.roads import load_roads
+    from meshloc.mapping.roads import load_roads
 
     roads = load_roads(path, info["crs"], info["origin"])
     assert roads.total_length_m == pytest.approx(net.total_length_m, abs=0.05)
@@ -200,8 +200,8 @@ def test_gt_poses_agree_with_the_images(sets):
     """The map rendered at the GT pose matches the query's edges better than 2 m or 10 deg off."""
     import renderers
     from meshloc.datasets import Dataset
-    from meshloc.mesh import load_dataset_scene
-    from meshloc.pose import Pose, yaw_pitch_roll_to_R
+    from meshloc.meshes.io import load_dataset_scene
+    from meshloc.geometry.pose import Pose, yaw_pitch_roll_to_R
 
     ds = Dataset.load(sets["a"])
     scene = load_dataset_scene(sets["a"])
@@ -223,7 +223,7 @@ def test_gt_poses_agree_with_the_images(sets):
 
 
 def test_query_scene_is_richer_than_the_map(sets):
-    from meshloc.mesh import load_dataset_scene
+    from meshloc.meshes.io import load_dataset_scene
     from meshloc.synth import BUILDING_LABELS
 
     p = small(3)
@@ -270,7 +270,7 @@ def test_prior_error_model_statistics():
 
 def test_ground_has_no_holes_and_scenes_share_the_frame():
     """Vertical rays over the whole ground extent hit something, in both scenes (tiles seamless)."""
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     city = build_city(small(6))
     lo, hi = city.query_scene.bounds[:, :2]

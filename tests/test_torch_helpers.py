@@ -1,11 +1,11 @@
-"""meshloc._torch: checkpoint unwrapping, strict loading with and without derived buffers."""
+"""meshloc.util.torch_helpers: checkpoint unwrapping, strict loading with and without derived buffers."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from meshloc._torch import load_strict, read_checkpoint, read_state_dict, resolve_device
+from meshloc.util.torch_helpers import load_strict, read_checkpoint, read_state_dict, resolve_device
 
 
 class Err(Exception):

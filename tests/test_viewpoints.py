@@ -8,10 +8,10 @@ import pytest
 import trimesh
 from trimesh.ray.ray_triangle import RayMeshIntersector
 
-from meshloc.geo import GeoFrame
-from meshloc.roads import RoadNetwork
-from meshloc.scene import MeshPart, MeshScene
-from meshloc.viewpoints import (
+from meshloc.geometry.geo import GeoFrame
+from meshloc.mapping.roads import RoadNetwork
+from meshloc.geometry.scene import MeshPart, MeshScene
+from meshloc.mapping.viewpoints import (
     DROP_REASONS,
     make_viewpoints,
     plot_plan,
@@ -50,7 +50,7 @@ class TrimeshCaster:
 
 
 def _embree_caster(scene):
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     return RayCaster(scene)
 

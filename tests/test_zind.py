@@ -17,7 +17,7 @@ import pytest
 from shapely.geometry import Point, Polygon
 from typer.testing import CliRunner
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.datasets.zind import (
     CEILING, DOOR, FLOOR, OPENING, WALL, WINDOW, build_scene, load_zind_tour, plot_floor, room_mesh,
 )
@@ -206,7 +206,7 @@ def test_room_mesh_areas_normals_labels(synth, passages):
 
 
 def _cast(scene, origin, dirs):
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     hits = RayCaster(scene).intersect(np.asarray(origin, float)[None], np.asarray(dirs, float))
     return hits, np.where(hits.face_id >= 0, scene.face_labels[np.maximum(hits.face_id, 0)], -1)
@@ -264,7 +264,7 @@ def test_errors_name_the_file(tmp_path):
 def test_cli_writes_a_loadable_dataset(synth, tmp_path):
     from meshloc.cli import app
     from meshloc.datasets import Dataset
-    from meshloc.mesh import load_dataset_scene
+    from meshloc.meshes.io import load_dataset_scene
 
     root, floor = synth
     out = tmp_path / "ds"

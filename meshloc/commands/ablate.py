@@ -15,7 +15,7 @@ import typer
 
 from meshloc.commands import user_errors
 
-DEFAULT_STRATEGIES = "gfr,gfr-lfr,snn-lfr,gfr-snnr-lfr"  # == meshloc.ablation.DEFAULT_STRATEGIES (tested)
+DEFAULT_STRATEGIES = "gfr,gfr-lfr,snn-lfr,gfr-snnr-lfr"  # == meshloc.evaluation.ablation.DEFAULT_STRATEGIES (tested)
 
 
 def split_list(text: str, what: str) -> tuple[str, ...]:
@@ -61,8 +61,8 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table."""
-        from meshloc.ablation import AblationSpec, run_ablation
-        from meshloc.localize import LocalizerConfig
+        from meshloc.evaluation.ablation import AblationSpec, run_ablation
+        from meshloc.localization.localizer import LocalizerConfig
 
         strats = split_list(strategies, "strategy")
         base = LocalizerConfig(top_k=top_k, min_inliers=min_inliers, max_reproj_px=max_reproj_px, max_size=max_size,

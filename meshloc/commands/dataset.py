@@ -22,7 +22,7 @@ class MeshStats:
 
 def mesh_stats(ds) -> list[MeshStats]:
     """Face count and local bounding box of each mesh file, loaded as the localizer loads it."""
-    from meshloc import mesh as mesh_io
+    from meshloc.meshes import io as mesh_io
 
     out = []
     for p in ds.mesh_paths:

@@ -8,12 +8,12 @@ import typer
 
 from meshloc.commands import user_errors
 from meshloc.errors import InputError
-from meshloc.evaluation import (
+from meshloc.evaluation.metrics import (
     DEFAULT_THRESHOLDS, evaluate, funnel_sentence, funnel_summary, normalize_thresholds,
 )
-from meshloc.io_utils import write_json_atomic
-from meshloc.poses_io import read_poses
-from meshloc.results import load_results
+from meshloc.util.files import write_json_atomic
+from meshloc.datasets.poses import read_poses
+from meshloc.datasets.results import load_results
 
 DEFAULT_JSON_NAME = "metrics.json"
 

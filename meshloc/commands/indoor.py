@@ -31,10 +31,10 @@ def write_zind_dataset(floor, out: Path, symlink: bool = False, passages: bool =
     mesh/<floor>.glb (one node per label), queries/ (the panoramas, copied or symlinked),
     queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png.
     """
-    from meshloc.datasets.folder import DatasetInfo, Query, write_dataset
+    from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
     from meshloc.datasets.zind import build_scene, plot_floor
     from meshloc.errors import InputError
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
 
     missing = [p.image_path for p in floor.panos if not p.image_path.is_file()]
     if missing:
@@ -137,7 +137,7 @@ def build(
     """Render the indoor panorama database of a ZInD floor (grid inside the rooms) and write it."""
     from meshloc.datasets.zind import load_zind_tour
     from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
-    from meshloc.indoor.evaluate import EvalConfig, read_rgb, texture_scene
+    from meshloc.evaluation.indoor import EvalConfig, read_rgb, texture_scene
 
     floors = load_zind_tour(tour_dir, floors=[floor] if floor else None)
     f = max(floors, key=lambda x: len(x.panos))
@@ -183,7 +183,7 @@ def eval_cmd(
     """
 
     from meshloc.indoor.database import DatabaseConfig
-    from meshloc.indoor.evaluate import EvalConfig, run_indoor_eval
+    from meshloc.evaluation.indoor import EvalConfig, run_indoor_eval
     from meshloc.indoor.localize import LocalizeConfig
     from meshloc.indoor.refine import RefineConfig
 
@@ -195,7 +195,7 @@ def eval_cmd(
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
-    from meshloc.indoor.evaluate import REPORT_MD
+    from meshloc.evaluation.indoor import REPORT_MD
 
     typer.echo((out / REPORT_MD).read_text())
     typer.echo(f"{report['n_queries']} queries in {report['wall_s']:.0f} s -> {out}")

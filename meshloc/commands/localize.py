@@ -17,7 +17,7 @@ import typer
 from meshloc.commands import user_errors
 
 # Spelled out so that `meshloc --help` imports nothing heavy; tests/test_localize.py checks
-# that they equal meshloc.localization.strategies.STRATEGIES and meshloc.pnp.SOLVERS.
+# that they equal meshloc.localization.strategies.STRATEGIES and meshloc.geometry.pnp.SOLVERS.
 Strategy = Literal["gfr", "gfr-lfr", "snn-lfr", "gfr-snnr-lfr", "oracle"]
 Solver = Literal["opencv", "opencv-epnp", "poselib"]
 STRATEGY_NAMES = get_args(Strategy)
@@ -36,7 +36,7 @@ def parse_names(text: str | None) -> list[str] | None:
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
                  progress: bool = True) -> str:
     """Localize, write the results folder, return the summary text."""
-    from meshloc.localize import Localizer
+    from meshloc.localization.localizer import Localizer
 
     t0 = time.perf_counter()
     with Localizer(map_dir, config) as loc:
@@ -89,7 +89,7 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
-        from meshloc.localize import LocalizerConfig
+        from meshloc.localization.localizer import LocalizerConfig
 
         config = LocalizerConfig(strategy=strategy, matcher=matcher, top_k=top_k, min_inliers=min_inliers,
                                  iterations=iterations, solver=solver, max_size=max_size, render_scale=render_scale,

@@ -129,7 +129,7 @@ def build_cmd(
         raise typer.BadParameter("give --workers or --scheduler, not both", param_hint="--workers/--scheduler")
     if resume and overwrite:
         raise typer.BadParameter("give --resume or --overwrite, not both", param_hint="--resume/--overwrite")
-    from meshloc.camera import Camera, CameraError
+    from meshloc.geometry.camera import Camera, CameraError
 
     try:
         Camera.from_colmap(camera)

@@ -14,7 +14,7 @@ from meshloc.commands import fail, user_errors
 
 mesh_app = typer.Typer(help="Mesh operations: colour a mesh from posed images.", no_args_is_help=True)
 
-# Kept in step with meshloc.colorize.MODES / BLENDS / UNCOVERED (checked by tests/test_colorize.py).
+# Kept in step with meshloc.meshes.colorize.MODES / BLENDS / UNCOVERED (checked by tests/test_colorize.py).
 Mode = Literal["texture", "vertex"]
 Blend = Literal["best", "weighted"]
 Uncovered = Literal["original", "grey"]
@@ -86,9 +86,10 @@ def colorize_cmd(
 
     import cv2
 
-    from meshloc import colorize as col
-    from meshloc import mesh as mesh_io
+    from meshloc.meshes import colorize as col
+    from meshloc.meshes import io as mesh_io
     from meshloc.datasets import Dataset
+    from meshloc.util.images import read_rgb
 
     ds = Dataset.load(images)
     names = set()
@@ -116,7 +117,7 @@ def colorize_cmd(
         cam = q.camera.scaled(image_width)
         if q.name in names:  # never read: no need to resample it
             return col.SourceImage(q.name, cam, ds.gt[q.name], q.image_path)
-        img = cv2.resize(col.read_rgb(q.image_path), cam.size, interpolation=cv2.INTER_AREA)
+        img = cv2.resize(read_rgb(q.image_path), cam.size, interpolation=cv2.INTER_AREA)
         return col.SourceImage(q.name, cam, ds.gt[q.name], img)
 
     srcs = [source(q) for q in posed]
@@ -141,7 +142,7 @@ def colorize_cmd(
         texels = sum(w * h for w, h in stats.texture_sizes)
         typer.echo(f"{len(stats.texture_sizes)} texture(s), {texels / 1e6:.2f} Mtexels at {texel_size} m")
     if stats_json is not None:
-        from meshloc.io_utils import write_json_atomic
+        from meshloc.util.files import write_json_atomic
 
         s["samples_per_image"] = stats.samples_per_image
         s["excluded"] = stats.excluded

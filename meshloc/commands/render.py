@@ -24,7 +24,7 @@ LIGHTING_NAMES = get_args(Lighting)
 
 def parse_camera(text: str):
     """``"MODEL width height params..."`` -> Camera, or a usage error."""
-    from meshloc.camera import Camera, CameraError
+    from meshloc.geometry.camera import Camera, CameraError
 
     try:
         return Camera.from_colmap(text)
@@ -35,7 +35,7 @@ def parse_camera(text: str):
 def parse_pose_option(text: str):
     """``"qw qx qy qz tx ty tz"`` (world -> camera, as in pose files) -> Pose, or a usage error."""
     from meshloc.errors import InputError
-    from meshloc.poses_io import parse_pose
+    from meshloc.datasets.poses import parse_pose
 
     try:
         return parse_pose(text.split(), None, None)
@@ -60,8 +60,8 @@ def write_render(prefix: str | Path, res) -> dict[str, Path]:
     """Write PREFIX_rgb.png, PREFIX_depth.npy (float32 metres, 0 = no hit), PREFIX_mask.png atomically."""
     import numpy as np
 
-    from meshloc.images import encode_image
-    from meshloc.io_utils import save_npy_atomic, write_bytes_atomic
+    from meshloc.util.images import encode_image
+    from meshloc.util.files import save_npy_atomic, write_bytes_atomic
 
     prefix = str(prefix)
     paths = {k: Path(f"{prefix}_{k}{ext}") for k, ext in (("rgb", ".png"), ("depth", ".npy"), ("mask", ".png"))}
@@ -128,7 +128,7 @@ def render(
         raise typer.BadParameter(f"{missing} required (or --dataset with --query)", param_hint=missing)
 
     import renderers
-    from meshloc import mesh as mesh_io
+    from meshloc.meshes import io as mesh_io
 
     if dataset is not None:
         scene = mesh_io.load_dataset_scene(dataset)

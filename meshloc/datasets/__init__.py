@@ -1,6 +1,6 @@
 """Dataset folders (DATASET.md layout): typed records, a strict reader and an atomic writer."""
 
-from meshloc.datasets.folder import (
+from meshloc.datasets.dataset import (
     DATASET_JSON,
     GT_POSES_TXT,
     KINDS,

@@ -30,12 +30,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from meshloc.camera import MODELS, Camera, CameraError
-from meshloc.datasets.folder import QUERIES_DIR, _check_name, _parse_int
+from meshloc.geometry.camera import MODELS, Camera, CameraError
+from meshloc.datasets.dataset import QUERIES_DIR, _check_name, _parse_int
 from meshloc.errors import InputError
-from meshloc.io_utils import write_text_atomic
-from meshloc.pose import Pose
-from meshloc.poses_io import data_lines, parse_number, parse_pose
+from meshloc.util.files import write_text_atomic
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.poses import data_lines, parse_number, parse_pose
 
 RIGS_TXT = "rigs.txt"
 

@@ -44,10 +44,11 @@ from typing import Any
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene, SEMANTIC_LABELS
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshPart, MeshScene, SEMANTIC_LABELS
+from renderers.mesh import face_normals
 
 ZIND_JSON = "zind_data.json"
 
@@ -289,7 +290,7 @@ def _pano_camera(image: Path) -> Camera:
     """
     if not image.is_file():
         return Camera.equirectangular(2048, 1024)
-    from meshloc.images import image_size
+    from meshloc.util.images import image_size
 
     w, h = image_size(image, what="panorama")  # stored layout (EXIF orientation ignored), as read_rgb reads it
     if w != 2 * h:
@@ -584,9 +585,7 @@ def build_scene(rooms: list[ZindRoom], source: list[str] | None = None, passages
         if warnings is not None:
             warnings.extend(f"{room.room_id}: {msg}" for msg in m.dropped)
         v = m.vertices
-        n = np.cross(v[m.faces[:, 1]] - v[m.faces[:, 0]], v[m.faces[:, 2]] - v[m.faces[:, 0]])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        fc = label_face_colors(m.labels, n)
+        fc = label_face_colors(m.labels, face_normals(v, m.faces)[0])
         name = re.sub(r"[^A-Za-z0-9_]+", "_", f"{room.room_id}_{room.label}").strip("_")
         parts.append(MeshPart(name=name, vertices=v, faces=m.faces, colors=np.repeat(fc, 3, axis=0),
                               face_colors=fc, face_labels=m.labels))
@@ -604,7 +603,7 @@ def plot_floor(floor: ZindFloor, path: str | Path, arrow_m: float = 0.6) -> Path
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    from meshloc.io_utils import atomic_path
+    from meshloc.util.files import atomic_path
 
     colors = {k: np.array(v) / 255 for k, v in LABEL_COLORS.items()}
     fig = Figure(figsize=(10, 10 * _aspect(floor)), dpi=120)

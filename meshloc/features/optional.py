@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from meshloc._torch import image_tensor, load_strict, read_checkpoint, read_state_dict, resolve_device
+from meshloc.util.torch_helpers import image_tensor, load_strict, read_checkpoint, read_state_dict, resolve_device
 from meshloc.features import (
     FeatureError,
     Features,

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from kornia.feature import LightGlue, XFeat
 
-from meshloc._torch import image_tensor, load_strict, mutual_nn, read_checkpoint, resolve_device
+from meshloc.util.torch_helpers import image_tensor, load_strict, mutual_nn, read_checkpoint, resolve_device
 from meshloc.features import FeatureError, Features, Matcher, Matches, builtin_weights, package_file, to_rgb
 from meshloc.features.lightglue import build_lightglue, lightglue_match
 

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ for the grid gets its single most interior point, so closets are not left out. E
 is rendered once, at yaw 0 and the camera height, as an equirectangular panorama
 (``RingSpec.width`` x ``width / 2``), and summarised as a feature ring (:mod:`.rings`).
 
-On disk, like the outdoor map folder (:mod:`meshloc.mapping.folder`)::
+On disk, like the outdoor map folder (:mod:`meshloc.mapping.map_folder`)::
 
     DB/
       manifest.json     written LAST ("status": "complete"): format, config, counts, timings
@@ -27,12 +27,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, pixel_features, pool_ring, smooth_circular, \
     structure_image
-from meshloc.pose import Pose
-from meshloc.scene import MeshScene
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshScene
 
 FORMAT = "meshloc-indoor-db"
 FORMAT_VERSION = 1
@@ -150,14 +150,6 @@ def grid_points(regions: Sequence[RoomRegion], spacing: float, margin: float) ->
     return pts, ids
 
 
-def face_normals(scene: MeshScene) -> np.ndarray:
-    """(F, 3) unit normals per global face id."""
-    v, f = scene.merged
-    v = v.astype(np.float64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def render_structure(render, normals: np.ndarray) -> np.ndarray:
     """Structure-boundary image (:func:`~meshloc.indoor.rings.structure_image`) of a render."""
     fid = render.face_id
@@ -211,7 +203,7 @@ class PanoDatabase:
         """Write the folder; the manifest goes last so that a partial folder is never loaded."""
         import pandas as pd
 
-        from meshloc.io_utils import atomic_path, save_npy_atomic, write_json_atomic
+        from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -290,7 +282,7 @@ def build_database(scene: MeshScene, regions: Sequence[RoomRegion], config: Data
     if len(xy) == 0:
         raise ValueError("no grid point fits inside the rooms (check the polygons, spacing and margin)")
     pos = np.column_stack([xy, np.full(len(xy), config.height)])
-    normals = face_normals(scene)
+    normals = scene.normals
     cam = Camera.equirectangular(config.ring.width, config.ring.height)
     rings, kept = [], []
     t_render = 0.0

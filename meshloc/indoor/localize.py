@@ -20,13 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.indoor.database import PanoDatabase, face_normals
+from meshloc.geometry.camera import Camera
+from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import RefineConfig, RefineOutcome, refine
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
-from meshloc.pose import Pose
-from meshloc.results import QueryResult
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult
 
 STAGES = ("retrieval", "rerank", "refine")
 
@@ -79,7 +79,7 @@ class IndoorResult:
         return float(self.reranked.similarity[0] - self.reranked.ambiguity)
 
     def query_result(self, stage: str) -> QueryResult:
-        """The :class:`~meshloc.results.QueryResult` of one stage (times cumulative up to it)."""
+        """The :class:`~meshloc.datasets.results.QueryResult` of one stage (times cumulative up to it)."""
         pose = self.stage_pose(stage)
         best = self.hypotheses[0]
         t_init = sum(self.times.get(k, 0.0) for k in ("describe", "retrieve"))
@@ -118,7 +118,7 @@ class IndoorLocalizer:
         self.scene = scene
         self.config = config
         self.renderer = renderer
-        self.normals = face_normals(scene)
+        self.normals = scene.normals
         self._matcher = None
 
     def _render_rgb(self, camera: Camera, pose: Pose) -> np.ndarray:

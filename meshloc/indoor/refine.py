@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.indoor.rerank import render_camera
 from meshloc.indoor.rings import edge_channels, structure_image
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 REFINE_MODES = ("none", "search", "pnp", "pnp+search")
 

@@ -19,10 +19,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.indoor.circular import CircularSpec, circular_descriptor
 from meshloc.indoor.rings import Peak
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 
 @dataclass(frozen=True, eq=False)

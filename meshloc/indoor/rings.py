@@ -37,12 +37,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.pose import yaw_pitch_roll_to_R
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import yaw_pitch_roll_to_R
 
 GROUPS = ("colour", "edges", "labels")
 GROUP_CHANNELS = {"colour": 3, "edges": 4, "labels": 6}
-# Semantic ids of meshloc.scene.SEMANTIC_LABELS used as label channels (floor..opening).
+# Semantic ids of meshloc.geometry.scene.SEMANTIC_LABELS used as label channels (floor..opening).
 LABEL_CHANNEL_IDS = (0, 1, 2, 3, 4, 5)
 FEATURE_KINDS = ("stats", "edges")
 

@@ -1,6 +1,6 @@
 """Stages of the outdoor localizer: initialization strategies and render-and-match refinement.
 
-The :class:`~meshloc.localize.Localizer` in :mod:`meshloc.localize` chains them.
+The :class:`~meshloc.localization.localizer.Localizer` in :mod:`meshloc.localization.localizer` chains them.
 """
 
 from meshloc.localization.refine import RefineConfig, Refinement, Round, refine_pose

@@ -2,9 +2,9 @@
 
 One *round* renders RGB + depth at a pose with the query's own intrinsics (the pinhole
 equivalent of its camera, scaled by ``render_scale``), matches query <-> render, lifts the
-render keypoints through the depth buffer (:func:`meshloc.lifting.lift_keypoints`) and
+render keypoints through the depth buffer (:func:`meshloc.geometry.lifting.lift_keypoints`) and
 solves the query pose from query keypoints (query pixels, query camera) and the lifted world
-points (:func:`meshloc.pnp.solve_pnp`). ``iterations > 1`` re-renders at the pose just found
+points (:func:`meshloc.geometry.pnp.solve_pnp`). ``iterations > 1`` re-renders at the pose just found
 and solves again; the round with the most inliers among the acceptable ones wins.
 
 Pixel thresholds are given at *matching* resolution (what the matcher saw after downscaling
@@ -24,12 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import MeshlocError
 from meshloc.features import Features, Matcher, Matches
-from meshloc.lifting import Lifted, lift_keypoints
-from meshloc.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
-from meshloc.pose import Pose
+from meshloc.geometry.lifting import Lifted, lift_keypoints
+from meshloc.geometry.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
+from meshloc.geometry.pose import Pose
 from renderers.base import Renderer, RenderResult
 
 # Canonical no_fix reasons (a detail follows after ": ").

@@ -11,7 +11,7 @@ cameras go), :mod:`.build` (fit, render + describe in chunks, finalize), :mod:`.
 
 from meshloc.mapping.build import build_map, fit_subset
 from meshloc.mapping.config import DEFAULT_CAMERA, INDEX_KINDS, SAMPLERS, MapConfig
-from meshloc.mapping.folder import FORMAT, FORMAT_VERSION, MapFolder, manifest_summary, read_manifest
+from meshloc.mapping.map_folder import FORMAT, FORMAT_VERSION, MapFolder, manifest_summary, read_manifest
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 
 __all__ = [

@@ -35,9 +35,9 @@ from typing import Any
 import numpy as np
 
 from meshloc.errors import InputError, MeshlocError
-from meshloc.io_utils import atomic_path, save_npy_atomic, write_json_atomic
+from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
 from meshloc.mapping.config import MapConfig, config_diff
-from meshloc.mapping.folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
+from meshloc.mapping.map_folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
                                     MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, render_name)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 from meshloc.mapping.workers import (ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec,
@@ -164,7 +164,7 @@ def _executor(spec: WorkerSpec, config: MapConfig, scene=None):
 
 # ---------------------------------------------------------------------------- folder state
 def _is_our_temp(name: str) -> bool:
-    """Temporary files of meshloc.io_utils.atomic_path and our temporary folders."""
+    """Temporary files of meshloc.util.files.atomic_path and our temporary folders."""
     return name.startswith(".") and (".tmp" in name)
 
 
@@ -317,7 +317,7 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
 
 def _check_names(config: MapConfig) -> None:
     import renderers
-    from meshloc.camera import Camera, CameraError
+    from meshloc.geometry.camera import Camera, CameraError
     from meshloc.retrieval import DESCRIPTORS
 
     if config.backend not in renderers.BACKENDS:
@@ -449,7 +449,7 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
 def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dinfo: dict,
               batches: list[ViewBatch], times: _Times, n_fit: int) -> MapFolder:
     import meshloc
-    from meshloc.camera import Camera
+    from meshloc.geometry.camera import Camera
     from meshloc.retrieval import FeatureIndex
 
     t0 = time.perf_counter()

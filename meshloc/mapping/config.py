@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from meshloc.io_utils import canonical_hash, sha256_file  # noqa: F401  (re-exported for mapping)
+from meshloc.util.files import canonical_hash, sha256_file  # noqa: F401  (re-exported for mapping)
 
 SAMPLERS = ("auto", "road", "grid")
 INDEX_KINDS = ("auto", "flat", "ivfpq")

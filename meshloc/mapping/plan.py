@@ -3,7 +3,7 @@
 ``plan_map`` loads the dataset's mesh, samples points along its OSM roads (clipped to the
 mesh footprint, i.e. the xy bounds of the scene) or on a regular grid, casts rays down for
 the ground height, drops points without ground or inside geometry, and fans out ``yaws``
-views per point (:mod:`meshloc.viewpoints` has the rules). ``sampler="auto"`` means roads
+views per point (:mod:`meshloc.mapping.viewpoints` has the rules). ``sampler="auto"`` means roads
 when a roads file is available (``config.roads`` or the dataset's ``roads``), else the grid.
 """
 
@@ -18,9 +18,9 @@ import numpy as np
 
 from meshloc.datasets import DATASET_JSON, DatasetInfo, read_info
 from meshloc.errors import InputError
-from meshloc.geo import GeoFrame
+from meshloc.geometry.geo import GeoFrame
 from meshloc.mapping.config import MapConfig, config_hash, sha256_file
-from meshloc.scene import MeshScene
+from meshloc.geometry.scene import MeshScene
 
 VIEW_COLUMNS = ("id", "x", "y", "z", "yaw", "pitch", "lat", "lon", "alt", "heading")
 
@@ -48,7 +48,7 @@ class MapInputs:
 
 def map_inputs(dataset_dir: str | Path, config: MapConfig) -> MapInputs:
     """Read dataset.json and hash the mesh (and roads) files; no mesh is loaded."""
-    from meshloc.mesh import mesh_files
+    from meshloc.meshes.io import mesh_files
 
     root = Path(dataset_dir).resolve()
     if not root.is_dir():
@@ -69,12 +69,12 @@ def map_inputs(dataset_dir: str | Path, config: MapConfig) -> MapInputs:
 
 
 def load_map_scene(paths: list[str | Path], frame: GeoFrame) -> tuple[MeshScene, list[int]]:
-    """The map's scene (same as :func:`meshloc.mesh.load_dataset_scene`) and the faces per file.
+    """The map's scene (same as :func:`meshloc.meshes.io.load_dataset_scene`) and the faces per file.
 
     Files are loaded one by one onto the same explicit origin, which gives the same geometry
     as loading them together, and lets the manifest record each file's face count.
     """
-    from meshloc.mesh import load_scene
+    from meshloc.meshes.io import load_scene
 
     parts, faces, sources = [], [], []
     crs = frame.crs
@@ -106,9 +106,9 @@ class MapPlan:
     config_hash: str
     seconds: float = 0.0
     points: np.ndarray | None = None
-    drops: Any = None  # meshloc.viewpoints.DropStats
+    drops: Any = None  # meshloc.mapping.viewpoints.DropStats
     viewpoints: list | None = None
-    network: Any = None  # meshloc.roads.RoadNetwork
+    network: Any = None  # meshloc.mapping.roads.RoadNetwork
     scene: MeshScene | None = None  # the loaded mesh (reused by a single-process build)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -136,7 +136,7 @@ class MapPlan:
                    seconds=float(d.get("seconds", 0.0)))
 
     def plot(self, path: str | Path, title: str | None = None) -> Path:
-        from meshloc.viewpoints import plot_plan
+        from meshloc.mapping.viewpoints import plot_plan
 
         if self.points is None:
             raise ValueError("this plan was read back from disk and holds no sampled points to plot")
@@ -160,9 +160,9 @@ def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
     ``inputs`` / ``scene`` may be passed when the caller already has them (they must come
     from the same dataset).
     """
-    from meshloc.viewpoints import make_viewpoints, sample_grid_points, sample_road_points_indexed, \
+    from meshloc.mapping.viewpoints import make_viewpoints, sample_grid_points, sample_road_points_indexed, \
         viewpoints_to_table
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     config = config or MapConfig()
     t0 = time.perf_counter()
@@ -180,7 +180,7 @@ def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
 
     network = None
     if sampler == "road":
-        from meshloc.roads import load_roads
+        from meshloc.mapping.roads import load_roads
 
         if not frame.is_georeferenced:
             raise InputError(inputs.dataset / DATASET_JSON,

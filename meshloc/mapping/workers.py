@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from meshloc.images import encode_image
+from meshloc.util.images import encode_image
 
 JPEG_QUALITY = 95
 
@@ -101,8 +101,8 @@ class ViewWorker:
 
     def __init__(self, spec: WorkerSpec, name: str = "main", scene=None) -> None:
         import renderers
-        from meshloc.camera import Camera
-        from meshloc.geo import GeoFrame
+        from meshloc.geometry.camera import Camera
+        from meshloc.geometry.geo import GeoFrame
         from meshloc.mapping.plan import load_map_scene
 
         import_plugins(spec.plugins)
@@ -127,7 +127,7 @@ class ViewWorker:
         return self._descriptor[1]
 
     def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:
-        from meshloc.pose import Pose
+        from meshloc.geometry.pose import Pose
 
         t0 = time.perf_counter()
         images = []

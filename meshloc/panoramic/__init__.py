@@ -11,8 +11,8 @@ panorama), :mod:`~meshloc.panoramic.coarse` (whole-panorama descriptors, top-K, 
 filter), :mod:`~meshloc.panoramic.fine` (face matching + fundamental-matrix inliers, yaw
 offsets), :mod:`~meshloc.panoramic.pose` (lifting through the candidate's depth, generalized
 PnP, the no_fix gate, the pipeline, whole dataset folders), :mod:`~meshloc.panoramic.recall`
-(Recall@N), :mod:`~meshloc.panoramic.indoor` (the indoor fold protocol with panorama
-queries), :mod:`~meshloc.panoramic.street` (the forward/backward street scenario for tests
+(Recall@N), :mod:`~meshloc.evaluation.panoramas` (the indoor fold protocol with panorama
+queries), :mod:`~meshloc.synth.street` (the forward/backward street scenario for tests
 and benchmarks). Rig queries are read by :mod:`meshloc.datasets.rig`; a panoramic map is
 built with ``meshloc map build --panorama`` (:func:`panoramic_map_config`) and read back with
 :meth:`PanoramaDatabase.from_map`.

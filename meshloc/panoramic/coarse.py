@@ -39,8 +39,8 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
 from meshloc.retrieval import DESCRIPTORS, FeatureIndex, GlobalDescriptor, SpatialIndex, create_descriptor
 from meshloc.retrieval.base import l2_normalize
 

@@ -3,7 +3,7 @@
 A face is a virtual pinhole camera at the panorama's centre, rotated by ``cam_from_pano``
 (rotation only: both cameras share their centre). Its optical axis points at longitude
 ``yaw_deg`` and elevation ``pitch_deg`` of the panorama (longitude grows to the right,
-towards the panorama's +x; elevation up, towards -y; see :mod:`meshloc.camera`). The four
+towards the panorama's +x; elevation up, towards -y; see :mod:`meshloc.geometry.camera`). The four
 side faces of a cube map are ``FaceLayout(n=4, fov_deg=90)``.
 
 Geometry is exact in both directions:
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
 
 PAD_PX = 2  # rows/columns of seam and pole padding: enough for bilinear (and bicubic) lookups
 

@@ -37,12 +37,12 @@ from typing import Sequence
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.features import Features, Matcher, Matches, create
 from meshloc.localization.strategies import verified_count
 from meshloc.panoramic.coarse import CoarseResult, PanoramaDatabase
 from meshloc.panoramic.faces import Face, FaceLayout, FaceSampler, face_from_rotation, yaw_rotation
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 YAW_MODES = ("shifts", "correlate", "none")
 MIN_F_MATCHES = 8  # the 8-point fundamental matrix

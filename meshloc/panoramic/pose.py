@@ -3,10 +3,10 @@
 The fine stage leaves face-pair matches between the query views and the top candidate's
 faces. The candidate side is mapped from face pixels to its panorama pixels
 (:func:`~meshloc.panoramic.faces.face_to_pano`, exact) and lifted through the candidate's
-rendered equirectangular depth (ray distance; :func:`meshloc.lifting.lift_keypoints`
+rendered equirectangular depth (ray distance; :func:`meshloc.geometry.lifting.lift_keypoints`
 handles the seam). The query side keeps its view pixels: every query view is one camera of
 a rig with its known ``cam_from_rig`` (a panorama's faces are a rig of rotations), and
-:func:`meshloc.pnp.solve_generalized_pnp` (PoseLib's generalized absolute pose) solves the
+:func:`meshloc.geometry.pnp.solve_generalized_pnp` (PoseLib's generalized absolute pose) solves the
 world -> rig pose from all views at once.
 
 Acceptance is the pinhole localizer's ``no_fix`` gate (:class:`~meshloc.localization.refine.RefineConfig`:
@@ -22,17 +22,17 @@ from typing import Sequence
 
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.lifting import lift_keypoints
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.lifting import lift_keypoints
 from meshloc.localization.refine import (NO_CANDIDATES, TOO_FEW_LIFTED, TOO_FEW_MATCHES, RefineConfig,
                                          _accept as accept_pnp)
 from meshloc.panoramic.coarse import CoarseResult, PanoramaDatabase, PanoramaDescriber
 from meshloc.panoramic.faces import compose_panorama, face_to_pano
 from meshloc.panoramic.fine import CandidateScore, FaceReranker, FineResult, QueryViews
 from meshloc.panoramic.recall import merge_rankings
-from meshloc.pnp import PnPResult, RigView, solve_generalized_pnp
-from meshloc.pose import Pose
-from meshloc.results import QueryResult
+from meshloc.geometry.pnp import PnPResult, RigView, solve_generalized_pnp
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult
 
 
 @dataclass(eq=False)
@@ -210,13 +210,13 @@ def localize_dataset(localizer: PanoramicLocalizer, dataset_dir, out_dir=None, *
     pinhole) and the rigs of ``rigs.txt`` (:mod:`meshloc.datasets.rig`; one world -> rig pose
     each, named by the rig). Priors (``priors.csv``) filter the coarse stage when the localizer
     has a ``prior_radius_m``. With ``out_dir`` the results folder (poses.txt, results.csv) is
-    written there (:func:`meshloc.results.write_results`)."""
+    written there (:func:`meshloc.datasets.results.write_results`)."""
     from pathlib import Path
 
-    from meshloc.datasets.folder import Dataset
+    from meshloc.datasets.dataset import Dataset
     from meshloc.datasets.rig import RIGS_TXT, read_rigs
-    from meshloc.localize import read_query_image
-    from meshloc.results import write_results
+    from meshloc.localization.localizer import read_query_image
+    from meshloc.datasets.results import write_results
 
     ds = Dataset.load(dataset_dir)
     frame = ds.frame

@@ -29,7 +29,7 @@ from typing import Any
 
 from meshloc.retrieval.base import GlobalDescriptor, RetrievalError, check_compatible
 from meshloc.retrieval.index import FeatureIndex, SpatialIndex
-from meshloc.retrieval.learned import CosPlace, EigenPlaces, MegaLoc, NetVLAD
+from meshloc.retrieval.nets.learned import CosPlace, EigenPlaces, MegaLoc, NetVLAD
 from meshloc.retrieval.vlad import GemXFeat, VladXFeat
 
 DESCRIPTORS: dict[str, type[GlobalDescriptor]] = {

@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 
 from meshloc.errors import MeshlocError
-from meshloc.io_utils import save_npz_atomic, write_json_atomic
+from meshloc.util.files import save_npz_atomic, write_json_atomic
 
 INFO_FILE = "descriptor.json"
 STATE_FILE = "state.npz"

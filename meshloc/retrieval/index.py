@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from meshloc.io_utils import atomic_path
+from meshloc.util.files import atomic_path
 from meshloc.retrieval.base import RetrievalError
 
 KINDS = ("auto", "flat", "ivfpq")

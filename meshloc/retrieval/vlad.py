@@ -119,7 +119,7 @@ class XFeatDense:
         import torch
 
         from meshloc.features.xfeat import XFeatMatcher
-        from meshloc._torch import resolve_device
+        from meshloc.util.torch_helpers import resolve_device
 
         self._torch = torch
         self.device = resolve_device(device, RetrievalError, "xfeat")
@@ -129,7 +129,7 @@ class XFeatDense:
     def tensors(self, images: np.ndarray):
         """(B, H, W, 3) uint8 with H, W multiples of 8 -> (descriptors (B, h*w, 64) unit rows,
         reliability (B, h*w)) as float tensors on the device; h = H/8, w = W/8, row-major cells."""
-        from meshloc._torch import batch_tensor
+        from meshloc.util.torch_helpers import batch_tensor
 
         torch = self._torch
         with torch.inference_mode():
@@ -144,7 +144,7 @@ class XFeatDense:
         return desc.cpu().numpy(), rel.cpu().numpy()
 
     def fingerprint(self) -> str:
-        from meshloc._torch import module_fingerprint
+        from meshloc.util.torch_helpers import module_fingerprint
 
         return module_fingerprint(self.net)
 
@@ -162,7 +162,7 @@ class _XFeatDescriptor(GlobalDescriptor):
 
     @property
     def torch_device(self):
-        from meshloc._torch import resolve_device
+        from meshloc.util.torch_helpers import resolve_device
 
         return resolve_device(self.device, RetrievalError, self.name)
 

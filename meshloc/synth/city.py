@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from meshloc.geo import GeoFrame
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.geo import GeoFrame
+from meshloc.geometry.scene import MeshPart, MeshScene
 from meshloc.synth import textures as tx
 from meshloc.synth.layout import Building, CityLayout, make_layout
 from meshloc.synth.meshes import PartBuilder, grid_atlas, hstack_atlas

@@ -28,8 +28,8 @@ from typing import Callable
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.images import encode_image
-from meshloc.io_utils import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
+from meshloc.util.images import encode_image
+from meshloc.util.files import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
 from meshloc.synth.city import City, build_city
 from meshloc.synth.params import GENERATOR_VERSION, CityParams, stage_rng
 from meshloc.synth.queries import (QueryPlan, QueryRenderer, PriorErrors, appearance_dict, make_priors,
@@ -97,7 +97,7 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
         f"({t_city:.1f} s)")
 
     t0 = time.perf_counter()
-    from meshloc.mesh import save_scene
+    from meshloc.meshes.io import save_scene
 
     (root / "mesh").mkdir(exist_ok=True)
     save_scene(city.map_scene, root / MESH_NAME)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from meshloc.scene import MeshPart
+from meshloc.geometry.scene import MeshPart
 
 UVRect = tuple[float, float, float, float]
 FULL: UVRect = (0.0, 0.0, 1.0, 1.0)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-from meshloc.io_utils import write_text_atomic
+from meshloc.util.files import write_text_atomic
 
 COORD_DECIMALS = 9
 

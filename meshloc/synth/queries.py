@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 from shapely.geometry import Point
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.datasets import Prior
 from meshloc.errors import MeshlocError
-from meshloc.geo import GeoFrame
-from meshloc.pose import Pose
+from meshloc.geometry.geo import GeoFrame
+from meshloc.geometry.pose import Pose
 from meshloc.synth.city import BUILDING_LABELS, City
 from meshloc.synth.params import PriorModel
 from meshloc.synth.textures import value_noise
@@ -96,25 +96,17 @@ def _sun_dir(az_deg: float, el_deg: float) -> np.ndarray:
     return np.array([np.sin(a) * np.cos(e), np.cos(a) * np.cos(e), np.sin(e)])
 
 
-def _face_normals(scene) -> np.ndarray:
-    v, f = scene.merged
-    v = v.astype(np.float64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(ln > 0, ln, 1)
-
-
 class QueryRenderer:
     """Renders query images from the query scene (renderer and shadow caster built once)."""
 
     def __init__(self, city: City) -> None:
         import renderers
-        from renderers.embree_backend import RayCaster
+        from renderers.raycast import RayCaster
 
         self.scene = city.query_scene
         self.renderer = renderers.create("embree", self.scene)
         self.caster = RayCaster(self.scene)
-        self.normals = _face_normals(self.scene)
+        self.normals = self.scene.normals
         self.labels = self.scene.face_labels
 
     def check(self, camera: Camera, pose: Pose) -> tuple[float, float, float]:

@@ -33,8 +33,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .camera import Camera
-from .pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
 
 MIN_POINTS = 4  # P3P needs a fourth point to pick among its solutions
 
@@ -337,7 +337,7 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, camera: Camera, *, sol
               refine: bool = True, prior_pose: Pose | None = None, seed: int = 0) -> PnPResult:
     """Robust world -> camera pose from COLMAP pixel coordinates (N, 2) and world points (N, 3).
 
-    Rows with NaN (e.g. keypoints that :func:`meshloc.lifting.lift_keypoints` could not lift)
+    Rows with NaN (e.g. keypoints that :func:`meshloc.geometry.lifting.lift_keypoints` could not lift)
     are ignored and never inliers. ``threshold_px`` is in pixels of ``camera``: scale it with
     the image resolution. ``prior_pose`` (e.g. the render pose) is offered to the solver as a
     candidate. EQUIRECTANGULAR cameras need ``solver="poselib"``.

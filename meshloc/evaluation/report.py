@@ -25,12 +25,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from meshloc.io_utils import write_text_atomic
+from meshloc.util.files import write_text_atomic
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from meshloc.ablation import AblationResult, RunOutcome
+    from meshloc.evaluation.ablation import AblationResult, RunOutcome
 
 FUNNEL_D = (10, 25)
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
@@ -171,7 +171,7 @@ def _roads(res: "AblationResult"):
     if p is None or not p.is_file() or not ds.info.crs:
         return None
     from meshloc.errors import MeshlocError
-    from meshloc.roads import load_roads
+    from meshloc.mapping.roads import load_roads
 
     try:
         return load_roads(p, ds.info.crs, ds.frame.origin)
@@ -263,7 +263,7 @@ def _pct(v: float | None) -> str:
 
 
 def funnel_html(res: "AblationResult", frows: Sequence[dict[str, Any]]) -> str:
-    from meshloc.ablation import funnel_text
+    from meshloc.evaluation.ablation import funnel_text
 
     head = ("<tr><th rowspan=2>Run</th><th rowspan=2>k</th><th colspan=2>retrieval top-k</th>"
             "<th colspan=2>after prior filter</th><th colspan=2>chosen view</th><th rowspan=2>median chosen-view "

@@ -8,7 +8,7 @@ Frames (DATASET.md):
 - local: ``local = crs - origin`` in float64; geometry is stored as float32 offsets from it.
 
 Angles. A local *yaw* is a grid azimuth (degrees clockwise from local +y = grid north,
-see :mod:`meshloc.pose`). A *heading* is degrees clockwise from TRUE north. The grid
+see :mod:`meshloc.geometry.pose`). A *heading* is degrees clockwise from TRUE north. The grid
 convergence ``gamma`` at a point is the clockwise angle from true north to grid north, so a
 direction with grid azimuth ``yaw`` has true azimuth::
 

@@ -1,24 +1,31 @@
-"""The in-memory mesh scene that every renderer and ray caster consumes.
+"""The mesh arrays every renderer and the ray caster consume.
 
-Geometry is stored in the *local* frame (metres, z up) as float32, after the float64 shift
-by ``origin`` (``crs_xyz = local_xyz + origin``) done by the loader, so that vertex buffers
-keep sub-centimetre precision at 10^6 m coordinates.
-
-A scene is a list of parts (one per mesh file / material). Face ids are global across the
-scene: part k's faces are numbered from ``part.face_offset``.
+A :class:`Mesh` is a list of :class:`MeshPart` (one per mesh file / material), each with
+float32 vertices in one metric frame, int32 triangles and exactly one appearance source
+(texture + uv, vertex colours or face colours). Face ids are global across the mesh: part
+k's faces are numbered from ``part.face_offset``. Applications extend :class:`Mesh`
+(meshloc's ``MeshScene`` adds the CRS origin, label names and source files).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-# Default semantic label names (indoor meshes); label -1 means "none".
-SEMANTIC_LABELS: dict[int, str] = {
-    0: "floor", 1: "ceiling", 2: "wall", 3: "door", 4: "window", 5: "opening", 6: "object",
-}
+
+FALLBACK_GREY = 180  # what a part without any appearance source looks like
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unit normals (F, 3) float64, areas (F,)) of triangles; degenerate faces get a zero normal."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    ln = np.linalg.norm(n, axis=1)
+    unit = np.where(ln[:, None] > 0, n / np.where(ln > 0, ln, 1.0)[:, None], 0.0)
+    return unit, 0.5 * ln
 
 
 @dataclass(eq=False)
@@ -26,7 +33,7 @@ class MeshPart:
     """One renderable piece: geometry plus exactly one appearance source (texture or colours)."""
 
     name: str
-    vertices: np.ndarray  # (V, 3) float32, local frame
+    vertices: np.ndarray  # (V, 3) float32
     faces: np.ndarray  # (F, 3) int32
     uv: np.ndarray | None = None  # (V, 2) float32, OpenGL convention (v up, origin bottom-left)
     texture: np.ndarray | None = None  # (H, W, 3) uint8, row 0 = top of the image
@@ -47,6 +54,17 @@ class MeshPart:
     def n_faces(self) -> int:
         return len(self.faces)
 
+    @property
+    def appearance(self) -> str:
+        """Which colour source the part uses: 'texture', 'vertex', 'face' or 'none' (grey)."""
+        if self.texture is not None and self.uv is not None:
+            return "texture"
+        if self.colors is not None:
+            return "vertex"
+        if self.face_colors is not None:
+            return "face"
+        return "none"
+
     @cached_property
     def vertex_normals(self) -> np.ndarray:
         v = self.vertices.astype(np.float64)
@@ -57,25 +75,39 @@ class MeshPart:
         n = np.linalg.norm(vn, axis=1, keepdims=True)
         return (vn / np.where(n > 0, n, 1)).astype(np.float32)
 
+    def colour_at(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """(N, 3) uint8 colour at barycentric weights ``bary`` (N, 3) of this part's faces ``face``:
+        bilinear texture at the interpolated uv, interpolated vertex colours, the face colour,
+        or grey (the same precedence as :attr:`appearance`)."""
+        face = np.asarray(face, dtype=np.int64)
+        if len(face) == 0:
+            return np.zeros((0, 3), np.uint8)
+        kind = self.appearance
+        if kind == "face":
+            return np.asarray(self.face_colors[face, :3], np.uint8)
+        tri = self.faces[face]
+        w = np.asarray(bary, np.float64)
+        if kind == "texture":
+            from renderers.sampling import texture_lookup
+
+            return texture_lookup(self.texture, np.einsum("nk,nkc->nc", w, self.uv[tri].astype(np.float64)))
+        col = np.einsum("nk,nkc->nc", w, self.vertex_rgb()[tri].astype(np.float64))
+        return np.clip(np.rint(col), 0, 255).astype(np.uint8)
+
     def vertex_rgb(self) -> np.ndarray:
         """(V, 3) uint8 colours for backends that cannot sample textures per pixel (fallback grey)."""
         if self.colors is not None:
             return np.asarray(self.colors[:, :3], dtype=np.uint8)
-        return np.full((len(self.vertices), 3), 180, np.uint8)
+        return np.full((len(self.vertices), 3), FALLBACK_GREY, np.uint8)
 
 
 @dataclass(eq=False)
-class MeshScene:
-    """All the parts of a map, in one local frame."""
+class Mesh:
+    """All the parts of a scene, in one metric frame; face ids numbered across parts."""
 
     parts: list[MeshPart]
-    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))  # float64, CRS offset
-    crs: str | None = None
-    label_names: dict[int, str] = field(default_factory=lambda: dict(SEMANTIC_LABELS))
-    source: list[str] = field(default_factory=list)  # files it was loaded from
 
     def __post_init__(self) -> None:
-        self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
         offset = 0
         for p in self.parts:
             p.face_offset = offset
@@ -91,7 +123,7 @@ class MeshScene:
 
     @cached_property
     def bounds(self) -> np.ndarray:
-        """(2, 3) local axis-aligned bounding box."""
+        """(2, 3) axis-aligned bounding box."""
         v = np.concatenate([p.vertices for p in self.parts])
         return np.stack([v.min(0), v.max(0)]).astype(np.float64)
 
@@ -111,3 +143,9 @@ class MeshScene:
         out = [p.face_labels if p.face_labels is not None else np.full(p.n_faces, -1, np.int32)
                for p in self.parts]
         return np.concatenate(out).astype(np.int32)
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(F, 3) float64 unit normal per global face id (zero for degenerate faces)."""
+        v, f = self.merged
+        return face_normals(v, f)[0]

@@ -46,13 +46,13 @@ import numpy as np
 
 from meshloc.datasets import Dataset
 from meshloc.errors import InputError, MeshlocError
-from meshloc.evaluation import Metrics, evaluate, funnel_summary, normalize_thresholds
-from meshloc.io_utils import write_json_atomic, write_text_atomic
-from meshloc.localize import LocalizationError, Localization, Localizer, LocalizerConfig, QueryPackage, read_query_image
+from meshloc.evaluation.metrics import Metrics, evaluate, funnel_summary, normalize_thresholds
+from meshloc.util.files import write_json_atomic, write_text_atomic
+from meshloc.localization.localizer import LocalizationError, Localization, Localizer, LocalizerConfig, QueryPackage, read_query_image
 from meshloc.localization.refine import BAD_INPUT
 from meshloc.localization.strategies import NEEDS_LFR, NEEDS_PRIOR, NEEDS_RETRIEVAL, STRATEGIES
-from meshloc.pose import Pose
-from meshloc.results import QueryResult, read_results, write_results
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult, read_results, write_results
 
 # The paper's thresholds (metres, degrees).
 PAPER_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.5, 2.0), (2.0, 5.0), (5.0, 10.0))
@@ -714,7 +714,7 @@ def _check_same_frame(m: Any, ds: Dataset) -> None:
 def _match_jpeg(loc: Localization) -> bytes | None:
     import cv2
 
-    from meshloc.viz import localization_image
+    from meshloc.evaluation.viz import localization_image
 
     img = localization_image(loc)
     if img.shape[1] > MATCH_IMAGE_WIDTH:
@@ -836,7 +836,7 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
                          dict(work.counts), dict(work.hits), images, command)
     write_tables(res)
     if report:
-        from meshloc.report import write_report
+        from meshloc.evaluation.report import write_report
 
         write_report(res, out_dir / "report.html")
     return res

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meshloc.pose import Pose
-from meshloc.results import QueryResult
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult
 
 # (metres, degrees); (0.5, 2), (2, 5), (5, 10) as in the paper, plus a finer (0.25, 2).
 DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 2.0), (2.0, 5.0), (5.0, 10.0))

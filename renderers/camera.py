@@ -1,17 +1,24 @@
-"""Camera models with COLMAP names and conventions.
+"""What a renderer needs to know about a camera and a pose: COLMAP camera models and their rays.
 
-Pixel coordinates follow COLMAP: the centre of the top-left pixel is (0.5, 0.5), so pixel
-(row i, col j) is sampled at (u, v) = (j + 0.5, i + 0.5). OpenCV functions use (0, 0) for
-that centre: convert with ``uv - 0.5`` (see :meth:`Camera.K_opencv`).
-
+:class:`CameraModel` is a COLMAP camera (model name, image size, parameters) with its
+projection and per-pixel rays. Pixel coordinates follow COLMAP: the centre of the top-left
+pixel is (0.5, 0.5), so pixel (row i, col j) is sampled at (u, v) = (j + 0.5, i + 0.5).
 Camera axes are OpenCV's: x right, y down, z forward. For EQUIRECTANGULAR the same axes
 hold: the centre column looks along +z, longitude grows to the right (towards +x) and the
 top row looks straight up (-y).
+
+Poses are world -> camera (``X_cam = R X_world + t``). A renderer accepts any object with
+``R`` (3x3) and ``t`` (3,) attributes, or a 4x4 / 3x4 matrix; :class:`Rigid` is the form it
+works with inside.
+
+Applications extend :class:`CameraModel` (meshloc's ``Camera`` adds parsing, scaling and
+OpenCV helpers), so the projection math exists once.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +38,7 @@ class CameraError(ValueError):
 
 
 @dataclass(frozen=True)
-class Camera:
+class CameraModel:
     """A COLMAP camera: model name, image size in pixels and the model's parameters."""
 
     model: str
@@ -55,37 +62,13 @@ class Camera:
         if not self.is_panorama and (self.fx <= 0 or self.fy <= 0):
             raise CameraError(f"focal length must be positive, got {self.params}")
 
-    # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_colmap(cls, text: str) -> "Camera":
-        """Parse ``"MODEL width height params..."`` (the part of a queries.txt line after the name)."""
-        tok = text.split()
-        if len(tok) < 3:
-            raise CameraError(f"expected 'MODEL width height params...', got {text!r}")
-        try:
-            w, h = int(tok[1]), int(tok[2])
-            params = tuple(float(x) for x in tok[3:])
-        except ValueError as e:
-            raise CameraError(f"bad number in camera {text!r}: {e}") from None
-        return cls(tok[0].upper(), w, h, params)
-
-    @classmethod
-    def pinhole(cls, width: int, height: int, fx: float, fy: float | None = None,
-                cx: float | None = None, cy: float | None = None) -> "Camera":
-        fy = fx if fy is None else fy
-        cx = width / 2 if cx is None else cx
-        cy = height / 2 if cy is None else cy
-        return cls("PINHOLE", width, height, (fx, fy, cx, cy))
-
-    @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Camera":
-        """A centred square-pixel pinhole with the given horizontal field of view."""
-        f = width / 2 / np.tan(np.radians(hfov_deg) / 2)
-        return cls.pinhole(width, height, f)
-
-    @classmethod
-    def equirectangular(cls, width: int, height: int | None = None) -> "Camera":
-        return cls("EQUIRECTANGULAR", width, width // 2 if height is None else height)
+    def of(cls, camera: Any) -> "CameraModel":
+        """``camera`` itself when it is a CameraModel, else one built from its model, width,
+        height and params attributes."""
+        if isinstance(camera, CameraModel):
+            return camera
+        return cls(str(camera.model), int(camera.width), int(camera.height), tuple(camera.params))
 
     def to_colmap(self) -> str:
         return " ".join([self.model, str(self.width), str(self.height)] + [repr(p) for p in self.params])
@@ -129,14 +112,6 @@ class Camera:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 
     @property
-    def K_opencv(self) -> np.ndarray:
-        """Intrinsics for OpenCV functions, whose top-left pixel centre is (0, 0)."""
-        K = self.K
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
-        return K
-
-    @property
     def dist_coeffs(self) -> np.ndarray:
         """OpenCV distortion vector (k1, k2, p1, p2)."""
         p = self._p()
@@ -147,38 +122,11 @@ class Camera:
     def has_distortion(self) -> bool:
         return not self.is_panorama and bool(np.any(self.dist_coeffs != 0))
 
-    @property
-    def hfov_deg(self) -> float:
-        if self.is_panorama:
-            return 360.0
-        return float(np.degrees(2 * np.arctan(self.width / 2 / self.fx)))
-
-    # ------------------------------------------------------------------ derived cameras
-    def scaled(self, width: int, height: int | None = None) -> "Camera":
-        """The same camera at another resolution (same field of view)."""
-        if height is None:
-            height = int(round(self.height * width / self.width))
-        sx, sy = width / self.width, height / self.height
-        if self.is_panorama:
-            return Camera(self.model, width, height)
-        p = self._p()
-        new = []
-        for name, val in p.items():
-            if name in ("fx", "cx"):
-                new.append(val * sx)
-            elif name in ("fy", "cy"):
-                new.append(val * sy)
-            elif name == "f":
-                new.append(val * (sx + sy) / 2)
-            else:
-                new.append(val)  # distortion acts on normalised coordinates
-        return Camera(self.model, width, height, tuple(new))
-
-    def pinhole_equivalent(self) -> "Camera":
-        """The PINHOLE camera with the same intrinsics and no distortion."""
+    def pinhole_equivalent(self) -> "CameraModel":
+        """The PINHOLE camera (of this class) with the same intrinsics and no distortion."""
         if self.is_panorama:
             raise CameraError("an EQUIRECTANGULAR camera has no pinhole equivalent")
-        return Camera("PINHOLE", self.width, self.height, (self.fx, self.fy, self.cx, self.cy))
+        return type(self)("PINHOLE", self.width, self.height, (self.fx, self.fy, self.cx, self.cy))
 
     # ------------------------------------------------------------------ distortion
     def distort(self, xy: np.ndarray) -> np.ndarray:
@@ -261,16 +209,42 @@ class Camera:
         """(H, W, 3) camera-frame ray per pixel centre (see :meth:`unproject`)."""
         return self.unproject(self.pixel_grid().reshape(-1, 2)).reshape(self.height, self.width, 3)
 
-    def undistort_image(self, image: np.ndarray, interpolation: int | None = None) -> tuple[np.ndarray, "Camera"]:
-        """Resample an image taken with this camera into its pinhole equivalent."""
-        import cv2
 
-        pin = self.pinhole_equivalent()
-        if not self.has_distortion:
-            return image, pin
-        rays = pin.rays().reshape(-1, 3)  # undistorted normalised coordinates
-        uv, _ = self.project(rays)
-        maps = (uv - 0.5).reshape(self.height, self.width, 2).astype(np.float32)
-        interp = cv2.INTER_LINEAR if interpolation is None else interpolation
-        out = cv2.remap(image, maps[..., 0], maps[..., 1], interp, borderMode=cv2.BORDER_CONSTANT)
-        return out, pin
+@dataclass(frozen=True, eq=False)
+class Rigid:
+    """A world -> camera rigid transform as the renderers use it (float64)."""
+
+    R: np.ndarray
+    t: np.ndarray
+
+    @classmethod
+    def of(cls, pose: Any) -> "Rigid":
+        """From an object with ``R`` and ``t`` attributes or a 4x4 / 3x4 matrix."""
+        if hasattr(pose, "R") and hasattr(pose, "t"):
+            R, t = pose.R, pose.t
+        else:
+            T = np.asarray(pose, dtype=np.float64)
+            if T.shape not in ((4, 4), (3, 4)):
+                raise ValueError(f"a pose is an object with R and t or a 4x4 / 3x4 matrix, got shape {T.shape}")
+            R, t = T[:3, :3], T[:3, 3]
+        return cls(np.asarray(R, np.float64).reshape(3, 3), np.asarray(t, np.float64).reshape(3))
+
+    @property
+    def center(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    @property
+    def matrix(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+    def transform(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) -> camera frame."""
+        return np.asarray(points, dtype=np.float64) @ self.R.T + self.t
+
+    def inverse_matrix(self) -> np.ndarray:
+        """4x4 camera -> world."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R.T, self.center
+        return T

@@ -1,7 +1,7 @@
 """A generated street driven twice: the database forward, the queries backward.
 
 The scene is a straight street along +y (x in [-width/2, width/2]) between two rows of
-textured boxes (:mod:`meshloc.examples`) of random length, depth, height and gaps, on a
+textured boxes (:mod:`meshloc.synth.primitives`) of random length, depth, height and gaps, on a
 textured ground. Two versions share the geometry:
 
 - the *map* scene: textures downsampled, blurred and colour-shifted (what a photogrammetric
@@ -22,10 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.examples import noise_texture, textured_box, textured_quad
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.camera import Camera
+from meshloc.synth.primitives import noise_texture, textured_box, textured_quad
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshPart, MeshScene
 
 
 @dataclass(frozen=True)

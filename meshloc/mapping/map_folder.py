@@ -28,10 +28,10 @@ import numpy as np
 from meshloc.errors import InputError
 
 if TYPE_CHECKING:
-    from meshloc.camera import Camera
-    from meshloc.geo import GeoFrame
-    from meshloc.pose import Pose
-    from meshloc.scene import MeshScene
+    from meshloc.geometry.camera import Camera
+    from meshloc.geometry.geo import GeoFrame
+    from meshloc.geometry.pose import Pose
+    from meshloc.geometry.scene import MeshScene
 
 FORMAT = "meshloc-map"
 FORMAT_VERSION = 1
@@ -125,13 +125,13 @@ class MapFolder:
 
     @property
     def camera(self) -> "Camera":
-        from meshloc.camera import Camera
+        from meshloc.geometry.camera import Camera
 
         return Camera.from_colmap(self.manifest["camera"])
 
     @property
     def frame(self) -> "GeoFrame":
-        from meshloc.geo import GeoFrame
+        from meshloc.geometry.geo import GeoFrame
 
         return GeoFrame(self.manifest["crs"], np.asarray(self.manifest["origin"], np.float64))
 
@@ -141,7 +141,7 @@ class MapFolder:
         return self.views[["x", "y", "z"]].to_numpy(np.float64)
 
     def view_pose(self, i: int) -> "Pose":
-        from meshloc.pose import Pose
+        from meshloc.geometry.pose import Pose
 
         r = self.views.iloc[int(i)]
         return Pose.from_yaw_pitch(np.array([r["x"], r["y"], r["z"]], np.float64), float(r["yaw"]),
@@ -206,7 +206,7 @@ class MapFolder:
         p = self.root / RENDERS_DIR / render_name(i)
         if not p.is_file():
             return None
-        from meshloc.images import read_rgb
+        from meshloc.util.images import read_rgb
 
         return read_rgb(p)
 

@@ -18,8 +18,8 @@ from enum import IntEnum
 
 import numpy as np
 
-from .camera import Camera
-from .pose import Pose
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
 
 
 class LiftReason(IntEnum):

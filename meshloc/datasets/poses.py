@@ -5,7 +5,7 @@ DATASET.md. Names are image paths relative to ``queries/``: they may contain ``/
 whitespace. Lines starting with ``#`` and blank lines are ignored.
 
 The small parsing helpers here (:func:`data_lines`, :func:`parse_number`) are shared with
-:mod:`meshloc.datasets.folder` so that every text file of a dataset reports errors the same
+:mod:`meshloc.datasets.dataset` so that every text file of a dataset reports errors the same
 way: ``path:line: problem``.
 """
 
@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.io_utils import write_text_atomic
-from meshloc.pose import Pose, PoseError
+from meshloc.util.files import write_text_atomic
+from meshloc.geometry.pose import Pose, PoseError
 
 # A quaternion read from a file must be unit up to this tolerance; a larger deviation means
 # the file is not what it claims (e.g. columns shifted), so we refuse instead of normalising.

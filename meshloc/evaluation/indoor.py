@@ -3,7 +3,7 @@
 For each of ``folds`` random folds of the panoramas:
 
 1. texture the floor's mesh from the panoramas of the *other* folds
-   (:func:`meshloc.colorize.colorize` with ``exclude`` = this fold; surfaces no other
+   (:func:`meshloc.meshes.colorize.colorize` with ``exclude`` = this fold; surfaces no other
    panorama sees keep their label colour), or keep the label colours (``texture="labels"``);
 2. build the panorama database of the textured mesh (:func:`~.database.build_database`);
 3. cut ``crops`` perspective crops out of every panorama of the fold: random yaw, pitch and
@@ -17,7 +17,7 @@ its room is textured only by what other panoramas see through doors and openings
 method works mostly from the layout.
 
 The report has, per stage ("retrieval", "rerank", "refine") and per subset ("all",
-"textured", "untextured"), :meth:`meshloc.evaluation.Metrics.to_json` (the outdoor
+"textured", "untextured"), :meth:`meshloc.evaluation.metrics.Metrics.to_json` (the outdoor
 ``evaluate`` keys) for :data:`THRESHOLDS`, plus ``errors`` (min / max / mean / median
 translation in cm and rotation in degrees, over the queries with a pose), ``by_ambiguity``
 and ``by_margin`` (the same per tertile of A(v) and of cos(v) - A(v)) and ``qps`` (queries per second of the cumulative pipeline).
@@ -36,18 +36,18 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
-from meshloc.evaluation import evaluate
-from meshloc.images import read_rgb  # also imported from here by meshloc.panoramic and benchmarks
+from meshloc.geometry.camera import Camera
+from meshloc.evaluation.metrics import evaluate
+from meshloc.util.images import read_rgb  # also imported from here by meshloc.panoramic and benchmarks
 from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
 from meshloc.indoor.localize import STAGES, IndoorLocalizer, IndoorResult, LocalizeConfig
-from meshloc.pose import Pose
+from meshloc.geometry.pose import Pose
 
 # (metres, degrees): 10 cm / 50 cm / 1 m, each with 5 deg, 10 deg and no rotation bound (180).
 THRESHOLDS: tuple[tuple[float, float], ...] = tuple((m, d) for m in (0.1, 0.5, 1.0) for d in (5.0, 10.0, 180.0))
 SUBSETS = ("all", "textured", "untextured")
 TEXTURES = ("colorize", "labels")
-QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.panoramic.indoor.run_panorama_eval
+QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.evaluation.panoramas.run_panorama_eval
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 PER_QUERY_CSV = "per_query.csv"
@@ -155,9 +155,9 @@ def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str]
     if config.texture == "labels":
         return scene, "label colours (texture=labels)", {}
     try:
-        from meshloc.colorize import colorize
+        from meshloc.meshes.colorize import colorize
     except ImportError as e:  # the colorize module is optional here
-        return scene, f"label colours (meshloc.colorize unavailable: {e})", {}
+        return scene, f"label colours (meshloc.meshes.colorize unavailable: {e})", {}
     srcs = []
     for p in panos:
         img = images[p.name]
@@ -367,12 +367,12 @@ def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: EvalConfig = 
                     floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
     """The whole protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
     if config.queries == "panoramas":  # the tour's real panoramas as queries: the panoramic pipeline
-        from meshloc.panoramic.indoor import run_panorama_eval
+        from meshloc.evaluation.panoramas import run_panorama_eval
 
         return run_panorama_eval(tour_dir, out, config, floor_id=floor_id, log=log)
     import renderers
     from meshloc.datasets.zind import load_zind_tour
-    from meshloc.io_utils import write_json_atomic, write_text_atomic
+    from meshloc.util.files import write_json_atomic, write_text_atomic
 
     t_start = time.perf_counter()
     floors = load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None)

@@ -43,22 +43,22 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-from meshloc.pose import Pose
-from meshloc.roads import RoadNetwork
+from meshloc.geometry.pose import Pose
+from meshloc.mapping.roads import RoadNetwork
 
 if TYPE_CHECKING:
-    from meshloc.geo import GeoFrame
-    from meshloc.scene import MeshScene
+    from meshloc.geometry.geo import GeoFrame
+    from meshloc.geometry.scene import MeshScene
 
 DROP_REASONS = ("no_ground", "inside_geometry")
-_KEY_DECIMALS = 3  # ends closer than 1 mm are one point (same rule as meshloc.roads)
+_KEY_DECIMALS = 3  # ends closer than 1 mm are one point (same rule as meshloc.mapping.roads)
 _LAYER_STEP = 0.01  # m: re-cast below a hit from this far under it; surfaces closer merge
 _Z_ABOVE_TOP = 10.0  # m above the mesh top where the downward rays start
 
 
 @runtime_checkable
 class RayCasterLike(Protocol):
-    """What :class:`renderers.embree_backend.RayCaster` provides."""
+    """What :class:`renderers.raycast.RayCaster` provides."""
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3), (N, 3) -> distance (N,) with inf for a miss, face id (N,) (-1 for a miss)."""
@@ -76,7 +76,7 @@ class Viewpoint:
     x: float
     y: float
     z: float  # camera centre height (ground + camera height)
-    yaw_deg: float  # grid azimuth, clockwise from +y (meshloc.pose)
+    yaw_deg: float  # grid azimuth, clockwise from +y (meshloc.geometry.pose)
     pitch_deg: float  # elevation, positive up
     source: str  # "road" or "grid"
     road_id: int = -1  # index of the RoadNetwork segment, -1 when not from a road
@@ -237,21 +237,13 @@ def make_viewpoints(
     return views, stats
 
 
-def _face_normal_z(scene: MeshScene) -> np.ndarray:
-    v, f = scene.merged
-    v = v.astype(np.float64)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    norm = np.linalg.norm(n, axis=1)
-    return np.where(norm > 0, n[:, 2] / np.where(norm > 0, norm, 1), 0.0)
-
-
 def _ground_by_rays(xy, caster, scene, z_top, height, clearance, backface_check, max_layers) -> DropStats:
     n = len(xy)
     if z_top is None:
         if scene is None:
             raise ValueError("make_viewpoints: pass scene (or z_top) to know where the downward rays start")
         z_top = float(scene.bounds[1, 2]) + _Z_ABOVE_TOP
-    nz = _face_normal_z(scene) if scene is not None else None
+    nz = scene.normals[:, 2] if scene is not None else None
     down = np.tile([0.0, 0.0, -1.0], (n, 1))
 
     ground = np.full(n, np.nan)
@@ -328,7 +320,7 @@ def plot_plan(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from meshloc.io_utils import atomic_path
+    from meshloc.util.files import atomic_path
 
     fig = Figure(figsize=(9, 9), dpi=110)
     FigureCanvasAgg(fig)

@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from meshloc.camera import MODELS, Camera, CameraError
+from meshloc.geometry.camera import MODELS, Camera, CameraError
 from meshloc.errors import InputError
-from meshloc.geo import GeoError, GeoFrame
-from meshloc.io_utils import atomic_path, write_json_atomic, write_text_atomic
-from meshloc.pose import Pose
-from meshloc.poses_io import data_lines, parse_number, read_poses, write_poses
+from meshloc.geometry.geo import GeoError, GeoFrame
+from meshloc.util.files import atomic_path, write_json_atomic, write_text_atomic
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.poses import data_lines, parse_number, read_poses, write_poses
 
 DATASET_JSON = "dataset.json"
 QUERIES_TXT = "queries.txt"
@@ -152,7 +152,7 @@ class Prior:
     Georeferenced maps give ``lat``/``lon`` (WGS84 degrees) and ``alt`` (the map's vertical
     reference); maps with ``crs: null`` give ``x``/``y``/``z`` in the local frame instead.
     ``local_xyz`` is the position in the local frame either way (z is NaN when no height was
-    given) and ``local_yaw_deg`` the heading as a grid azimuth (see :mod:`meshloc.pose`).
+    given) and ``local_yaw_deg`` the heading as a grid azimuth (see :mod:`meshloc.geometry.pose`).
     """
 
     name: str
@@ -253,8 +253,8 @@ class Dataset:
     # ------------------------------------------------------------------ validation
     def validate(self) -> list[str]:
         """Problems that the text files alone do not show, one line each (empty when valid)."""
-        from meshloc.images import image_size
-        from meshloc.mesh import MESH_EXTENSIONS, mesh_files
+        from meshloc.util.images import image_size
+        from meshloc.meshes.io import MESH_EXTENSIONS, mesh_files
 
         problems: list[str] = []
         if not self.queries:

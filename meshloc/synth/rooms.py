@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from meshloc.indoor.database import RoomRegion
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.scene import MeshPart, MeshScene
 
 FLOOR, CEILING, WALL, OBJECT = 0, 1, 2, 6
 

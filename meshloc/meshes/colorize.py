@@ -34,18 +34,19 @@ from pathlib import Path
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
-from meshloc.images import read_rgb  # noqa: F401 - re-exported (callers use colorize.read_rgb)
-from meshloc.pose import Pose
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.pose import Pose
+from meshloc.geometry.scene import MeshPart, MeshScene
+from meshloc.util.images import read_rgb
+from renderers.mesh import FALLBACK_GREY, face_normals
+from renderers.sampling import bilinear
 
 MODES = ("texture", "vertex")
 BLENDS = ("best", "weighted")
 UNCOVERED = ("original", "grey")
 
 GREY = (128, 128, 128)
-FALLBACK_RGB = (180, 180, 180)  # what the renderers show for a part without appearance
 ATLAS_PADDING = 2  # texels of gutter around every chart: bilinear lookups never reach a neighbour
 MAX_ATLAS_SIZE = 16384  # texels per side; GL implementations refuse larger textures
 PLANAR_COS = math.cos(math.radians(1.0))  # faces this close in normal (and touching) share a chart
@@ -147,63 +148,11 @@ def _pyramid(img: np.ndarray, min_size: int = 8) -> list[np.ndarray]:
     return levels
 
 
-def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool, wrap_y: bool = False) -> np.ndarray:
-    """(N, 3) float32 at OpenCV pixel coordinates (x, y) (centre of the top-left pixel = (0, 0))."""
-    H, W = img.shape[:2]
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[:, None].astype(np.float32), (y - y0)[:, None].astype(np.float32)
-    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    if wrap_x:  # equirectangular: column W-1 neighbours column 0
-        xa, xb = x0 % W, (x0 + 1) % W
-    else:
-        xa, xb = np.clip(x0, 0, W - 1), np.clip(x0 + 1, 0, W - 1)
-    if wrap_y:
-        ya, yb = y0 % H, (y0 + 1) % H
-    else:
-        ya, yb = np.clip(y0, 0, H - 1), np.clip(y0 + 1, 0, H - 1)
-    top = img[ya, xa].astype(np.float32) * (1 - fx) + img[ya, xb].astype(np.float32) * fx
-    bot = img[yb, xa].astype(np.float32) * (1 - fx) + img[yb, xb].astype(np.float32) * fx
-    return top * (1 - fy) + bot * fy
-
-
 def focal_px(camera: Camera) -> float:
     """Pixels per radian near the image centre (panoramas: along the equator)."""
     if camera.is_panorama:
         return camera.width / (2 * math.pi)
     return 0.5 * (camera.fx + camera.fy)
-
-
-# ---------------------------------------------------------------------------- appearance
-def appearance_at(part: MeshPart, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
-    """(N, 3) uint8 colour of ``part`` at barycentric weights ``bary`` (N, 3) of local faces ``face``.
-
-    Same precedence as the renderers: texture, vertex colours, face colours, grey.
-    """
-    face = np.asarray(face, dtype=np.int64)
-    if len(face) == 0:
-        return np.zeros((0, 3), np.uint8)
-    tri = part.faces[face]
-    if part.texture is not None and part.uv is not None:
-        uv = np.einsum("nk,nkc->nc", bary, part.uv[tri].astype(np.float64))
-        tex = np.asarray(part.texture)[..., :3]
-        H, W = tex.shape[:2]
-        x = uv[:, 0] * W - 0.5
-        y = (1.0 - uv[:, 1]) * H - 0.5  # row 0 is the top (v = 1); textures repeat
-        rgb = _bilinear(tex, x, y, wrap_x=True, wrap_y=True)  # repeat wrap, as the renderers sample
-        return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
-    if part.colors is not None:
-        col = np.einsum("nk,nkc->nc", bary, part.colors[tri, :3].astype(np.float64))
-        return np.clip(np.rint(col), 0, 255).astype(np.uint8)
-    if part.face_colors is not None:
-        return np.asarray(part.face_colors[face, :3], np.uint8)
-    return np.tile(np.array(FALLBACK_RGB, np.uint8), (len(face), 1))
-
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (zero for degenerate faces) and areas, float64."""
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    ln = np.linalg.norm(n, axis=1)
-    return n / np.where(ln > 0, ln, 1)[:, None], 0.5 * ln
 
 
 # ---------------------------------------------------------------------------- atlas
@@ -270,7 +219,7 @@ def planar_charts(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     F = len(f)
     if F == 0:
         return np.zeros(0, np.int64)
-    n, area = _face_normals(v, f)
+    n, area = face_normals(v, f)
     weld = _weld(v)
     # (welded vertex, face) incidences sorted by vertex, then by a coarse normal key, so that
     # coplanar faces around a vertex sit next to each other and consecutive pairs suffice
@@ -302,7 +251,7 @@ def planar_charts(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def _chart_frames(v: np.ndarray, f: np.ndarray, chart: np.ndarray, n_charts: int) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal in-plane axes (C, 2, 3) per chart: walls get a horizontal first axis (textures
     read upright), floors and ceilings world x, single faces their longest edge."""
-    n, area = _face_normals(v, f)
+    n, area = face_normals(v, f)
     mean = np.zeros((n_charts, 3))
     np.add.at(mean, chart, n * area[:, None])
     ln = np.linalg.norm(mean, axis=1)
@@ -367,7 +316,7 @@ def build_atlas(part: MeshPart, texel_size_m: float, padding: int = ATLAS_PADDIN
     assigned to faces by casting one ray per texel at the flattened layout (Embree), which
     also gives the barycentric weights that place the texel on the 3D surface.
     """
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     if texel_size_m <= 0:
         raise ValueError(f"texel size must be positive, got {texel_size_m}")
@@ -376,7 +325,7 @@ def build_atlas(part: MeshPart, texel_size_m: float, padding: int = ATLAS_PADDIN
     chart = planar_charts(v, f)
     # faces left alone (curved or rough surfaces) are paired across an edge: half the charts
     counts = np.bincount(chart, minlength=int(chart.max()) + 1 if len(chart) else 0)
-    _, area = _face_normals(v, f)
+    _, area = face_normals(v, f)
     f1, f2, k1 = pair_faces(v, f, np.flatnonzero((counts[chart] == 1) & (area > 0)))
     chart[f2] = chart[f1]
     _, chart = np.unique(chart, return_inverse=True)
@@ -466,7 +415,7 @@ def subdivide_part(part: MeshPart, max_edge_m: float) -> tuple[MeshPart, np.ndar
     corner_face = np.repeat(src, 3)
     corner_vert = nf.reshape(-1)
     bary = _barycentric(v[f[corner_face]], nv[corner_vert])
-    col = appearance_at(part, corner_face, bary)
+    col = part.colour_at(corner_face, bary)
     colors = np.zeros((len(nv), 3), np.uint8)
     colors[corner_vert] = col
     labels = None if part.face_labels is None else part.face_labels[src]
@@ -566,7 +515,7 @@ def _gather(caster, samples: _Samples, src: SourceImage, image: np.ndarray, inde
             m = level == L
             img = pyr[L]
             sx, sy = img.shape[1] / cam.width, img.shape[0] / cam.height
-            rgb[m] = _bilinear(img, uv[idx[m], 0] * sx - 0.5, uv[idx[m], 1] * sy - 0.5, wrap_x=cam.is_panorama)
+            rgb[m] = bilinear(img, uv[idx[m], 0] * sx - 0.5, uv[idx[m], 1] * sy - 0.5, wrap_x=cam.is_panorama)
         acc.add(idx + s, w, rgb, index)
     return t_cast
 
@@ -611,7 +560,7 @@ def colorize(scene: MeshScene, images: Sequence[SourceImage | tuple], *, mode: s
                          + (f" (+{len(unknown) - 5} more)" if len(unknown) > 5 else ""))
     used = [s for s in sources if s.name not in exclude]
 
-    from renderers.embree_backend import RayCaster
+    from renderers.raycast import RayCaster
 
     t_start = time.perf_counter()
     seconds: dict[str, float] = {}
@@ -628,8 +577,8 @@ def colorize(scene: MeshScene, images: Sequence[SourceImage | tuple], *, mode: s
             bary = atlas.texel_bary
             v = part.vertices.astype(np.float64)
             pts = np.einsum("nk,nkc->nc", bary, v[part.faces[face]])
-            fn, _ = _face_normals(v, part.faces.astype(np.int64))
-            smp = _Samples(pts, fn[face], np.full(len(face), texel_size_m), appearance_at(part, face, bary))
+            fn, _ = face_normals(v, part.faces.astype(np.int64))
+            smp = _Samples(pts, fn[face], np.full(len(face), texel_size_m), part.colour_at(face, bary))
             per_part.append((part, atlas, sel, face))
         else:
             vp = part if max_edge_m is None else subdivide_part(part, max_edge_m)[0]
@@ -685,7 +634,7 @@ def colorize(scene: MeshScene, images: Sequence[SourceImage | tuple], *, mode: s
         c, cov, bsrc = rgb[start:start + m], covered[start:start + m], acc.best_src[start:start + m]
         start += m
         v = part.vertices.astype(np.float64)
-        _, area = _face_normals(v, part.faces.astype(np.int64))
+        _, area = face_normals(v, part.faces.astype(np.int64))
         if mode == "texture":
             W, H = atlas.size
             tex = np.zeros((H, W, 3), np.uint8)
@@ -728,12 +677,12 @@ def colorize(scene: MeshScene, images: Sequence[SourceImage | tuple], *, mode: s
 def vertex_appearance(part: MeshPart) -> np.ndarray:
     """(V, 3) uint8 the part's own colour at each vertex (a vertex shared by faces of different
     colours takes one of them; unreferenced vertices get the renderers' grey)."""
-    out = np.tile(np.array(FALLBACK_RGB, np.uint8), (len(part.vertices), 1))
+    out = np.full((len(part.vertices), 3), FALLBACK_GREY, np.uint8)
     if part.n_faces == 0:
         return out
     face = np.repeat(np.arange(part.n_faces), 3)
     bary = np.tile(np.eye(3), (part.n_faces, 1))
-    out[part.faces.reshape(-1)] = appearance_at(part, face, bary)
+    out[part.faces.reshape(-1)] = part.colour_at(face, bary)
     return out
 
 

@@ -33,7 +33,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.datasets import Dataset, Prior
 from meshloc.errors import InputError, MeshlocError
 from meshloc.features import Features
@@ -44,8 +44,8 @@ from meshloc.localization.strategies import (
     NEEDS_GT, NEEDS_LFR, NEEDS_PRIOR, NEEDS_RETRIEVAL, STRATEGIES, LfrScore, best_lfr, lfr_scores,
     snn_candidates, snn_rerank, views_near,
 )
-from meshloc.pose import Pose
-from meshloc.results import QueryResult, write_results
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult, write_results
 
 FUNNEL_DISTANCES_M = (10, 25)
 FUNNEL_YAW_TOL_DEG = 45.0
@@ -152,7 +152,7 @@ class QueryPackage:
 def read_query_image(path: str | Path) -> np.ndarray:
     """RGB uint8 image in its stored layout (EXIF rotation ignored, as dataset validation reads
     sizes); InputError naming the file when it is missing or unreadable."""
-    from meshloc.images import read_rgb
+    from meshloc.util.images import read_rgb
 
     path = Path(path)
     if not path.is_file():
@@ -361,7 +361,7 @@ class Localizer:
             n_ok += res.status == "ok"
             bar.set_postfix(ok=f"{n_ok}/{len(results)}")
             if viz and loc is not None:
-                from meshloc.viz import save_localization_image
+                from meshloc.evaluation.viz import save_localization_image
 
                 save_localization_image(out_dir / VIZ_DIR / viz_file_name(query.name), loc)
         write_results(out_dir, results)
@@ -499,7 +499,7 @@ class Localizer:
         return QueryResult(q.name, "ok", pose=pose, **kw)
 
     def _write_run(self, out_dir: Path, dataset: Path, results: Sequence[QueryResult]) -> None:
-        from meshloc.io_utils import write_json_atomic
+        from meshloc.util.files import write_json_atomic
 
         reasons: dict[str, int] = {}
         for r in results:

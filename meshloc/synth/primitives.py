@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from meshloc.scene import MeshPart, MeshScene
+from meshloc.geometry.scene import MeshPart, MeshScene
 
 
 def noise_texture(rng: np.random.Generator, size: tuple[int, int] = (256, 256), octaves: int = 4,

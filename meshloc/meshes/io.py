@@ -1,4 +1,4 @@
-"""Mesh files <-> :class:`~meshloc.scene.MeshScene`: PLY, OBJ+MTL, GLB/GLTF, folders of tiles.
+"""Mesh files <-> :class:`~meshloc.geometry.scene.MeshScene`: PLY, OBJ+MTL, GLB/GLTF, folders of tiles.
 
 Loading keeps every coordinate in float64 until the shift to the local frame
 (``local = crs - origin``) and only then converts to float32, so a map stored at 10^6 m CRS
@@ -33,8 +33,8 @@ from typing import Iterable
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.io_utils import atomic_path
-from meshloc.scene import SEMANTIC_LABELS, MeshPart, MeshScene
+from meshloc.util.files import atomic_path
+from meshloc.geometry.scene import SEMANTIC_LABELS, MeshPart, MeshScene
 
 MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf")
 CRS_COORD_THRESHOLD = 1e5  # |coordinate| above this (metres) means "CRS coordinates, not local"
@@ -140,7 +140,7 @@ def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | Non
 
 def load_dataset_scene(dataset_dir: PathLike) -> MeshScene:
     """The map of a DATASET.md folder: ``mesh`` files (local coordinates), ``crs``, ``origin``."""
-    from meshloc.geo import GeoFrame
+    from meshloc.geometry.geo import GeoFrame
 
     dataset_dir = Path(dataset_dir)
     jpath = dataset_dir / "dataset.json"

@@ -1,11 +1,11 @@
 """The indoor fold protocol with the tour's real panoramas themselves as queries.
 
 ``meshloc indoor eval --queries panoramas`` (:func:`run_panorama_eval`): for each fold of
-the panoramas (:func:`meshloc.indoor.evaluate.fold_split`, the same seeded folds as the
+the panoramas (:func:`meshloc.evaluation.indoor.fold_split`, the same seeded folds as the
 perspective protocol),
 
 1. texture the floor's mesh from the panoramas of the other folds
-   (:func:`meshloc.indoor.evaluate.texture_scene`);
+   (:func:`meshloc.evaluation.indoor.texture_scene`);
 2. render database panoramas (RGB + ray-distance depth) on the room grid
    (:func:`meshloc.indoor.database.grid_points`, ``spacing``) and describe them
    (:mod:`meshloc.panoramic.coarse`);
@@ -32,15 +32,15 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.camera import Camera
+from meshloc.geometry.camera import Camera
 from meshloc.localization.refine import RefineConfig
 from meshloc.panoramic.coarse import PanoramaDatabase, StripSpec, create_panorama_descriptor
 from meshloc.panoramic.faces import yaw_rotation
 from meshloc.panoramic.fine import FaceReranker, FineConfig
 from meshloc.panoramic.pose import PanoramicLocalizer, PanoramicResult
 from meshloc.panoramic.recall import RECALL_NS, compare, positives_by_distance, recall_json
-from meshloc.pose import Pose
-from meshloc.results import QueryResult
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.results import QueryResult
 
 STAGES = ("retrieval", "rerank", "refine")
 SUBSETS = ("all", "textured", "untextured")
@@ -107,7 +107,7 @@ def evaluate_folds(floor, images: dict[str, np.ndarray], config, pcfg: PanoramaE
                    log: Callable[[str], None] = lambda s: None) -> tuple[list[PanoramaRecord], list[dict], set[str]]:
     """Run the folds on a loaded floor (``floor.panos``: name, pose, room_id; ``floor.scene``;
     ``floor.rooms``) with ``images`` by panorama name. ``config`` is the indoor
-    :class:`~meshloc.indoor.evaluate.EvalConfig` (folds, seed, texture)."""
+    :class:`~meshloc.evaluation.indoor.EvalConfig` (folds, seed, texture)."""
     with _torch_threads(pcfg.torch_threads):
         return _evaluate_folds(floor, images, config, pcfg, log)
 
@@ -130,7 +130,7 @@ def _torch_threads(n: int | None):
 def _evaluate_folds(floor, images, config, pcfg: PanoramaEvalConfig, log) -> tuple[list, list, set]:
     import renderers
     from meshloc.indoor.database import camera_height_from_poses, grid_points, regions_from_zind
-    from meshloc.indoor.evaluate import fold_split, texture_scene
+    from meshloc.evaluation.indoor import fold_split, texture_scene
 
     names = [p.name for p in floor.panos]
     by_name = {p.name: p for p in floor.panos}
@@ -178,7 +178,7 @@ def _evaluate_folds(floor, images, config, pcfg: PanoramaEvalConfig, log) -> tup
 
 
 def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig) -> dict:
-    from meshloc.indoor.evaluate import _stage_block
+    from meshloc.evaluation.indoor import _stage_block
 
     stage_keys = {"retrieval": ("describe", "coarse"), "rerank": ("describe", "coarse", "fine"),
                   "refine": ("describe", "coarse", "fine", "pose")}
@@ -208,8 +208,8 @@ def run_panorama_eval(tour_dir: str | Path, out: str | Path, config, pcfg: Panor
                       *, floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
     """``meshloc indoor eval --queries panoramas``: report.json / report.md / per_query.csv in ``out``."""
     from meshloc.datasets.zind import load_zind_tour
-    from meshloc.indoor.evaluate import PER_QUERY_CSV, REPORT_JSON, REPORT_MD, THRESHOLDS, read_rgb
-    from meshloc.io_utils import write_json_atomic, write_text_atomic
+    from meshloc.evaluation.indoor import PER_QUERY_CSV, REPORT_JSON, REPORT_MD, THRESHOLDS, read_rgb
+    from meshloc.util.files import write_json_atomic, write_text_atomic
 
     t_start = time.perf_counter()
     floors = load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None)
@@ -242,7 +242,7 @@ def run_panorama_eval(tour_dir: str | Path, out: str | Path, config, pcfg: Panor
 
 
 def markdown(report: dict) -> str:
-    from meshloc.indoor.evaluate import THRESHOLDS
+    from meshloc.evaluation.indoor import THRESHOLDS
 
     ths = [tuple(t) for t in THRESHOLDS]
     lines = [f"# Indoor evaluation with panorama queries: {report['tour']}", "",

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from meshloc.io_utils import atomic_path
+from meshloc.util.files import atomic_path
 
 if TYPE_CHECKING:
-    from meshloc.localize import Localization
+    from meshloc.localization.localizer import Localization
 
 GREEN = (40, 220, 60)
 RED = (230, 40, 40)

@@ -1,6 +1,6 @@
 """Learned place-recognition descriptors: CosPlace, EigenPlaces, NetVLAD, MegaLoc.
 
-The architectures are defined here (backbones in :mod:`meshloc.retrieval.backbones`); the
+The architectures are defined here (backbones in :mod:`meshloc.retrieval.nets.backbones`); the
 weights come from ``checkpoint=PATH`` (a state dict, optionally wrapped as
 ``{"state_dict": ...}``; ``module.`` prefixes and the authors' key layouts are remapped), or,
 only with ``allow_network=True``, from the authors' torch.hub entry points. Nothing is
@@ -48,7 +48,7 @@ class NetworkDescriptor(GlobalDescriptor):
         self.checkpoint = None if checkpoint is None else str(Path(checkpoint).expanduser().resolve())
         self.allow_network = bool(allow_network)
         self.arch = arch
-        from meshloc._torch import module_fingerprint, resolve_device
+        from meshloc.util.torch_helpers import module_fingerprint, resolve_device
 
         self._device = resolve_device(self.device, RetrievalError, self.name)
         self.net = self._load().eval().to(self._device)
@@ -87,7 +87,7 @@ class NetworkDescriptor(GlobalDescriptor):
         return self._fingerprint
 
     def _load(self):
-        from meshloc._torch import load_strict, read_state_dict, remap_keys
+        from meshloc.util.torch_helpers import load_strict, read_state_dict, remap_keys
 
         model = self.network(**self.arch)
         if self.checkpoint is not None:
@@ -106,7 +106,7 @@ class NetworkDescriptor(GlobalDescriptor):
         the two definitions are checked against each other."""
         import torch
 
-        from meshloc._torch import load_strict, remap_keys
+        from meshloc.util.torch_helpers import load_strict, remap_keys
 
         if self.hub is None:
             raise RetrievalError(f"{self.name}: has no torch.hub source; pass checkpoint=PATH")
@@ -123,7 +123,7 @@ class NetworkDescriptor(GlobalDescriptor):
     def _describe_batch(self, images: np.ndarray) -> np.ndarray:
         import torch
 
-        from meshloc._torch import IMAGENET_MEAN, IMAGENET_STD, batch_tensor
+        from meshloc.util.torch_helpers import IMAGENET_MEAN, IMAGENET_STD, batch_tensor
 
         with torch.inference_mode():
             x = batch_tensor(images, self._device, IMAGENET_MEAN, IMAGENET_STD)
@@ -138,7 +138,7 @@ HUB_BACKBONES = {"resnet18": "ResNet18", "resnet50": "ResNet50", "resnet101": "R
 def _geoloc_net(backbone: str, fc_output_dim: int):
     import torch.nn as nn
 
-    from meshloc.retrieval import backbones as bb
+    from meshloc.retrieval.nets import backbones as bb
 
     class GeoLocalizationNet(nn.Module):
         """Trunk -> L2 -> GeM -> flatten -> FC -> L2 (CosPlace / EigenPlaces)."""
@@ -180,7 +180,7 @@ class CosPlace(NetworkDescriptor):
         return _geoloc_net(str(backbone).lower(), int(fc_output_dim))
 
     def _rewrites(self) -> list[Rewrite]:
-        from meshloc.retrieval.backbones import RESNET_CHILD_NAMES
+        from meshloc.retrieval.nets.backbones import RESNET_CHILD_NAMES
 
         if self.arch["backbone"] == "vgg16":
             return [(r"^backbone\.features\.", "backbone.")]
@@ -209,7 +209,7 @@ def _netvlad_net(clusters: int, whiten_dim: int | None, conv_bias: bool):
     import torch.nn as nn
     import torch.nn.functional as F
 
-    from meshloc.retrieval import backbones as bb
+    from meshloc.retrieval.nets import backbones as bb
 
     class NetVLADNet(nn.Module):
         def __init__(self) -> None:
@@ -256,7 +256,7 @@ class NetVLAD(NetworkDescriptor):
 def _megaloc_net(backbone: str, depth: int | None, clusters: int, cluster_dim: int, token_dim: int):
     import torch.nn as nn
 
-    from meshloc.retrieval import backbones as bb
+    from meshloc.retrieval.nets import backbones as bb
 
     class MegaLocNet(nn.Module):
         def __init__(self) -> None:

@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.io_utils import atomic_path
-from meshloc.pose import Pose
-from meshloc.poses_io import data_lines, format_pose, parse_number, parse_pose, read_poses
+from meshloc.util.files import atomic_path
+from meshloc.geometry.pose import Pose
+from meshloc.datasets.poses import data_lines, format_pose, parse_number, parse_pose, read_poses
 
 POSES_FILE = "poses.txt"
 RESULTS_FILE = "results.csv"
@@ -250,7 +250,7 @@ def _parse_int(text: str, col: str, path: Path, line: int) -> int:
 
 
 def _parse_float(text: str, col: str, path: Path, line: int) -> float:
-    """:func:`~meshloc.poses_io.parse_number`, its message led by the column ("column x: ...")."""
+    """:func:`~meshloc.datasets.poses.parse_number`, its message led by the column ("column x: ...")."""
     try:
         return parse_number(text, None, path, line)
     except InputError as e:
