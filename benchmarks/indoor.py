@@ -27,11 +27,11 @@ sys.path.insert(0, str(ROOT))
 
 import renderers  # noqa: E402
 from meshloc.geometry.camera import Camera  # noqa: E402
-from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, \
-    regions_from_zind  # noqa: E402
-from meshloc.evaluation.indoor import EvalConfig, fold_split, make_crops, read_rgb, texture_scene  # noqa: E402
-from meshloc.indoor.localize import IndoorLocalizer, LocalizeConfig  # noqa: E402
-from meshloc.indoor.refine import RefineConfig  # noqa: E402
+from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses  # noqa: E402
+from meshloc.evaluation.folds import fold_split, load_floor, texture_scene  # noqa: E402
+from meshloc.evaluation.indoor import IndoorEvalConfig, make_crops  # noqa: E402
+from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig  # noqa: E402
+from meshloc.indoor.refine import IndoorRefineConfig  # noqa: E402
 from meshloc.synth.rooms import BoxRoom, box_rooms  # noqa: E402
 from meshloc.util.files import write_json_atomic  # noqa: E402
 from meshloc.geometry.pose import Pose  # noqa: E402
@@ -44,21 +44,18 @@ STAGES = {"retrieve": ("describe", "retrieve"), "re-render": ("rerender",), "re-
 
 
 def zind_setup(n_queries: int, spacing: float, seed: int):
-    from meshloc.datasets.zind import load_zind_tour
-
-    floor = max(load_zind_tour(ZIND), key=lambda f: len(f.panos))
+    floor, images = load_floor(ZIND)
     names = [p.name for p in floor.panos]
     fold = fold_split(names, 4, seed)[0]
-    images = {p.name: read_rgb(p.image_path) for p in floor.panos}
     t0 = time.perf_counter()
-    scene, note, _ = texture_scene(floor.scene, floor.panos, images, set(fold), EvalConfig())
+    scene, note, _ = texture_scene(floor.scene, floor.panos, images, set(fold), IndoorEvalConfig())
     t_tex = time.perf_counter() - t0
     cfg = DatabaseConfig(spacing=spacing, height=camera_height_from_poses([p.pose for p in floor.panos]))
     rng = np.random.default_rng(seed)
     by_name = {p.name: p for p in floor.panos}
-    crops = [c for n in fold for c in make_crops(images[n], by_name[n], EvalConfig(crops=2), rng)][:n_queries]
+    crops = [c for n in fold for c in make_crops(images[n], by_name[n], IndoorEvalConfig(crops=2), rng)][:n_queries]
     queries = [(c.image, c.camera, c.pose, (c.pitch_deg, c.roll_deg)) for c in crops]
-    return scene, regions_from_zind(floor), cfg, queries, {"data": "zind sample_tour/000 fold 0", "texture": note,
+    return scene, floor.rooms, cfg, queries, {"data": "zind sample_tour/000 fold 0", "texture": note,
                                                            "texture_s": round(t_tex, 2)}
 
 
@@ -98,7 +95,7 @@ def main() -> None:
     t_build = time.perf_counter() - t0
     _ = db.index  # FFTs of the rings
     t_index = time.perf_counter() - t0 - t_build
-    loc = IndoorLocalizer(db, scene, LocalizeConfig(refine=RefineConfig(mode=args.refine)), renderer=renderer)
+    loc = IndoorLocalizer(db, scene, IndoorLocalizerConfig(refine=IndoorRefineConfig(mode=args.refine)), renderer=renderer)
     per_stage = {k: [] for k in STAGES}
     errs = {"retrieval": [], "rerank": [], "refine": []}
     for img, cam, gt, grav in queries:

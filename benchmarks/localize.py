@@ -57,17 +57,19 @@ def run_grid(map_dir: Path, ds_dir: Path, strategies, matchers, base: dict, out_
              iterations=(1,)) -> list[dict]:
     from meshloc.datasets import Dataset
     from meshloc.evaluation.metrics import evaluate
-    from meshloc.localization.localizer import Localizer, LocalizerConfig
+    from meshloc.localization.config import LocalizerConfig
+    from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
 
     gt = Dataset.load(ds_dir).gt
     rows = []
     grid = [(m, s, it) for it in iterations for m in matchers for s in strategies]
     for matcher, strategy, it in grid:
-        cfg = LocalizerConfig(strategy=strategy, matcher=matcher, iterations=it, **base)
+        cfg = LocalizerConfig(strategy=strategy, matcher=matcher, **base).with_refine(iterations=it)
         t0 = time.perf_counter()
-        with Localizer(map_dir, cfg) as loc:
+        with Localizer.from_map(map_dir, cfg) as loc:
             t_load = time.perf_counter() - t0
-            res = loc.localize_dataset(ds_dir, out_root / f"{strategy}__{matcher}__it{it}", progress=False)
+            res = localize_dataset(loc, ds_dir, out_root / f"{strategy}__{matcher}__it{it}", progress=False)
         metrics = evaluate(res, gt, THRESHOLDS) if gt else None
         row = {
             "strategy": strategy, "matcher": matcher, "iterations": it, "n_queries": len(res),
@@ -157,7 +159,8 @@ def inlier_gate(map_dir: Path, ds_dir: Path, matchers, threads: int | None, n_wr
     from meshloc.datasets import Dataset
     from meshloc.localization.refine import RefineConfig, refine_pose
     from meshloc.localization.strategies import yaw_difference_deg
-    from meshloc.localization.localizer import read_query_image, torch_threads
+    from meshloc.localization.query import read_query_image
+    from meshloc.util.torch_helpers import torch_threads
     from meshloc.mapping import MapFolder
 
     import renderers

@@ -51,8 +51,9 @@ def run(args, width: int) -> dict:
     import renderers
     from meshloc.geometry.camera import Camera
     from meshloc.localization.refine import RefineConfig
-    from meshloc.panoramic import (FaceReranker, FineConfig, PanoramaDatabase, StripSpec, compare,
-                                   create_panorama_descriptor, estimate_pose, merge_rankings, positives_by_distance)
+    from meshloc.panoramic import (FaceReranker, FineConfig, PanoramaDatabase, compare, estimate_pose, merge_rankings,
+                                   positives_by_distance)
+    from meshloc.retrieval.strip import StripSpec, create_panorama_descriptor
     from meshloc.panoramic.recall import recall_json
     from meshloc.synth.street import StreetParams, build_street, render_query
 

@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "meshloc.commands.localize",
     "meshloc.commands.synth",
     "meshloc.commands.ablate",
+    "meshloc.commands.presets",
 ]
 
 for _name in COMMAND_MODULES:

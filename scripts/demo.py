@@ -34,7 +34,7 @@ MAP = dict(spacing=6.0, yaws=8, camera=MAP_CAMERA, descriptor="vlad-xfeat",
            chunk_size=64)
 # Two render-match rounds, and a median inlier reprojection gate of 2.5 px instead of 1.5 px: the
 # map's low-resolution, blurred textures leave correct poses (0.01-0.3 m off) at 1.5-1.8 px.
-LOCALIZER = dict(max_keypoints=1024, max_size=640, iterations=2, max_reproj_px=2.5)
+LOCALIZER = dict(max_keypoints=1024, max_size=640, refine=dict(iterations=2, max_reproj_px=2.5))  # over the "city" preset
 STRATEGIES = ("gfr", "gfr-snnr-lfr")
 MATCHER = "xfeat-lighterglue"
 
@@ -48,9 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-screenshot", action="store_true", help="skip the headless-Chromium screenshot")
     args = ap.parse_args(argv)
 
-    from meshloc.evaluation.ablation import AblationSpec, funnel_text, run_ablation
+    from meshloc.evaluation.ablation import AblationSpec, run_ablation
+    from meshloc.evaluation.funnel import funnel_sentence
     from meshloc.errors import MeshlocError
-    from meshloc.localization.localizer import LocalizerConfig
+    from meshloc.localization.config import config_from_preset
     from meshloc.mapping import MapConfig, build_map
     from meshloc.synth import CityParams, generate_city_dataset
 
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
 
         step(f"3/3 localize + evaluate: {', '.join(STRATEGIES)} with {MATCHER}")
         t0 = time.perf_counter()
-        spec = AblationSpec(strategies=STRATEGIES, matchers=(MATCHER,), base=LocalizerConfig(**LOCALIZER))
+        spec = AblationSpec(strategies=STRATEGIES, matchers=(MATCHER,), base=config_from_preset("city", **LOCALIZER))
         res = run_ablation(m, city, out, spec, progress=True, report=True, log=print,
                            command=f"python scripts/demo.py --out {out}  (make demo)")
         times["localize_report_s"] = time.perf_counter() - t0
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + res.table.to_markdown())
     for row, o in zip(res.table.rows, res.runs):
         print(f"{o.spec.init} + {o.spec.matcher}: "
-              + funnel_text(row.funnel, o.spec, row.metrics["recall"][-1], res.table.thresholds[-1]))
+              + funnel_sentence(row.funnel, o.spec.funnel_run(row.metrics["recall"][-1], res.table.thresholds[-1])))
     (out / "demo_times.json").write_text(json.dumps({k: round(v, 1) for k, v in times.items()}, indent=2) + "\n")
     print("\ntimes: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in times.items()))
     print(f"report: {(out / 'report.html').resolve()}" + (f"  (screenshot {shot})" if shot else ""))

@@ -5,8 +5,8 @@
 #
 #   scripts/odm_toufeng.sh [OUT]          # default OUT=out/odm-toufeng
 #
-# Map: a grid sampler at drone height (80 m above the ground under each point, pitch -60 deg, 8 yaws,
-# 20 m apart) with the query's field of view at 1/4 of its resolution. Then the full ablation grid
+# Map: the "drone" preset (`meshloc presets drone`: a grid sampler 20 m apart, 80 m above the ground under
+# each point, pitch -60 deg, 8 yaws) with the query's field of view at 1/4 of its resolution. Then the full ablation grid
 # (every initialization x sift / xfeat-lighterglue, the oracle and the 3-round re-render rows).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,8 +17,7 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # see scripts/demo.py: spinning Op
 [ -d "$DATA" ] || { echo "error: $DATA not found (the shared data folder next to the checkout)" >&2; exit 2; }
 
 # 1368x912, f 865.0 -> /4: 342x228, f 216.25; VLAD input must be a multiple of 8
-$PY -m meshloc.cli map build --dataset "$DATA" --out "$OUT/map" --resume \
-  --sampler grid --grid-spacing 20 --height 80 --pitch -60 --yaws 8 \
+$PY -m meshloc.cli map build --dataset "$DATA" --out "$OUT/map" --resume --preset drone \
   --camera "PINHOLE 342 228 216.2514065 216.2514065 171.0 114.0" \
   --descriptor vlad-xfeat --descriptor-opt n_clusters=32 --descriptor-opt pca_dim=128 \
   --descriptor-opt "input_size=[336,224]" --fit-views 256

@@ -30,7 +30,8 @@ from meshloc.evaluation.ablation import (
 )
 from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.geo import GeoFrame
-from meshloc.localization.localizer import LocalizerConfig
+from meshloc.evaluation.funnel import funnel_sentence
+from meshloc.localization.config import LocalizerConfig, config_from_preset
 from meshloc.datasets.poses import read_poses
 from meshloc.datasets.results import read_results
 from meshloc.retrieval import DESCRIPTORS
@@ -132,7 +133,8 @@ def make_tiny(root: Path) -> tuple[Path, Path]:
 
 
 def tiny_base() -> LocalizerConfig:
-    return LocalizerConfig(max_keypoints=512, min_inliers=12, lfr_min_matches=8, snnr_retrieve=30, max_reproj_px=2.0)
+    return config_from_preset("city", max_keypoints=512, lfr_min_matches=8, snnr_retrieve=30,
+                              refine={"min_inliers": 12, "max_reproj_px": 2.0})
 
 
 def tiny_spec(**kw) -> AblationSpec:
@@ -342,21 +344,21 @@ def test_cli_ablate(tiny, tmp_path):
 # ---------------------------------------------------------------------------- pure parts
 def test_spec_rows_order_and_settings():
     spec = AblationSpec(strategies=("gfr", "gfr-snnr-lfr"), matchers=("sift", "orb"), oracle=True, iterations_row=3,
-                        base=LocalizerConfig(top_k=7, min_inliers=20))
+                        base=config_from_preset("city", top_k=7, refine={"min_inliers": 20}))
     runs = spec.runs()
     assert [(r.init, r.matcher) for r in runs] == [
         ("gfr", "sift"), ("gfr", "orb"), ("gfr-snnr-lfr", "sift"), ("gfr-snnr-lfr", "orb"),
         ("gfr-snnr-lfr (3 it.)", "sift"), ("gfr-snnr-lfr (3 it.)", "orb"), ("oracle", "sift"), ("oracle", "orb")]
     assert [r.key for r in runs][4:6] == ["gfr-snnr-lfr-it3__sift", "gfr-snnr-lfr-it3__orb"]
-    assert [r.config.iterations for r in runs] == [1, 1, 1, 1, 3, 3, 1, 1]
-    assert all(r.config.min_inliers == 20 and r.config.matcher == r.matcher for r in runs)
+    assert [r.config.refine.iterations for r in runs] == [1, 1, 1, 1, 3, 3, 1, 1]
+    assert all(r.config.refine.min_inliers == 20 and r.config.matcher == r.matcher for r in runs)
     assert [r.retrieval_k for r in runs] == [7, 7, 50, 50, 50, 50, None, None]
     # plain rows with 2 rounds say so, and an iterations row of the same rounds would duplicate them
-    two = AblationSpec(strategies=("gfr",), matchers=("orb",), oracle=True, base=LocalizerConfig(iterations=2)).runs()
-    assert [(r.init, r.key, r.config.iterations) for r in two] == [
+    two = AblationSpec(strategies=("gfr",), matchers=("orb",), oracle=True, base=LocalizerConfig().with_refine(iterations=2)).runs()
+    assert [(r.init, r.key, r.config.refine.iterations) for r in two] == [
         ("gfr (2 it.)", "gfr-it2__orb", 2), ("oracle (2 it.)", "oracle-it2__orb", 2)]
     with pytest.raises(Exception, match="share the folder gfr-it2__orb"):
-        AblationSpec(strategies=("gfr",), matchers=("orb",), iterations_row=2, base=LocalizerConfig(iterations=2)).runs()
+        AblationSpec(strategies=("gfr",), matchers=("orb",), iterations_row=2, base=LocalizerConfig().with_refine(iterations=2)).runs()
     with pytest.raises(Exception, match="unknown strategy"):
         AblationSpec(strategies=("gfr", "sfm"))
     with pytest.raises(Exception, match="listed twice"):
@@ -450,16 +452,14 @@ def test_row_values_and_columns():
     assert cols[0].format(0.25) == "25.0" and cols[3].format(math.inf) == "inf" and cols[5].format(None) == "n/a"
 
 
-def test_funnel_text():
-    from meshloc.evaluation.ablation import funnel_text
-
+def test_funnel_sentence_of_a_run():
     spec = AblationSpec(strategies=("gfr-snnr-lfr", "gfr"), matchers=("orb",))
     snnr, gfr = spec.runs()
     summary = {"gt_in_topk_25m": {"fraction": 0.62, "n": 50}, "gt_in_prior_25m": {"fraction": 0.6, "n": 50},
                "gt_chosen_25m": {"fraction": 0.58, "n": 50}}
-    assert funnel_text(summary, snnr, 0.5, (5.0, 10.0)) == (
+    assert funnel_sentence(summary, snnr.funnel_run(0.5, (5.0, 10.0))) == (
         "retrieval recall@50 within 25 m is 0.62; the prior filter keeps 0.60; LFr keeps 0.58; "
         "refinement localizes 0.50 within (5 m, 10°)")
-    assert funnel_text({"gt_in_topk_25m": {"fraction": 0.4, "n": 3}, "gt_chosen_25m": {"fraction": 0.2, "n": 3}},
-                       gfr, None, (5.0, 10.0)) == ("retrieval recall@10 within 25 m is 0.40; the top-1 view is "
+    assert funnel_sentence({"gt_in_topk_25m": {"fraction": 0.4, "n": 3}, "gt_chosen_25m": {"fraction": 0.2, "n": 3}},
+                           gfr.funnel_run(None, (5.0, 10.0))) == ("retrieval recall@10 within 25 m is 0.40; the top-1 view is "
                                                    "within 25 m for 0.20")

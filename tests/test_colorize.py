@@ -21,7 +21,8 @@ from typer.testing import CliRunner
 
 from meshloc.meshes import colorize as col
 from meshloc.geometry.camera import Camera
-from meshloc.meshes.colorize import SourceImage, build_atlas, colorize, planar_charts, shelf_pack, single_atlas
+from meshloc.meshes.atlas import build_atlas, pair_faces, planar_charts, shelf_pack
+from meshloc.meshes.colorize import SourceImage, colorize, single_atlas
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshPart, MeshScene
 from meshloc.util.images import read_rgb
@@ -158,7 +159,7 @@ def bumpy_grid(n: int = 8, cell: float = 0.5, seed: int = 1) -> MeshPart:
 
 def test_pairs_of_faces_share_charts():
     part = bumpy_grid()
-    f1, f2, k = col.pair_faces(part.vertices, part.faces, np.arange(part.n_faces))
+    f1, f2, k = pair_faces(part.vertices, part.faces, np.arange(part.n_faces))
     assert len(f1) == part.n_faces // 2  # every grid cell's two halves (the longest edge is the diagonal)
     assert len(np.unique(np.concatenate([f1, f2]))) == part.n_faces
     e1 = {tuple(sorted(part.faces[a][[i, (i + 1) % 3]])) for a, i in zip(f1, k)}
@@ -290,12 +291,17 @@ def test_exclude_uncovers_what_only_that_image_saw(tmp_path):
         colorize(scene, srcs, exclude={"nope.png"})
 
 
-def test_fold_names():
+def test_fold_split():
+    from meshloc.evaluation.folds import fold_split
+
     names = [f"n{i}" for i in range(7)]
-    folds = [col.fold_names(names, 3, i) for i in range(3)]
+    folds = fold_split(names, 3, seed=None)  # round-robin in the given order (mesh colorize --folds)
     assert sorted(sum(folds, [])) == sorted(names) and folds[1] == ["n1", "n4"]
+    seeded = fold_split(names, 3, seed=0)  # a seeded permutation dealt round-robin, each fold in order
+    assert sorted(sum(seeded, [])) == sorted(names) and seeded == fold_split(names, 3, seed=0)
+    assert all(f == sorted(f, key=names.index) for f in seeded) and seeded != folds
     with pytest.raises(ValueError):
-        col.fold_names(names, 3, 3)
+        fold_split(names, 0, seed=None)
 
 
 # ---------------------------------------------------------------------------- occlusion

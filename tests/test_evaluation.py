@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from meshloc.commands import evaluate as evaluate_cmd
-from meshloc.evaluation.metrics import evaluate, funnel_sentence, funnel_summary
+from meshloc.evaluation.funnel import funnel_sentence, funnel_summary
+from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import QueryResult, write_results
 

@@ -7,7 +7,7 @@ import pyproj
 import pytest
 
 from meshloc.errors import InputError
-from meshloc.geometry.geo import GeoError, GeoFrame, enu_basis, rotation_z_deg
+from meshloc.geometry.geo import GeoError, GeoFrame
 
 GEOD = pyproj.Geod(ellps="WGS84")
 
@@ -132,12 +132,24 @@ def test_lambert93_convergence_is_cone_constant_times_dlon():
         assert frame.convergence_deg(lat, lon) == pytest.approx(n * (lon - 3.0), abs=1e-6)
 
 
-def test_convergence_sign_matches_pyproj_factors(site):
-    # PROJ's meridian_convergence uses the same sign (true = grid + convergence)
+def _factors_by_step(crs: str, lat, lon, step_deg: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """(convergence, meridional scale) measured by projecting a short step along the meridian
+    (the former implementation): its grid azimuth is the grid bearing of true north, -gamma."""
+    to_crs = pyproj.Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    lo, hi = lat - step_deg / 2, lat + step_deg / 2
+    x0, y0 = to_crs.transform(lon, lo)
+    x1, y1 = to_crs.transform(lon, hi)
+    gamma = -np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))
+    k = np.hypot(np.asarray(x1) - x0, np.asarray(y1) - y0) / np.asarray(GEOD.inv(lon, lo, lon, hi)[2])
+    return gamma, k
+
+
+def test_convergence_and_scale_match_a_step_along_the_meridian(site):
+    # PROJ's factors against a measurement that shows the sign: true = grid + convergence
     frame, crs, lat, lon = site
-    f = pyproj.Proj(crs).get_factors(lon, lat)
-    np.testing.assert_allclose(frame.convergence_deg(lat, lon), f.meridian_convergence, atol=1e-5)
-    np.testing.assert_allclose(frame.scale_factor(lat, lon), f.meridional_scale, atol=1e-7)
+    gamma, k = _factors_by_step(crs, lat, lon)
+    np.testing.assert_allclose(frame.convergence_deg(lat, lon), gamma, rtol=0, atol=5e-9)
+    np.testing.assert_allclose(frame.scale_factor(lat, lon), k, rtol=0, atol=3e-9)
 
 
 def test_vectorised_equals_scalar(site):
@@ -156,45 +168,6 @@ def test_transformers_are_cached_per_instance():
     a.wgs84_to_crs(24.7, 120.9)
     assert a._to_crs is a._to_crs
     assert a._to_crs is not b._to_crs
-
-
-def test_enu_basis_is_a_rotation_with_known_axes():
-    B = enu_basis(0.0, 0.0)
-    np.testing.assert_allclose(B, [[0, 1, 0], [0, 0, 1], [1, 0, 0]], atol=1e-15)
-    Bs = enu_basis(np.array([24.68, -60.0]), np.array([120.95, 15.0]))
-    assert Bs.shape == (2, 3, 3)
-    for M in Bs:
-        np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-12)
-        assert np.linalg.det(M) == pytest.approx(1.0)
-
-
-def test_local_to_enu_matches_proj_topocentric(site):
-    frame, _, lat, lon = site
-    ref = (float(lat[0]), float(lon[0]), 10.0)
-    topo = pyproj.Transformer.from_pipeline(
-        "+proj=pipeline +step +proj=axisswap +order=2,1 +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-        "+step +proj=cart +ellps=WGS84 "
-        f"+step +proj=topocentric +ellps=WGS84 +lat_0={ref[0]} +lon_0={ref[1]} +h_0={ref[2]}")
-    pts = frame.wgs84_to_local(lat, lon, np.array([10.0, 60.0, 300.0]))
-    ll = frame.local_to_wgs84(pts)
-    e, n, u = topo.transform(ll.lat, ll.lon, ll.alt)
-    enu = frame.local_to_enu(pts, ref)
-    np.testing.assert_allclose(enu, np.stack([e, n, u], -1), atol=1e-6)
-    np.testing.assert_allclose(frame.enu_to_local(enu, ref), pts, atol=1e-6)
-
-
-def test_local_to_enu_rotation_turns_grid_azimuth_into_heading(site):
-    frame, _, lat, lon = site
-    p = frame.wgs84_to_local(lat[1], lon[1], 0.0)
-    M = frame.local_to_enu_rotation(p)
-    np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-12)
-    yaw = 60.0
-    v = np.array([np.sin(np.radians(yaw)), np.cos(np.radians(yaw)), 0.3])
-    e, n, u = M @ v
-    assert u == pytest.approx(0.3)
-    assert _angle_diff(np.degrees(np.arctan2(e, n)), _geodesic_heading(frame, p, yaw)) < 0.01
-    # clockwise rotation convention: north turned by 90 deg points east
-    np.testing.assert_allclose(rotation_z_deg(90.0) @ [0, 1, 0], [1, 0, 0], atol=1e-15)
 
 
 def test_ungeoreferenced_frame():

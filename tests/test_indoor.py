@@ -17,10 +17,10 @@ from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.indoor.circular import CircularSpec, circular_descriptor, descriptor_from_polar, polar_samples, \
     ring_spectrum
-from meshloc.indoor.database import DatabaseConfig, PanoDatabase, RoomRegion, build_database, \
-    grid_points, panorama_ring
-from meshloc.indoor.localize import IndoorLocalizer, LocalizeConfig
-from meshloc.indoor.refine import RefineConfig
+from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database, grid_points, panorama_ring
+from meshloc.meshes.floorplan import Room
+from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig
+from meshloc.indoor.refine import IndoorRefineConfig
 from meshloc.indoor.rerank import RerankConfig, ambiguity, posterior
 from meshloc.indoor.rings import RingIndex, RingSpec, RingStats, find_peaks, masked_ncc_direct, query_ring, \
     relative_rotation, smooth_circular
@@ -151,8 +151,8 @@ def test_posterior_and_ambiguity_maths():
 
 
 def test_grid_points_inside_with_margin_and_tiny_rooms():
-    L = RoomRegion("L", np.array([(0, 0), (4, 0), (4, 2), (2, 2), (2, 4), (0, 4)], float))
-    tiny = RoomRegion("closet", np.array([(10, 0), (10.4, 0), (10.4, 0.5), (10, 0.5)], float))
+    L = Room("L", np.array([(0, 0), (4, 0), (4, 2), (2, 2), (2, 4), (0, 4)], float))
+    tiny = Room("closet", np.array([(10, 0), (10.4, 0), (10.4, 0.5), (10, 0.5)], float))
     pts, ids = grid_points([L, tiny], 0.5, 0.3)
     inL = pts[np.array(ids) == "L"]
     assert len(inL) > 10
@@ -190,7 +190,7 @@ def test_rerank_fixes_ambiguous_twin_rooms():
     scene, regions = box_rooms(rooms)
     spec = RingSpec(width=128, columns=64, bands=8, features="edges")
     db = build_database(scene, regions, DatabaseConfig(spacing=0.5, height=1.5, ring=spec))
-    cfg = LocalizeConfig(top_k=12, refine=RefineConfig(mode="none"),
+    cfg = IndoorLocalizerConfig(top_k=12, refine=IndoorRefineConfig(mode="none"),
                          rerank=RerankConfig(tau=0.05, tau_prime=0.003, render_width=96))
     loc = IndoorLocalizer(db, scene, cfg)
     cam = Camera.from_fov(160, 120, 90)
@@ -219,7 +219,7 @@ def test_rerank_fixes_ambiguous_twin_rooms():
 def test_localize_synthetic_room_end_to_end(room):
     scene, regions, r = room
     db = build_database(scene, regions, DatabaseConfig(spacing=0.5, height=1.5), renderer=r)
-    loc = IndoorLocalizer(db, scene, LocalizeConfig(top_k=8), renderer=r)
+    loc = IndoorLocalizer(db, scene, IndoorLocalizerConfig(top_k=8), renderer=r)
     cam = Camera.from_fov(240, 180, 90)
     rng = np.random.default_rng(11)
     for _ in range(3):
@@ -253,12 +253,13 @@ def test_refine_search_reports_no_fix_for_an_unrelated_image(room):
 def test_indoor_eval_smoke_on_zind(tmp_path):
     import json
 
-    from meshloc.evaluation.indoor import REPORT_JSON, THRESHOLDS, EvalConfig, run_indoor_eval
+    from meshloc.evaluation.folds import REPORT_JSON, THRESHOLDS
+    from meshloc.evaluation.indoor import IndoorEvalConfig, run_indoor_eval
     from meshloc.evaluation.metrics import JSON_KEYS
 
-    cfg = EvalConfig(folds=2, crops=1, texture="labels", max_queries_per_fold=1,
+    cfg = IndoorEvalConfig(folds=2, crops=1, texture="labels", max_queries_per_fold=1,
                      database=DatabaseConfig(spacing=1.5, ring=RingSpec(width=128, columns=64, bands=8)),
-                     localize=LocalizeConfig(top_k=4, refine=RefineConfig(mode="none")))
+                     localize=IndoorLocalizerConfig(top_k=4, refine=IndoorRefineConfig(mode="none")))
     rep = run_indoor_eval(ZIND_TOUR, tmp_path, cfg, log=lambda s: None)
     on_disk = json.loads((tmp_path / REPORT_JSON).read_text())
     assert rep["n_queries"] == 2 == on_disk["n_queries"]

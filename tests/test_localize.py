@@ -25,9 +25,12 @@ from meshloc.localization.refine import RefineConfig, refine_pose
 from meshloc.localization.strategies import (
     STRATEGIES, LfrScore, best_lfr, snn_candidates, snn_rerank, verified_count, views_near, yaw_difference_deg,
 )
-from meshloc.localization.localizer import (
-    LocalizationError, Localizer, LocalizerConfig, QueryPackage, torch_threads, viz_file_name,
-)
+from meshloc.evaluation.viz import viz_file_name
+from meshloc.localization.config import PRESETS, LocalizerConfig, config_from_preset
+from meshloc.localization.localizer import Localizer
+from meshloc.localization.query import LocalizationError, QueryPackage
+from meshloc.localization.run import localize_dataset
+from meshloc.util.torch_helpers import torch_threads
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import read_results
 
@@ -272,18 +275,32 @@ def test_config_validation_and_cli_lists():
 
     assert tuple(STRATEGY_NAMES) == STRATEGIES
     assert set(SOLVER_NAMES) == set(SOLVERS)
-    for bad in (dict(strategy="nope"), dict(top_k=0), dict(snn_radii=(10, 5)), dict(min_inliers=3),
-                dict(iterations=0), dict(solver="x"), dict(threads=0)):
+    for bad in (dict(strategy="nope"), dict(top_k=0), dict(snn_radii=(10, 5)), dict(refine={"min_inliers": 3}),
+                dict(refine={"iterations": 0}), dict(refine={"solver": "x"}), dict(threads=0), dict(nope=1),
+                dict(refine={"nope": 1})):
         with pytest.raises(MeshlocError):
-            LocalizerConfig(**bad)
+            config_from_preset("city", **bad)
+
+
+def test_presets_are_plain_dicts_that_build_configs():
+    import json
+
+    for name, preset in PRESETS.items():
+        json.dumps(preset)  # printable, storable
+        cfg = config_from_preset(name)
+        assert cfg.to_dict() == preset  # the dict says everything the config holds
+    assert config_from_preset("city") == LocalizerConfig()
+    cfg = config_from_preset("city", matcher="sift", refine={"iterations": 3})
+    assert (cfg.matcher, cfg.refine.iterations, cfg.refine.min_inliers) == ("sift", 3, PRESETS["city"]["refine"]["min_inliers"])
+    assert PRESETS["city"]["refine"]["iterations"] == 1  # overrides never change the preset itself
 
 
 # ------------------------------------------------------------------------------ end to end
 def test_gfr_snnr_lfr_xfeat_lighterglue_localizes_most_and_never_the_far_ones(world, map_folder, tmp_path):
     ds, _, data = world
     out = tmp_path / "res"
-    with Localizer(map_folder, LocalizerConfig(strategy="gfr-snnr-lfr", matcher="xfeat-lighterglue", **BASE)) as loc:
-        results = loc.localize_dataset(ds, out, progress=False)
+    with Localizer.from_map(map_folder, LocalizerConfig(strategy="gfr-snnr-lfr", matcher="xfeat-lighterglue", **BASE)) as loc:
+        results = localize_dataset(loc, ds, out, progress=False)
     by = {r.name: r for r in results}
     assert set(by) == set(data)
     near = near_names(data)
@@ -295,7 +312,7 @@ def test_gfr_snnr_lfr_xfeat_lighterglue_localizes_most_and_never_the_far_ones(wo
     for r in results:
         assert r.init_pose is not None or r.reason.startswith("no candidates")
         if r.status == "ok":
-            assert r.n_inliers >= LocalizerConfig().min_inliers
+            assert r.n_inliers >= LocalizerConfig().refine.min_inliers
             # the estimate is refined, not the map view's pose
             assert r.pose.error(r.init_pose)[0] > 1e-3
             assert r.pose.error(map_folder.view_pose(r.init_view_id))[0] > 1e-3
@@ -335,7 +352,7 @@ def test_every_strategy_runs(world, map_folder, strategy, matcher):
     _, _, data = world
     names = near_names(data)[:2] + ["far_top.png"]
     cfg = LocalizerConfig(strategy=strategy, matcher=matcher, **BASE)
-    with Localizer(map_folder, cfg) as loc:
+    with Localizer.from_map(map_folder, cfg) as loc:
         for n in names:
             img, gt, prior = data[n]
             r = loc.localize(img, Camera.from_colmap(CAMERA), prior=prior, name=n, gt_pose=gt)
@@ -352,7 +369,7 @@ def test_every_strategy_runs(world, map_folder, strategy, matcher):
             if r.init_view_id is not None or strategy == "oracle":
                 assert ("lfr" in stages) == (strategy.endswith("lfr"))
             if r.status == "ok":
-                assert r.n_inliers >= cfg.min_inliers
+                assert r.n_inliers >= cfg.refine.min_inliers
                 assert r.pose.error(r.init_pose)[0] > 1e-4 or r.pose.error(r.init_pose)[1] > 1e-3
 
 
@@ -377,8 +394,8 @@ def test_bad_inputs_are_clear_errors_and_the_dataset_run_goes_on(world, map_fold
     (bad / "queries" / "gone.png").unlink()
 
     cfg = LocalizerConfig(strategy="gfr-snnr-lfr", matcher="sift", **BASE)
-    with Localizer(map_folder, cfg) as loc:
-        results = {r.name: r for r in loc.localize_dataset(bad, tmp_path / "res", progress=False)}
+    with Localizer.from_map(map_folder, cfg) as loc:
+        results = {r.name: r for r in localize_dataset(loc, bad, tmp_path / "res", progress=False)}
         assert results["good.png"].status == "ok" and within(results["good.png"].pose, gt, 0.5, 2.0)
         assert results["gone.png"].reason.startswith("bad input") and "not found" in results["gone.png"].reason
         assert results["small.png"].reason.startswith("bad input") and "300x200" in results["small.png"].reason
@@ -395,16 +412,16 @@ def test_bad_inputs_are_clear_errors_and_the_dataset_run_goes_on(world, map_fold
         r = loc.localize(img, cam, prior=[5000.0, 5000.0], name="far")
         assert r.status == "no_fix" and r.reason.startswith("no candidates")
         with pytest.raises(MeshlocError, match="unknown"):
-            loc.localize_dataset(bad, tmp_path / "res2", progress=False, names=["unknown.png"])
-    with Localizer(map_folder, LocalizerConfig(strategy="oracle", matcher="sift", **BASE)) as loc:
+            localize_dataset(loc, bad, tmp_path / "res2", progress=False, names=["unknown.png"])
+    with Localizer.from_map(map_folder, LocalizerConfig(strategy="oracle", matcher="sift", **BASE)) as loc:
         with pytest.raises(LocalizationError, match="ground-truth"):
             loc.localize(img, cam, name="x")
 
 
 def test_a_map_with_another_descriptor_is_refused(map_folder):
     with pytest.raises(InputError, match=f"built with descriptor '{DESCRIPTOR}'.*'gem-xfeat'"):
-        Localizer(map_folder, LocalizerConfig(descriptor="gem-xfeat", matcher="sift"))
-    Localizer(map_folder, LocalizerConfig(descriptor=DESCRIPTOR, matcher="sift")).close()
+        Localizer.from_map(map_folder, LocalizerConfig(descriptor="gem-xfeat", matcher="sift"))
+    Localizer.from_map(map_folder, LocalizerConfig(descriptor=DESCRIPTOR, matcher="sift")).close()
 
 
 def test_a_dataset_in_another_frame_is_refused(world, map_folder, tmp_path):
@@ -413,9 +430,9 @@ def test_a_dataset_in_another_frame_is_refused(world, map_folder, tmp_path):
     ds = tmp_path / "other"
     shutil.copytree(world[0] / "mesh", ds / "mesh")
     write_dataset(ds, DatasetInfo(name="o", kind="outdoor", crs=None, origin=(0, 0, 0), mesh=("mesh/scene.glb",)), [])
-    with Localizer(map_folder, LocalizerConfig(matcher="sift")) as loc:
+    with Localizer.from_map(map_folder, LocalizerConfig(matcher="sift")) as loc:
         with pytest.raises(InputError, match="frame"):
-            loc.localize_dataset(ds, tmp_path / "r", progress=False)
+            localize_dataset(loc, ds, tmp_path / "r", progress=False)
 
 
 def test_cli_localize_writes_results_and_match_images(world, tmp_path):

@@ -84,6 +84,41 @@ def test_ply_quads_with_labels_are_triangulated_with_their_label(tmp_path):
         assert set(tri.tolist()) <= polys[int(lab)]
 
 
+def _write_polygon_ply(path: Path, sizes: list[int], binary: bool) -> dict[int, set[int]]:
+    """A PLY of polygons with ``sizes`` corners, each on vertices of its own and with a label of
+    its own (7 * index - 1); returns {label: its vertex ids}."""
+    rng = np.random.default_rng(len(sizes))
+    starts = np.cumsum([0] + sizes[:-1])
+    polys = [list(range(s, s + n)) for s, n in zip(starts, sizes)]
+    labels = [7 * i - 1 for i in range(len(sizes))]
+    v = rng.normal(size=(sum(sizes), 3))
+    head = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", f"element vertex {len(v)}",
+            "property float x", "property float y", "property float z", f"element face {len(polys)}",
+            "property list uchar int vertex_indices", "property int label", "end_header"]
+    if binary:
+        faces = b"".join(np.uint8(len(p)).tobytes() + np.asarray(p + [lab], "<i4").tobytes()
+                         for p, lab in zip(polys, labels))
+        path.write_bytes(("\n".join(head) + "\n").encode() + v.astype("<f4").tobytes() + faces)
+    else:
+        rows = [" ".join(map(str, r)) for r in v] + [f"{len(p)} {' '.join(map(str, p))} {lab}"
+                                                    for p, lab in zip(polys, labels)]
+        path.write_text("\n".join(head + rows) + "\n")
+    return {lab: set(p) for p, lab in zip(polys, labels)}
+
+
+@pytest.mark.parametrize("sizes,binary", [
+    ([4, 3, 5, 4, 6, 3, 5, 4, 8, 3], False),  # interleaved: trimesh reorders triangles, quads, fans
+    ([4, 4, 4, 4], True), ([5, 5, 5], True), ([5, 5, 5], False), ([3, 3, 3], True)])  # binary lists: one size
+def test_ply_polygon_labels_land_on_their_triangles(tmp_path, sizes, binary):
+    polys = _write_polygon_ply(tmp_path / "p.ply", sizes, binary)
+    (p,) = load_scene(tmp_path / "p.ply").parts
+    assert p.n_faces == sum(n - 2 for n in sizes)
+    for tri, lab in zip(p.faces, p.face_labels):
+        assert set(tri.tolist()) <= polys[int(lab)]  # polygons share no vertex: the triangle is that one's
+    counts = dict(zip(*np.unique(p.face_labels, return_counts=True)))
+    assert counts == {lab: len(vs) - 2 for lab, vs in polys.items()}
+
+
 def test_obj_mtl_texture(tmp_path):
     rng = np.random.default_rng(1)
     img = _rng_image(rng)
@@ -147,10 +182,10 @@ def test_glb_primitives_become_parts_with_transforms_textures_and_name_labels(tm
     ("Wall_01", 2), ("SM_floor", 0), ("WallNorth", 2), ("roomCeiling", 1), ("doors", 3), ("Opening.002", 5),
     ("WINDOW", 4), ("wallpaper", None), ("indoor", None), ("floorplan", None), ("Object_3", None)])
 def test_labels_from_names(name, label):
-    from meshloc.meshes.io import _label_from_names, _unlabelled_name
+    from meshloc.meshes.gltf import label_from_names, unlabelled_name
 
-    assert _label_from_names(name) == label
-    assert _label_from_names(_unlabelled_name(name)) is None  # what save_scene writes for label -1
+    assert label_from_names(name) == label
+    assert label_from_names(unlabelled_name(name)) is None  # what save_scene writes for label -1
 
 
 def test_folder_of_tiles(tmp_path):

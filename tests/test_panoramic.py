@@ -13,12 +13,13 @@ from meshloc.datasets.rig import Rig, RigCamera, read_rigs, write_rigs
 from meshloc.errors import InputError
 from meshloc.features import Features, Matches
 from meshloc.localization.refine import RefineConfig
-from meshloc.panoramic import (CandidateScore, FaceLayout, FaceSampler, PanoramaIndex, StripSpec, compose_panorama,
-                               estimate_pose, face_to_pano, make_face, merge_rankings, pano_to_face, panorama_strip,
+from meshloc.panoramic import (CandidateScore, FaceLayout, FaceSampler, PanoramaIndex, compose_panorama,
+                               estimate_pose, face_to_pano, make_face, merge_rankings, pano_to_face,
                                positives_by_distance, positives_by_frames, recall_at_n, resample_face)
 from meshloc.panoramic.faces import face_rotation
 from meshloc.panoramic.fine import FacePair, QueryView, QueryViews
 from meshloc.geometry.pose import Pose
+from meshloc.retrieval.strip import StripSpec, panorama_strip
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -162,7 +163,7 @@ def test_panorama_descriptor_heading_invariance_and_saved_form(street, tmp_path)
     the plain strip's, and less than moving 3 m does; the descriptor saves and reloads as a
     registered "pano-strip" that computes the same vectors."""
     import renderers
-    from meshloc.panoramic import create_panorama_descriptor
+    from meshloc.retrieval.strip import create_panorama_descriptor
     from meshloc.retrieval import DESCRIPTORS, load_descriptor
 
     cam = Camera.equirectangular(512)
@@ -186,7 +187,7 @@ def test_panorama_descriptor_heading_invariance_and_saved_form(street, tmp_path)
 
 def test_fitted_inner_descriptor_survives_save_and_load(tmp_path):
     """pano-strip around a fitted VLAD: the vocabulary is saved with it and reloaded."""
-    from meshloc.panoramic import create_panorama_descriptor
+    from meshloc.retrieval.strip import create_panorama_descriptor
     from meshloc.retrieval import load_descriptor
 
     cam = Camera.equirectangular(256)
@@ -353,7 +354,7 @@ def street():
 def _localizer(street, width: int, frames, matcher: str = "sift"):
     import renderers
     from meshloc.panoramic import FaceReranker, FineConfig, PanoramaDatabase, PanoramicLocalizer
-    from meshloc.panoramic import create_panorama_descriptor
+    from meshloc.retrieval.strip import create_panorama_descriptor
 
     cam = Camera.equirectangular(width)
     describer = create_panorama_descriptor("gem-xfeat", StripSpec(width=512, seam="wrap"))
@@ -456,15 +457,15 @@ def test_end_to_end_metric_pose_and_no_fix_far_away(street):
 
 
 def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
-    """panoramic_map_config turns a map build into one panorama per point (no change to the
-    builder); the folder reloads as a PanoramaDatabase whose stored vectors are those of the
-    panoramas it re-renders, and a query panorama is localized against it."""
+    """MapConfig.panoramic turns a map build into one panorama per point (no change to the
+    builder), and the CLI's --panorama builds that configuration; the folder reloads as a
+    PanoramaDatabase whose stored vectors are those of the panoramas it re-renders, and a
+    query panorama is localized against it."""
     import renderers
     from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
     from meshloc.mapping import MapConfig, MapFolder
     from meshloc.meshes.io import save_scene
     from meshloc.panoramic import FaceReranker, PanoramaDatabase, PanoramicLocalizer
-    from meshloc.panoramic.coarse import panoramic_map_config
     from meshloc.synth.street import render_query
 
     root = tmp_path / "street"
@@ -480,11 +481,11 @@ def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
     cv2.imwrite(str(root / "queries" / "q0.png"), qimg[..., ::-1])
     write_dataset(root, DatasetInfo("street", "outdoor", None, (0.0, 0.0, 0.0), ("mesh/street.glb",)),
                   [Query("q0.png", cam, root / "queries" / "q0.png")])
-    base = MapConfig(sampler="grid", spacing=3.0, height=2.0, descriptor="gem-xfeat")
-    cfg = panoramic_map_config(base, width=512, spec=StripSpec(width=512))
+    base = MapConfig(sampler="grid", spacing=3.0, height=2.0, descriptor="gem-xfeat", max_views=10)
+    cfg = base.panoramic(width=512, spec=StripSpec(width=512))
     assert cfg.yaws == 1 and cfg.camera == "EQUIRECTANGULAR 512 256" and cfg.descriptor == "pano-strip"
-    assert cfg.descriptor_options["descriptor"] == "gem-xfeat" and "meshloc.panoramic.coarse" in cfg.plugins
-    # the CLI flag builds the same configuration
+    assert cfg.descriptor_options["descriptor"] == "gem-xfeat" and cfg.panoramic() is cfg
+    # the CLI flag builds the same configuration (what the map's content depends on)
     from typer.testing import CliRunner
 
     from meshloc.cli import app
@@ -495,6 +496,7 @@ def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
                                    "--no-progress"])
     assert res.exit_code == 0, res.output
     m = MapFolder.load(tmp_path / "map")
+    assert m.manifest["config"] == cfg.content_json()
     assert m.camera.is_panorama and (m.views["yaw"] == 0).all() and m.n_views == 10
     db = PanoramaDatabase.from_map(m)
     describer = m.descriptor()
@@ -538,7 +540,7 @@ def test_indoor_fold_protocol_with_panorama_queries():
     from dataclasses import dataclass
 
     import renderers
-    from meshloc.evaluation.indoor import EvalConfig
+    from meshloc.evaluation.indoor import IndoorEvalConfig
     from meshloc.synth.rooms import BoxRoom, box_rooms
     from meshloc.panoramic import FineConfig
     from meshloc.evaluation.panoramas import PanoramaEvalConfig, evaluate_folds, markdown, summarize
@@ -569,7 +571,7 @@ def test_indoor_fold_protocol_with_panorama_queries():
             images[f"p{k}"] = appearance_change(r.render(cam, pose).rgb, k)
     pcfg = PanoramaEvalConfig(width=512, spacing=1.25, matcher="sift", fine=FineConfig(),
                               gate=RefineConfig(min_inliers=15))
-    records, folds, _ = evaluate_folds(Floor(panos, scene, regions), images, EvalConfig(folds=2, texture="labels"),
+    records, folds, _ = evaluate_folds(Floor(panos, scene, regions), images, IndoorEvalConfig(folds=2, texture="labels"),
                                        pcfg)
     assert len(records) == 6 and sum(f["n_queries"] for f in folds) == 6
     s = summarize(records, pcfg)

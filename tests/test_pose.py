@@ -11,15 +11,32 @@ def random_pose(rng) -> Pose:
     return Pose(Rotation.random(random_state=rng.integers(1 << 31)).as_matrix(), rng.normal(size=3) * 10)
 
 
-def test_quaternion_matches_scipy():
+def _hamilton_matrix(q) -> np.ndarray:
+    """The rotation matrix of a unit Hamilton quaternion (w, x, y, z), written out."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def test_quaternion_is_hamilton_scalar_first():
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        ref = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()  # scipy is (x, y, z, w)
-        assert np.allclose(quat_to_rotmat(q), ref)
-        q2 = rotmat_to_quat(ref)
-        assert q2[0] >= 0 and np.isclose(abs(q2 @ q), 1.0)
+    for _ in range(200):
+        q = rng.normal(size=4) * rng.uniform(1e-3, 1e3)  # any non-zero scale is normalised
+        u = q / np.linalg.norm(q)
+        np.testing.assert_allclose(quat_to_rotmat(q), _hamilton_matrix(u), rtol=0, atol=1e-12)
+        q2 = rotmat_to_quat(_hamilton_matrix(u))
+        assert q2[0] >= 0
+        np.testing.assert_allclose(q2, u if u[0] >= 0 else -u, rtol=0, atol=1e-12)
+    # (cos t/2, 0, 0, sin t/2) turns x towards y by t (right-handed, about +z)
+    t = np.radians(30.0)
+    np.testing.assert_allclose(quat_to_rotmat([np.cos(t / 2), 0, 0, np.sin(t / 2)]) @ [1, 0, 0],
+                               [np.cos(t), np.sin(t), 0], atol=1e-15)
+    for bad in ([0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]):
+        with pytest.raises(PoseError, match="finite and non-zero"):
+            quat_to_rotmat(bad)
 
 
 def test_compose_inverse_center():

@@ -493,7 +493,8 @@ def test_spatial_index_against_brute_force():
 
 
 def test_saved_panorama_descriptor_loads_in_a_fresh_process(tmp_path):
-    """'pano-strip' lives in meshloc.panoramic; a saved one must load without importing it first."""
+    """A panoramic map's saved 'pano-strip' loads in a process that imported only
+    meshloc.retrieval (no registration by another module) and computes the same vectors."""
     import subprocess
     import sys
 
@@ -501,9 +502,14 @@ def test_saved_panorama_descriptor_loads_in_a_fresh_process(tmp_path):
 
     d = create_descriptor("pano-strip", descriptor="gem-xfeat", width=128)
     d.save(tmp_path / "desc")
-    code = ("import sys; from meshloc.retrieval import load_descriptor;"
-            "assert 'meshloc.panoramic.coarse' not in sys.modules;"
-            f"d = load_descriptor({str(tmp_path / 'desc')!r}); print(d.name, d.dim)")
+    pano = noise_texture(np.random.default_rng(3), (64, 128))
+    np.save(tmp_path / "pano.npy", pano)
+    code = ("import sys, numpy as np; from meshloc.retrieval import load_descriptor;"
+            f"d = load_descriptor({str(tmp_path / 'desc')!r});"
+            f"np.save({str(tmp_path / 'v.npy')!r}, d.describe([np.load({str(tmp_path / 'pano.npy')!r})]));"
+            "assert not [m for m in sys.modules if m.startswith('meshloc.panoramic')];"
+            "print(d.name, d.dim)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["pano-strip", str(d.dim)]
+    np.testing.assert_allclose(np.load(tmp_path / "v.npy"), d.describe([pano]), atol=1e-5)

@@ -13,7 +13,7 @@ import pytest
 import shapely
 
 from meshloc.errors import InputError
-from meshloc.mapping.roads import PRESETS, load_roads
+from meshloc.mapping.roads import PRESETS, RoadsError, load_roads
 from meshloc.mapping.viewpoints import sample_road_points, sample_road_points_indexed
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -249,6 +249,32 @@ def test_osmnx_quiet_and_settings_restored(osm_file, tmp_path, monkeypatch):
     load_roads(osm_file, CRS, (0, 0, 0), "drive")
     assert (ox.settings.use_cache, ox.settings.log_file, ox.settings.log_console) == (True, True, True)
     assert list(work.iterdir()) == []
+
+
+def test_download_box_holds_the_whole_clip_area(monkeypatch):
+    """The lon/lat box sent to Overpass covers the clip rectangle's edges, not only its corners."""
+    import osmnx as ox
+
+    seen = {}
+
+    def offline(bbox, **kwargs):
+        seen["bbox"] = bbox
+        raise RuntimeError("offline test")
+
+    monkeypatch.setattr(ox, "graph_from_bbox", offline)
+    origin = (500_000.0, 6_672_000.0)  # on UTM 35N's central meridian (27 E), 60.2 N
+    with pytest.raises(RoadsError, match="offline test"):
+        load_roads(None, CRS, origin, clip_bounds=[[-1e4, -1e4], [1e4, 1e4]], online=True)
+    west, south, east, north = seen["bbox"]
+    to_ll = pyproj.Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
+    lon, lat = to_ll.transform(origin[0] + np.array([-1e4, 1e4, 1e4, -1e4]), origin[1] + np.array([-1e4, -1e4, 1e4, 1e4]))
+    assert west <= lon.min() and south <= lat.min() and east >= lon.max() and north >= lat.max()
+    # the north edge reaches its highest latitude where it crosses the central meridian,
+    # ~14 m north of its corners here (the box of the 4 corners cut that off)
+    _, lat_mid = to_ll.transform(origin[0], origin[1] + 1e4)
+    assert north == pytest.approx(lat_mid, abs=1e-9)
+    assert 10 < (north - lat.max()) * 111_320 < 20
+    np.testing.assert_allclose([west, south, east], [lon.min(), lat.min(), lon.max()], rtol=0, atol=1e-9)
 
 
 def _haversine_drive_length(path: Path) -> float:

@@ -24,7 +24,8 @@ from meshloc.mapping.viewpoints import (
 
 
 class TrimeshCaster:
-    """Stand-in with the RayCaster.cast() signature, on trimesh's pure-numpy intersector."""
+    """Stand-in with the RayCaster.cast() signature, on trimesh's pure-numpy intersector (an
+    implementation independent of Embree; it needs rtree)."""
 
     def __init__(self, scene: MeshScene) -> None:
         v, f = scene.merged
@@ -64,7 +65,16 @@ def _have_embree() -> bool:
     return True
 
 
-CASTERS = [pytest.param(TrimeshCaster, id="trimesh"),
+def _have_rtree() -> bool:
+    try:
+        import rtree  # noqa: F401  trimesh's intersector needs it; a dev dependency, not a runtime one
+    except ImportError:
+        return False
+    return True
+
+
+CASTERS = [pytest.param(TrimeshCaster, id="trimesh",
+                        marks=pytest.mark.skipif(not _have_rtree(), reason="rtree not installed (pip install -e .[dev])")),
            pytest.param(_embree_caster, id="embree",
                         marks=pytest.mark.skipif(not _have_embree(), reason="embree backend not available"))]
 
@@ -173,14 +183,15 @@ def test_ground_is_lowest_up_facing_surface(caster):
     assert s2.counts["no_ground"] == 5
 
 
-def test_ground_function_and_z_top_without_scene():
+@pytest.mark.parametrize("caster_of", CASTERS)
+def test_ground_function_and_z_top_without_scene(caster_of):
     fn = lambda xy: np.where(xy[:, 0] > 0, 0.5 * xy[:, 1], np.nan)  # noqa: E731
     pts = np.array([[1.0, 2.0], [-1.0, 2.0], [3.0, -4.0]])
     views, stats = make_viewpoints(pts, fn, yaws=1, height=2.0)
     assert list(stats.reasons) == ["", "no_ground", ""]
     np.testing.assert_allclose([v.z for v in views], [3.0, 0.0])
     scene = _scene(_grid_mesh(2, 50, lambda x, y: np.full_like(x, -3.0)))
-    caster = TrimeshCaster(scene)
+    caster = caster_of(scene)
     with pytest.raises(ValueError, match="z_top"):
         make_viewpoints(pts, caster)
     _, s = make_viewpoints(pts, caster, z_top=10.0)  # no scene, no normals: every hit counts

@@ -18,8 +18,9 @@ from shapely.geometry import Point, Polygon
 from typer.testing import CliRunner
 
 from meshloc.geometry.camera import Camera
-from meshloc.datasets.zind import (
-    CEILING, DOOR, FLOOR, OPENING, WALL, WINDOW, build_scene, load_zind_tour, plot_floor, room_mesh,
+from meshloc.datasets.zind import load_zind_tour, plot_floor
+from meshloc.meshes.floorplan import (
+    CEILING, DOOR, FLOOR, OPENING, WALL, WINDOW, floorplan_scene, passage_depths, room_mesh,
 )
 from meshloc.errors import InputError
 
@@ -175,7 +176,6 @@ def _face_geometry(mesh):
 @pytest.mark.parametrize("passages", [True, False])
 def test_room_mesh_areas_normals_labels(synth, passages):
     _, floor = synth
-    from meshloc.datasets.zind import passage_depths
 
     depths = passage_depths(floor.rooms) if passages else {}
     for ri, room in enumerate(floor.rooms):
@@ -224,7 +224,7 @@ def test_passage_sees_next_room_and_closed_rooms_hold_every_ray(synth):
     # open: through both door holes to room B's far wall at x = 3.5 units
     assert lab[0] == WALL
     assert (pano_a.center + hits.t[0] * d)[0] == pytest.approx(3.5 * MPC, abs=1e-5)
-    closed = build_scene(floor.rooms, passages=False)
+    closed = floorplan_scene(floor.rooms, passages=False)
     hits, lab = _cast(closed, pano_a.center, d[None])
     assert lab[0] == DOOR
     assert (pano_a.center + hits.t[0] * d)[0] == pytest.approx(2.0 * MPC, abs=1e-5)

@@ -2,6 +2,9 @@
 
 Commands wrap their body with :func:`user_errors` so that a :class:`~meshloc.errors.MeshlocError`
 reaches the user as one line ``error: ...`` on stderr with exit code 2, not a traceback.
+
+Holds: The CLI only: parse options, call the library, print; no library logic lives here.
+May import: any room.
 """
 
 from __future__ import annotations

@@ -39,7 +39,10 @@ def register(app: typer.Typer) -> None:
         matchers: str = typer.Option("xfeat-lighterglue", "--matchers", help="Local feature matchers, comma separated."),
         oracle: bool = typer.Option(False, "--oracle", help="Add oracle rows: refinement starts at the GT pose "
                                                             "(the upper bound of the refinement)."),
-        iterations: int = typer.Option(1, "--iterations", min=1, help="Render-match rounds of the plain rows."),
+        preset: str = typer.Option("city", "--preset", help="Named localizer settings the rows start from "
+                                                            "(meshloc.localization.config.PRESETS); options override them."),
+        iterations: Optional[int] = typer.Option(None, "--iterations", min=1,
+                                                 help="Render-match rounds of the plain rows. [preset: 1]"),
         iterations_row: Optional[int] = typer.Option(None, "--iterations-row", min=1,
                                                      help="Add rows with this many render-match rounds ..."),
         iterations_strategy: Optional[str] = typer.Option(None, "--iterations-strategy",
@@ -48,25 +51,32 @@ def register(app: typer.Typer) -> None:
         queries: Optional[int] = typer.Option(None, "--queries", min=1,
                                               help="Use N queries evenly spread over the list (default: all)."),
         thresholds: str = typer.Option("0.5,2;2,5;5,10", "--thresholds", help="'metres,degrees' pairs, ';'-separated."),
-        top_k: int = typer.Option(10, "--top-k", min=1, help="gfr / gfr-lfr: retrieval list length."),
-        min_inliers: int = typer.Option(30, "--min-inliers", min=4, help="Accept a pose only with this many inliers."),
-        max_reproj_px: float = typer.Option(1.5, "--max-reproj-px", help="... and a median inlier reprojection "
-                                                                         "error up to this (matching pixels)."),
-        max_size: int = typer.Option(1000, "--max-size", min=16, help="Longest image side for matching."),
-        max_keypoints: int = typer.Option(2048, "--max-keypoints", min=16, help="Keypoints per image."),
-        solver: str = typer.Option("opencv", "--solver", help="PnP solver: opencv, opencv-epnp, poselib."),
+        top_k: Optional[int] = typer.Option(None, "--top-k", min=1,
+                                            help="gfr / gfr-lfr: retrieval list length. [preset: 10]"),
+        min_inliers: Optional[int] = typer.Option(None, "--min-inliers", min=4,
+                                                  help="Accept a pose only with this many inliers. [preset: 30]"),
+        max_reproj_px: Optional[float] = typer.Option(None, "--max-reproj-px",
+                                                      help="... and a median inlier reprojection error up to this "
+                                                           "(matching pixels). [preset: 2.0]"),
+        max_size: Optional[int] = typer.Option(None, "--max-size", min=16,
+                                               help="Longest image side for matching. [preset: 1000]"),
+        max_keypoints: Optional[int] = typer.Option(None, "--max-keypoints", min=16,
+                                                    help="Keypoints per image. [preset: 2048]"),
+        solver: Optional[str] = typer.Option(None, "--solver",
+                                             help="PnP solver: opencv, opencv-epnp, poselib. [preset: opencv]"),
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not share work across runs (same results, "
                                                                "for checking)."),
         no_report: bool = typer.Option(False, "--no-report", help="Skip report.html."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table."""
+        from meshloc.commands.localize import preset_config
         from meshloc.evaluation.ablation import AblationSpec, run_ablation
-        from meshloc.localization.localizer import LocalizerConfig
 
         strats = split_list(strategies, "strategy")
-        base = LocalizerConfig(top_k=top_k, min_inliers=min_inliers, max_reproj_px=max_reproj_px, max_size=max_size,
-                               max_keypoints=max_keypoints, solver=solver, iterations=iterations)
+        base = preset_config(preset, {"top_k": top_k, "max_size": max_size, "max_keypoints": max_keypoints,
+                                      "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
+                                      "refine.solver": solver, "refine.iterations": iterations})
         spec = AblationSpec(strategies=tuple(s for s in strats if s != "oracle"), matchers=split_list(matchers, "matcher"),
                             oracle=oracle or "oracle" in strats, iterations_row=iterations_row,
                             iterations_strategy=iterations_strategy, n_queries=queries,

@@ -8,9 +8,8 @@ import typer
 
 from meshloc.commands import user_errors
 from meshloc.errors import InputError
-from meshloc.evaluation.metrics import (
-    DEFAULT_THRESHOLDS, evaluate, funnel_sentence, funnel_summary, normalize_thresholds,
-)
+from meshloc.evaluation.funnel import funnel_sentence, funnel_summary
+from meshloc.evaluation.metrics import DEFAULT_THRESHOLDS, evaluate, normalize_thresholds
 from meshloc.util.files import write_json_atomic
 from meshloc.datasets.poses import read_poses
 from meshloc.datasets.results import load_results

@@ -5,7 +5,6 @@ Heavy modules are imported inside the commands so that ``meshloc --help`` stays 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -16,65 +15,7 @@ from meshloc.commands import user_errors
 indoor_app = typer.Typer(help="Indoor maps: floor plans to labelled meshes and panorama datasets.",
                          no_args_is_help=True)
 
-ZIND_LICENSE = ("ZInD Terms of Use (https://bridgedataoutput.com/zillowterms): academic / non-commercial "
-                "research use only")
 Layout = Literal["layout_complete", "layout_raw"]
-MESH_PLY = "mesh/{floor}.ply"
-MESH_GLB = "mesh/{floor}.glb"
-TOPDOWN_PNG = "topdown.png"
-
-
-def write_zind_dataset(floor, out: Path, symlink: bool = False, passages: bool = True):
-    """One DATASET.md folder for a :class:`~meshloc.datasets.zind.ZindFloor`; returns the MeshScene written.
-
-    Writes mesh/<floor>.ply (per-face ``label`` and colours; the one listed in dataset.json),
-    mesh/<floor>.glb (one node per label), queries/ (the panoramas, copied or symlinked),
-    queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png.
-    """
-    from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
-    from meshloc.datasets.zind import build_scene, plot_floor
-    from meshloc.errors import InputError
-    from meshloc.meshes.io import save_scene
-
-    missing = [p.image_path for p in floor.panos if not p.image_path.is_file()]
-    if missing:
-        raise InputError(missing[0], f"panorama not found ({len(missing)} of {len(floor.panos)} missing)")
-    out.mkdir(parents=True, exist_ok=True)
-    scene = floor.scene if passages else build_scene(floor.rooms, passages=False, warnings=floor.warnings)
-    ply, glb = MESH_PLY.format(floor=floor.floor_id), MESH_GLB.format(floor=floor.floor_id)
-    (out / "mesh").mkdir(exist_ok=True)
-    save_scene(scene, out / ply)
-    save_scene(scene, out / glb)
-    if symlink:
-        (out / "queries").mkdir(exist_ok=True)
-        for p in floor.panos:
-            dst = out / "queries" / p.name
-            if dst.is_symlink() or dst.exists():
-                dst.unlink()
-            os.symlink(p.image_path.resolve(), dst)
-    queries = [Query(p.name, p.camera, p.image_path) for p in floor.panos]
-    cam_h = sorted({round(float(p.center[2]), 3) for p in floor.panos})
-    info = DatasetInfo(
-        name=floor.name, kind="indoor", crs=None, origin=(0.0, 0.0, 0.0), mesh=(ply,),
-        source=f"ZInD tour {floor.tour_dir.name} ({floor.tour_dir}), {floor.floor_id}: rooms extruded from "
-               f"{floor.layout}, doors/windows/openings from their wall triplets"
-               + ("" if passages else ", interior passages closed"),
-        license=ZIND_LICENSE,
-        notes=("Local frame: ZInD global floor-plan coordinates x metres_per_coordinate with y mirrored "
-               "(right-handed, z up, floor at z = 0; top-down view as floor_plans/*.png). Poses are "
-               "ZInD's 2D annotations (x, y, heading) at the annotated camera height, level; secondary "
-               "panoramas were localized semi-automatically, not surveyed. Panoramas with "
-               "is_inside=false were taken from outside their room (e.g. a closet doorway). "
-               f"{ply.replace('.ply', '.glb')} holds the same mesh with one node per label."),
-        extra={"zind": {"tour": str(floor.tour_dir), "floor": floor.floor_id,
-                        "meters_per_coordinate": floor.meters_per_coordinate,
-                        "camera_height_m": cam_h,
-                        "rooms": len(floor.rooms),
-                        "outside_room": [p.name for p in floor.panos if not p.is_inside]}},
-    )
-    write_dataset(out, info, queries, gt={p.name: p.pose for p in floor.panos})
-    plot_floor(floor, out / TOPDOWN_PNG)
-    return scene
 
 
 @indoor_app.command("zind")
@@ -97,7 +38,7 @@ def zind(
 
     Each floor gets mesh/<floor>.ply and .glb (labels: floor, ceiling, wall, door, window, opening), queries/ with the panoramas, queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png (rooms, doors/windows, pano positions and centre-column headings).
     """
-    from meshloc.datasets.zind import load_zind_tour
+    from meshloc.datasets.zind import load_zind_tour, write_zind_dataset
 
     floors = load_zind_tour(tour_dir, floors=floor or None, layout=layout, assume_camera_height_m=camera_height)
     for f in floors:
@@ -135,22 +76,23 @@ def build(
     keep_panoramas: bool = typer.Option(False, "--keep-panoramas", help="Also write the rendered panoramas."),
 ) -> None:
     """Render the indoor panorama database of a ZInD floor (grid inside the rooms) and write it."""
-    from meshloc.datasets.zind import load_zind_tour
-    from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
-    from meshloc.evaluation.indoor import EvalConfig, read_rgb, texture_scene
+    from meshloc.datasets.zind import load_zind_tour, main_floor
+    from meshloc.evaluation.folds import texture_scene
+    from meshloc.evaluation.indoor import IndoorEvalConfig
+    from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses
+    from meshloc.util.images import read_rgb
 
-    floors = load_zind_tour(tour_dir, floors=[floor] if floor else None)
-    f = max(floors, key=lambda x: len(x.panos))
+    f = main_floor(load_zind_tour(tour_dir, floors=[floor] if floor else None), floor)
     cfg = DatabaseConfig(spacing=spacing, margin=margin, ring=_ring_spec(width, None, bands, features),
                          height=camera_height_from_poses([p.pose for p in f.panos]), keep_panoramas=keep_panoramas)
     scene = f.scene
     note = "label colours"
     if texture == "colorize":
         images = {p.name: read_rgb(p.image_path) for p in f.panos}
-        scene, note, _ = texture_scene(scene, f.panos, images, set(exclude or ()), EvalConfig())
+        scene, note, _ = texture_scene(scene, f.panos, images, set(exclude or ()), IndoorEvalConfig())
     elif texture != "labels":
         raise typer.BadParameter(f"--texture must be labels or colorize, got {texture!r}")
-    db = build_database(scene, regions_from_zind(f), cfg)
+    db = build_database(scene, f.rooms, cfg)
     db.manifest["texture"] = note
     db.manifest["source"] = str(tour_dir)
     db.save(out)
@@ -162,18 +104,28 @@ def build(
 def eval_cmd(
     zind: Path = typer.Option(..., "--zind", help="ZInD tour folder (holds zind_data.json)."),
     out: Path = typer.Option(..., "--out", help="Output folder: report.json, report.md, per_query.csv."),
-    folds: int = typer.Option(4, "--folds", min=2, help="Folds of panoramas (each is the query set once)."),
-    crops: int = typer.Option(4, "--crops", min=1, help="Perspective crops per panorama."),
-    fov: float = typer.Option(90.0, "--fov", help="Horizontal field of view of the crops (degrees)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the fold split and of the crops."),
-    queries: str = typer.Option("crops", "--queries", help="Query kind: crops (perspective crops of the panoramas) or panoramas (the panoramas themselves)."),
-    spacing: float = typer.Option(0.5, "--spacing", min=0.05, help="Database grid spacing (m)."),
-    width: int = typer.Option(256, "--width", help="Database panorama width (pixels)."),
-    top_k: int = typer.Option(16, "--top-k", min=1, help="Hypotheses kept from retrieval and re-ranked."),
-    refine: str = typer.Option("search", "--refine", help="none, search (render-and-compare), pnp, pnp+search."),
-    gravity: bool = typer.Option(True, "--gravity/--no-gravity",
-                                 help="Give the localizer the crops' pitch and roll (as an IMU would)."),
-    texture: str = typer.Option("colorize", "--texture", help="colorize (from the other folds) or labels."),
+    preset: str = typer.Option("indoor", "--preset", help="Named settings to start from "
+                                                          "(meshloc.evaluation.indoor.PRESETS); options override them."),
+    folds: Optional[int] = typer.Option(None, "--folds", min=2,
+                                        help="Folds of panoramas (each is the query set once). [preset: 4]"),
+    crops: Optional[int] = typer.Option(None, "--crops", min=1, help="Perspective crops per panorama. [preset: 4]"),
+    fov: Optional[float] = typer.Option(None, "--fov", help="Horizontal field of view of the crops (degrees). "
+                                                            "[preset: 90]"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the fold split and of the crops. [preset: 0]"),
+    queries: Optional[str] = typer.Option(None, "--queries",
+                                          help="Query kind: crops (perspective crops of the panoramas) or panoramas "
+                                               "(the panoramas themselves). [preset: crops]"),
+    spacing: Optional[float] = typer.Option(None, "--spacing", min=0.05, help="Database grid spacing (m). [preset: 0.5]"),
+    width: Optional[int] = typer.Option(None, "--width", help="Database panorama width (pixels). [preset: 256]"),
+    top_k: Optional[int] = typer.Option(None, "--top-k", min=1,
+                                        help="Hypotheses kept from retrieval and re-ranked. [preset: 16]"),
+    refine: Optional[str] = typer.Option(None, "--refine", help="none, search (render-and-compare), pnp, pnp+search. "
+                                                                "[preset: search]"),
+    gravity: Optional[bool] = typer.Option(None, "--gravity/--no-gravity",
+                                           help="Give the localizer the crops' pitch and roll (as an IMU would). "
+                                                "[preset: yes]"),
+    texture: Optional[str] = typer.Option(None, "--texture", help="colorize (from the other folds) or labels. "
+                                                                  "[preset: colorize]"),
     floor: Optional[str] = typer.Option(None, "--floor", help="Floor id (default: the floor with most panoramas)."),
     max_queries: Optional[int] = typer.Option(None, "--max-queries", min=1, help="At most this many queries per fold (smoke runs)."),
 ) -> None:
@@ -181,22 +133,31 @@ def eval_cmd(
 
     Writes report.json (per stage retrieval / rerank / refine and subset all / textured / untextured: the keys of `meshloc evaluate`, error statistics, ambiguity strata, QPS), report.md and per_query.csv.
     """
+    from meshloc.evaluation.folds import REPORT_MD
+    from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
 
-    from meshloc.indoor.database import DatabaseConfig
-    from meshloc.evaluation.indoor import EvalConfig, run_indoor_eval
-    from meshloc.indoor.localize import LocalizeConfig
-    from meshloc.indoor.refine import RefineConfig
-
+    top = {"folds": folds, "crops": crops, "fov_deg": fov, "seed": seed, "queries": queries, "gravity": gravity,
+           "texture": texture, "max_queries_per_fold": max_queries}
+    overrides = {k: v for k, v in top.items() if v is not None}
+    if spacing is not None or width is not None:
+        overrides["database"] = {k: v for k, v in (("spacing", spacing),) if v is not None}
+        if width is not None:
+            overrides["database"]["ring"] = {"width": width, "columns": width // 2}
+    loc = {k: v for k, v in (("top_k", top_k),) if v is not None}
+    if refine is not None:
+        loc["refine"] = {"mode": refine}
+    if loc:
+        overrides["localize"] = loc
     try:
-        cfg = EvalConfig(folds=folds, crops=crops, fov_deg=fov, seed=seed, queries=queries, gravity=gravity,
-                         texture=texture, max_queries_per_fold=max_queries,
-                         database=DatabaseConfig(spacing=spacing, ring=_ring_spec(width, None, 32, "stats")),
-                         localize=LocalizeConfig(top_k=top_k, refine=RefineConfig(mode=refine)))
+        cfg = indoor_config_from_preset(preset, **overrides)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
-    report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
-    from meshloc.evaluation.indoor import REPORT_MD
+    if cfg.queries == "panoramas":  # the tour's real panoramas as queries: the panoramic pipeline
+        from meshloc.evaluation.panoramas import run_panorama_eval
 
+        report = run_panorama_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
+    else:
+        report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
     typer.echo((out / REPORT_MD).read_text())
     typer.echo(f"{report['n_queries']} queries in {report['wall_s']:.0f} s -> {out}")
 

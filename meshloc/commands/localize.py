@@ -36,12 +36,15 @@ def parse_names(text: str | None) -> list[str] | None:
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
                  progress: bool = True) -> str:
     """Localize, write the results folder, return the summary text."""
+    from meshloc.evaluation.viz import match_image_writer
     from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
 
     t0 = time.perf_counter()
-    with Localizer(map_dir, config) as loc:
+    with Localizer.from_map(map_dir, config) as loc:
         t_load = time.perf_counter() - t0
-        results = loc.localize_dataset(dataset, out, viz=viz, progress=progress, names=names)
+        results = localize_dataset(loc, dataset, out, progress=progress, names=names,
+                                   on_query=match_image_writer(out) if viz else None)
     n_ok = sum(r.status == "ok" for r in results)
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
     lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}); "
@@ -54,6 +57,28 @@ def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, nam
     return "\n".join(lines)
 
 
+def preset_config(preset: str, options: dict):
+    """The preset's LocalizerConfig with every option that was given (not None) applied.
+
+    ``options`` keys are LocalizerConfig fields, or ``refine.<field>`` for refinement settings.
+    """
+    from meshloc.localization.config import config_from_preset
+
+    top: dict = {}
+    refine: dict = {}
+    for k, v in options.items():
+        if v is None:
+            continue
+        if k.startswith("refine."):
+            refine[k.split(".", 1)[1]] = v
+        else:
+            top[k] = v
+    return config_from_preset(preset, **top, **({"refine": refine} if refine else {}))
+
+
+PRESET_HELP = "Named settings to start from (meshloc.localization.config.PRESETS: city, drone); options override them."
+
+
 def register(app: typer.Typer) -> None:
     @app.command("localize")
     @user_errors
@@ -61,19 +86,27 @@ def register(app: typer.Typer) -> None:
         map_dir: Path = typer.Option(..., "--map", help="Map folder written by `meshloc map`."),
         dataset: Path = typer.Option(..., "--dataset", help="Dataset folder with queries.txt (and priors.csv)."),
         out: Path = typer.Option(..., "--out", help="Results folder to write."),
-        strategy: Strategy = typer.Option("gfr-snnr-lfr", "--strategy",
-                                          help="Initialization: gfr (retrieval top-1), gfr-lfr (top-k re-ranked "
-                                               "by local matches), snn-lfr (views near the prior), gfr-snnr-lfr "
-                                               "(top-50, 5 nearest the prior, re-ranked), oracle (GT pose)."),
-        matcher: str = typer.Option("xfeat-lighterglue", "--matcher", help="Local feature matcher."),
-        top_k: int = typer.Option(10, "--top-k", min=1, help="gfr-lfr: retrieval candidates re-ranked by LFr."),
-        min_inliers: int = typer.Option(30, "--min-inliers", min=4, help="Accept a pose only with this many "
-                                                                         "PnP inliers."),
-        iterations: int = typer.Option(1, "--iterations", min=1, help="Render-match-solve rounds (>1 re-renders "
-                                                                      "at the new pose)."),
-        solver: Solver = typer.Option("opencv", "--solver", help="PnP solver: opencv (USAC MAGSAC++ + LM), "
-                                                                  "opencv-epnp, poselib."),
-        max_size: int = typer.Option(1000, "--max-size", min=16, help="Longest image side for matching."),
+        preset: str = typer.Option("city", "--preset", help=PRESET_HELP),
+        strategy: Optional[Strategy] = typer.Option(None, "--strategy",
+                                                    help="Initialization: gfr (retrieval top-1), gfr-lfr (top-k "
+                                                         "re-ranked by local matches), snn-lfr (views near the "
+                                                         "prior), gfr-snnr-lfr (top-50, 5 nearest the prior, "
+                                                         "re-ranked), oracle (GT pose). [preset: gfr-snnr-lfr]"),
+        matcher: Optional[str] = typer.Option(None, "--matcher", help="Local feature matcher. [preset]"),
+        top_k: Optional[int] = typer.Option(None, "--top-k", min=1, help="gfr-lfr: retrieval candidates re-ranked "
+                                                                           "by LFr. [preset: 10]"),
+        min_inliers: Optional[int] = typer.Option(None, "--min-inliers", min=4,
+                                                  help="Accept a pose only with this many PnP inliers. [preset: 30]"),
+        max_reproj_px: Optional[float] = typer.Option(None, "--max-reproj-px",
+                                                      help="... and a median inlier error up to this (matching "
+                                                           "pixels). [preset: 2.0]"),
+        iterations: Optional[int] = typer.Option(None, "--iterations", min=1,
+                                                 help="Render-match-solve rounds (>1 re-renders at the new pose). "
+                                                      "[preset: 1]"),
+        solver: Optional[Solver] = typer.Option(None, "--solver", help="PnP solver: opencv (USAC MAGSAC++ + LM), "
+                                                                        "opencv-epnp, poselib. [preset: opencv]"),
+        max_size: Optional[int] = typer.Option(None, "--max-size", min=16,
+                                               help="Longest image side for matching. [preset: 1000]"),
         render_scale: Optional[float] = typer.Option(None, "--render-scale",
                                                      help="Refinement render size as a fraction of the query's "
                                                           "(default: the matching resolution)."),
@@ -81,7 +114,8 @@ def register(app: typer.Typer) -> None:
         descriptor: Optional[str] = typer.Option(None, "--descriptor",
                                                  help="Expected global descriptor; refused if the map has another."),
         weights: Optional[Path] = typer.Option(None, "--weights", help="Matcher weights (loftr, dedode, ...)."),
-        gravity_tol: float = typer.Option(5.0, "--gravity-tol", help="Degrees (used when gravity is given)."),
+        gravity_tol: Optional[float] = typer.Option(None, "--gravity-tol",
+                                                    help="Degrees (used when gravity is given). [preset: 5]"),
         viz: bool = typer.Option(False, "--viz", help="Write RESULTS/viz/<query>.png match images."),
         queries: Optional[str] = typer.Option(None, "--queries", help="Only these queries (comma separated)."),
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
@@ -89,11 +123,11 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
-        from meshloc.localization.localizer import LocalizerConfig
-
-        config = LocalizerConfig(strategy=strategy, matcher=matcher, top_k=top_k, min_inliers=min_inliers,
-                                 iterations=iterations, solver=solver, max_size=max_size, render_scale=render_scale,
-                                 backend=backend, descriptor=descriptor,
-                                 weights=None if weights is None else str(weights), gravity_tol_deg=gravity_tol,
-                                 threads=threads)
+        config = preset_config(preset, {
+            "strategy": strategy, "matcher": matcher, "top_k": top_k, "max_size": max_size, "backend": backend,
+            "descriptor": descriptor, "weights": None if weights is None else str(weights), "threads": threads,
+            "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
+            "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
+            "refine.gravity_tol_deg": gravity_tol,
+        })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet))

@@ -40,24 +40,30 @@ def parse_options(items: list[str] | None, hint: str) -> dict:
     return out
 
 
-def _config(**kw):
-    from meshloc.mapping import MapConfig
+def _config(preset: str, **kw):
+    """The preset's MapConfig with every option that was given (not None)."""
+    from meshloc.mapping.config import map_config_from_preset
 
     try:
-        return MapConfig(**kw)
+        return map_config_from_preset(preset, **{k: v for k, v in kw.items() if v is not None})
     except ValueError as e:
         raise typer.BadParameter(str(e).removeprefix("MapConfig: ")) from None
 
 
-# Options shared by plan and build (typer needs them spelled out per command).
-_SPACING = typer.Option(5.0, "--spacing", help="Metres between viewpoints along the roads.")
-_YAWS = typer.Option(8, "--yaws", min=1, help="Views per point, equally spaced in yaw.")
-_HEIGHT = typer.Option(1.6, "--height", help="Camera height above the ground (m).")
-_PITCH = typer.Option(0.0, "--pitch", help="Camera pitch (deg, up positive; -60 for an oblique drone view).")
-_SAMPLER = typer.Option("auto", "--sampler", help="road (OSM), grid, or auto: road when roads are available.")
+# Options shared by plan and build (typer needs them spelled out per command). None: the preset's value.
+_MAP_PRESET = typer.Option("city", "--preset", help="Named settings to start from (meshloc.mapping.config.PRESETS: "
+                                                     "city = roads every 5 m at 1.6 m; drone = 20 m grid at 80 m, "
+                                                     "pitch -60); the options below override them.")
+_SPACING = typer.Option(None, "--spacing", help="Metres between viewpoints along the roads. [preset: 5]")
+_YAWS = typer.Option(None, "--yaws", min=1, help="Views per point, equally spaced in yaw. [preset: 8]")
+_HEIGHT = typer.Option(None, "--height", help="Camera height above the ground (m). [preset: 1.6]")
+_PITCH = typer.Option(None, "--pitch", help="Camera pitch (deg, up positive; -60 for an oblique drone view). "
+                                            "[preset: 0]")
+_SAMPLER = typer.Option(None, "--sampler", help="road (OSM), grid, or auto: road when roads are available. "
+                                                "[preset: auto]")
 _GRID = typer.Option(None, "--grid-spacing", help="Grid sampler spacing (m; default --spacing).")
 _ROADS = typer.Option(None, "--roads", help="OSM XML file (default: the dataset's roads.osm).")
-_PRESET = typer.Option("all", "--road-preset", help="Which OSM highway classes to sample.")
+_PRESET = typer.Option(None, "--road-preset", help="Which OSM highway classes to sample. [preset: all]")
 _MAXV = typer.Option(None, "--max-views", min=1, help="Keep an evenly spread subset of this many views (quick tests).")
 
 
@@ -66,14 +72,15 @@ _MAXV = typer.Option(None, "--max-views", min=1, help="Keep an evenly spread sub
 def plan_cmd(
     dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (DATASET.md layout)."),
     out: Path = typer.Option(Path("map_plan.png"), "--out", help="Plan view PNG to write."),
-    roads: Optional[Path] = _ROADS, spacing: float = _SPACING, yaws: int = _YAWS, height: float = _HEIGHT,
-    pitch: float = _PITCH, sampler: Sampler = _SAMPLER, grid_spacing: Optional[float] = _GRID,
-    road_preset: RoadPreset = _PRESET, max_views: Optional[int] = _MAXV,
+    preset: str = _MAP_PRESET, roads: Optional[Path] = _ROADS, spacing: Optional[float] = _SPACING,
+    yaws: Optional[int] = _YAWS, height: Optional[float] = _HEIGHT, pitch: Optional[float] = _PITCH,
+    sampler: Optional[Sampler] = _SAMPLER, grid_spacing: Optional[float] = _GRID,
+    road_preset: Optional[RoadPreset] = _PRESET, max_views: Optional[int] = _MAXV,
 ) -> None:
     """Print how many views a build would render (and the dropped points) and plot them."""
     from meshloc.mapping import plan_map
 
-    cfg = _config(spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler,
+    cfg = _config(preset, spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler,
                   grid_spacing=grid_spacing, roads=None if roads is None else str(roads), road_preset=road_preset,
                   max_views=max_views)
     plan = plan_map(dataset, cfg)
@@ -92,16 +99,20 @@ def plan_cmd(
 def build_cmd(
     dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (DATASET.md layout)."),
     out: Path = typer.Option(..., "--out", help="Map folder to write (new or empty, or see --resume/--overwrite)."),
-    roads: Optional[Path] = _ROADS, spacing: float = _SPACING, yaws: int = _YAWS, height: float = _HEIGHT,
-    pitch: float = _PITCH, sampler: Sampler = _SAMPLER, grid_spacing: Optional[float] = _GRID,
-    road_preset: RoadPreset = _PRESET, max_views: Optional[int] = _MAXV,
-    camera: str = typer.Option("PINHOLE 640 480 554.26 554.26 320 240", "--camera",
-                               help='COLMAP camera of the rendered views, e.g. "PINHOLE 640 480 554.26 554.26 320 240".'),
-    backend: Backend = typer.Option("embree", "--backend", help="Renderer backend."),
-    descriptor: str = typer.Option("vlad-xfeat", "--descriptor", help="Global descriptor (meshloc.retrieval registry)."),
+    preset: str = _MAP_PRESET, roads: Optional[Path] = _ROADS, spacing: Optional[float] = _SPACING,
+    yaws: Optional[int] = _YAWS, height: Optional[float] = _HEIGHT, pitch: Optional[float] = _PITCH,
+    sampler: Optional[Sampler] = _SAMPLER, grid_spacing: Optional[float] = _GRID,
+    road_preset: Optional[RoadPreset] = _PRESET, max_views: Optional[int] = _MAXV,
+    camera: Optional[str] = typer.Option(None, "--camera",
+                                         help='COLMAP camera of the rendered views, e.g. "PINHOLE 640 480 554.26 '
+                                              '554.26 320 240". [preset: that one]'),
+    backend: Optional[Backend] = typer.Option(None, "--backend", help="Renderer backend. [preset: embree]"),
+    descriptor: Optional[str] = typer.Option(None, "--descriptor",
+                                             help="Global descriptor (meshloc.retrieval registry). [preset: vlad-xfeat]"),
     descriptor_opt: Optional[list[str]] = typer.Option(None, "--descriptor-opt",
                                                        help="Descriptor option KEY=VALUE (repeatable)."),
-    index: IndexKind = typer.Option("auto", "--index", help="FAISS index: flat (exact), ivfpq, or auto by size."),
+    index: Optional[IndexKind] = typer.Option(None, "--index",
+                                              help="FAISS index: flat (exact), ivfpq, or auto by size. [preset: auto]"),
     index_opt: Optional[list[str]] = typer.Option(None, "--index-opt", help="Index option KEY=VALUE (repeatable)."),
     keep_renders: bool = typer.Option(False, "--keep-renders", help="Also store every render as JPEG in renders/."),
     workers: int = typer.Option(0, "--workers", min=0,
@@ -109,9 +120,11 @@ def build_cmd(
     scheduler: Optional[str] = typer.Option(None, "--scheduler",
                                             help="Use an existing Dask cluster, e.g. tcp://host:8786 "
                                                  "(workers must see the dataset and map paths)."),
-    chunk_size: int = typer.Option(64, "--chunk-size", min=1, help="Views per task and per chunk file."),
-    fit_views: int = typer.Option(256, "--fit-views", min=1, help="Renders the descriptor is fitted on."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the fit subset."),
+    chunk_size: Optional[int] = typer.Option(None, "--chunk-size", min=1,
+                                             help="Views per task and per chunk file. [preset: 64]"),
+    fit_views: Optional[int] = typer.Option(None, "--fit-views", min=1,
+                                            help="Renders the descriptor is fitted on. [preset: 256]"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the fit subset. [preset: 0]"),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin",
                                                help="Module to import first, everywhere (custom descriptors)."),
     panorama: bool = typer.Option(False, "--panorama",
@@ -132,20 +145,20 @@ def build_cmd(
     from meshloc.geometry.camera import Camera, CameraError
 
     try:
-        Camera.from_colmap(camera)
+        if camera is not None:
+            Camera.from_colmap(camera)
     except CameraError as e:
         raise typer.BadParameter(str(e), param_hint="--camera") from None
-    cfg = _config(spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler, grid_spacing=grid_spacing,
+    cfg = _config(preset, spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler, grid_spacing=grid_spacing,
                   roads=None if roads is None else str(roads), road_preset=road_preset, max_views=max_views,
                   camera=camera, backend=backend, descriptor=descriptor,
-                  descriptor_options=parse_options(descriptor_opt, "--descriptor-opt"), index=index,
-                  index_options=parse_options(index_opt, "--index-opt"), keep_renders=keep_renders,
+                  descriptor_options=parse_options(descriptor_opt, "--descriptor-opt") if descriptor_opt else None,
+                  index=index, index_options=parse_options(index_opt, "--index-opt") if index_opt else None,
+                  keep_renders=keep_renders or None,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
-                  plugins=tuple(plugin or ()))
+                  plugins=tuple(plugin) if plugin else None)
     if panorama:
-        from meshloc.panoramic.coarse import panoramic_map_config
-
-        cfg = panoramic_map_config(cfg, width=panorama_width)
+        cfg = cfg.panoramic(width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,
                   log=lambda msg: typer.echo(msg, err=True))
     typer.echo(m.summary())

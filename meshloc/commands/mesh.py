@@ -98,7 +98,11 @@ def colorize_cmd(
     if exclude_file is not None:
         names.update(read_name_file(exclude_file))
     if folds is not None:
-        names.update(col.fold_names(ds.names, folds, fold))
+        from meshloc.evaluation.folds import fold_split
+
+        if not 0 <= fold < folds:
+            raise typer.BadParameter(f"--fold must be in [0, {folds}), got {fold}", param_hint="--fold")
+        names.update(fold_split(ds.names, folds, seed=None)[fold])  # round-robin, in dataset order
     unknown = sorted(names - set(ds.names))
     if unknown:
         raise fail(f"{images / 'queries.txt'}: excluded image(s) not among the queries: {', '.join(unknown[:5])}")

@@ -7,20 +7,20 @@
 Parsing is strict: a file that does not say exactly what DATASET.md allows is refused with
 the file and line of the first problem, never silently repaired. :meth:`Dataset.validate`
 adds the checks that need more than the text files (mesh files present, image sizes).
+priors.csv has its own module, :mod:`meshloc.datasets.priors`; pose files and the parsing
+helpers every reader shares are in :mod:`meshloc.datasets.poses`.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import re
 import shutil
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,7 +30,8 @@ from meshloc.errors import InputError
 from meshloc.geometry.geo import GeoError, GeoFrame
 from meshloc.util.files import atomic_path, write_json_atomic, write_text_atomic
 from meshloc.geometry.pose import Pose
-from meshloc.datasets.poses import data_lines, parse_number, read_poses, write_poses
+from meshloc.datasets.poses import check_name, data_lines, parse_int, parse_number, read_poses, write_poses
+from meshloc.datasets.priors import Prior, priors_csv, read_priors_csv
 
 DATASET_JSON = "dataset.json"
 QUERIES_TXT = "queries.txt"
@@ -41,11 +42,6 @@ QUERIES_DIR = "queries"
 KINDS = ("outdoor", "indoor")
 REQUIRED_KEYS = ("name", "kind", "crs", "origin", "mesh")
 TEXT_KEYS = ("source", "license", "notes")
-
-# priors.csv columns: position columns depend on whether the map is georeferenced.
-PRIOR_GEO_COLUMNS = ("lat", "lon", "alt")
-PRIOR_LOCAL_COLUMNS = ("x", "y", "z")
-PRIOR_OTHER_COLUMNS = ("h_acc_m", "v_acc_m", "heading_deg", "heading_acc_deg")
 
 
 # ---------------------------------------------------------------------------- records
@@ -143,60 +139,6 @@ class Query:
     name: str
     camera: Camera
     image_path: Path
-
-
-@dataclass(frozen=True, eq=False)
-class Prior:
-    """A GNSS-like position prior (one priors.csv row).
-
-    Georeferenced maps give ``lat``/``lon`` (WGS84 degrees) and ``alt`` (the map's vertical
-    reference); maps with ``crs: null`` give ``x``/``y``/``z`` in the local frame instead.
-    ``local_xyz`` is the position in the local frame either way (z is NaN when no height was
-    given) and ``local_yaw_deg`` the heading as a grid azimuth (see :mod:`meshloc.geometry.pose`).
-    """
-
-    name: str
-    lat: float | None = None
-    lon: float | None = None
-    alt: float | None = None
-    h_acc_m: float | None = None
-    v_acc_m: float | None = None
-    heading_deg: float | None = None
-    heading_acc_deg: float | None = None
-    x: float | None = None
-    y: float | None = None
-    z: float | None = None
-    local_xyz: np.ndarray | None = None
-    local_yaw_deg: float | None = None
-
-    @property
-    def has_height(self) -> bool:
-        return self.alt is not None or self.z is not None
-
-    def with_frame(self, frame: GeoFrame | None) -> "Prior":
-        """Fill ``local_xyz`` / ``local_yaw_deg`` from the position columns."""
-        if frame is None or not frame.is_georeferenced:  # local: heading is relative to local +y
-            if self.x is None or self.y is None:
-                return self
-            z = np.nan if self.z is None else self.z
-            return replace(self, local_xyz=np.array([self.x, self.y, z]), local_yaw_deg=self.heading_deg)
-        if self.lat is None or self.lon is None:
-            return self
-        xyz = frame.wgs84_to_local(self.lat, self.lon, 0.0 if self.alt is None else self.alt)
-        yaw = None if self.heading_deg is None else frame.heading_to_yaw(self.heading_deg, xyz)
-        if self.alt is None:
-            xyz[2] = np.nan
-        return replace(self, local_xyz=xyz, local_yaw_deg=yaw)
-
-    @classmethod
-    def from_local(cls, name: str, xyz: Sequence[float], frame: GeoFrame | None = None,
-                   **accuracy: float | None) -> "Prior":
-        """A prior at a local-frame position; lat/lon/alt are filled in for a georeferenced ``frame``."""
-        xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
-        if frame is None or not frame.is_georeferenced:
-            return cls(name, x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]), **accuracy).with_frame(None)
-        lat, lon, alt = frame.local_to_wgs84(xyz)
-        return cls(name, lat=lat, lon=lon, alt=alt, **accuracy).with_frame(frame)
 
 
 # ---------------------------------------------------------------------------- dataset
@@ -311,7 +253,7 @@ def read_queries(path: str | Path, image_dir: str | Path | None = None, require_
         if len(tok) < 4:
             raise InputError(path, f"expected 'name MODEL width height params...', got {len(tok)} columns", lineno)
         name, model = tok[0], tok[1].upper()
-        _check_name(name, path, lineno)
+        check_name(name, path, lineno)
         if name in seen:
             raise InputError(path, f"duplicate name {name!r} (first on line {seen[name]})", lineno)
         if model not in MODELS:
@@ -320,7 +262,7 @@ def read_queries(path: str | Path, image_dir: str | Path | None = None, require_
         if len(tok) - 4 != len(want):
             sig = f" ({' '.join(want)})" if want else ""
             raise InputError(path, f"{model} takes {len(want)} parameters{sig}, got {len(tok) - 4}", lineno)
-        w, h = (_parse_int(t, what, path, lineno) for t, what in ((tok[2], "width"), (tok[3], "height")))
+        w, h = (parse_int(t, what, path, lineno) for t, what in ((tok[2], "width"), (tok[3], "height")))
         params = tuple(parse_number(t, p, path, lineno) for t, p in zip(tok[4:], want))
         try:
             camera = Camera(model, w, h, params)
@@ -335,59 +277,8 @@ def read_queries(path: str | Path, image_dir: str | Path | None = None, require_
 
 
 def read_priors(path: str | Path, info: DatasetInfo, names: set[str] | None = None) -> dict[str, Prior]:
-    """Parse priors.csv (header row first; empty fields are None)."""
-    path = Path(path)
-    frame = GeoFrame(info.crs, info.origin_array)
-    pos_cols = PRIOR_GEO_COLUMNS if info.georeferenced else PRIOR_LOCAL_COLUMNS
-    other_pos = PRIOR_LOCAL_COLUMNS if info.georeferenced else PRIOR_GEO_COLUMNS
-    allowed = ("name",) + pos_cols + PRIOR_OTHER_COLUMNS
-    header: list[str] | None = None
-    out: dict[str, Prior] = {}
-    seen: dict[str, int] = {}
-    for lineno, row in _csv_rows(path):
-        if header is None:
-            header = [c.strip() for c in row]
-            for c in header:
-                if c in other_pos:
-                    why = "the map has a CRS: give lat,lon,alt" if info.georeferenced else \
-                        "the map has no CRS (crs: null): give local x,y,z"
-                    raise InputError(path, f"column {c!r} not allowed: {why}", lineno)
-                if c not in allowed:
-                    raise InputError(path, f"unknown column {c!r}; expected {','.join(allowed)}", lineno)
-            dup = sorted({c for c in header if header.count(c) > 1})
-            if dup:
-                raise InputError(path, f"duplicate column {dup[0]!r}", lineno)
-            need = ["name", *pos_cols[:2]]
-            lacking = [c for c in need if c not in header]
-            if lacking:
-                raise InputError(path, f"header lacks column{'s' if len(lacking) > 1 else ''} {','.join(lacking)}",
-                                 lineno)
-            continue
-        if len(row) != len(header):
-            raise InputError(path, f"expected {len(header)} fields, got {len(row)}", lineno)
-        rec = {c: v.strip() for c, v in zip(header, row)}
-        name = rec.pop("name")
-        if not name:
-            raise InputError(path, "empty name", lineno)
-        if name in seen:
-            raise InputError(path, f"duplicate name {name!r} (first on line {seen[name]})", lineno)
-        if names is not None and name not in names:
-            raise InputError(path, f"name {name!r} is not in the query list", lineno)
-        vals: dict[str, float | None] = {}
-        for c, v in rec.items():
-            vals[c] = None if v == "" else parse_number(v, c, path, lineno)
-        for c in pos_cols[:2]:
-            if vals[c] is None:
-                raise InputError(path, f"{c} is empty", lineno)
-        _check_prior_ranges(vals, path, lineno)
-        seen[name] = lineno
-        try:
-            out[name] = Prior(name, **vals).with_frame(frame)
-        except GeoError as e:
-            raise InputError(path, str(e), lineno) from None
-    if header is None:
-        raise InputError(path, "empty file: expected a header row")
-    return out
+    """Parse priors.csv (header row first; empty fields are None); see :mod:`meshloc.datasets.priors`."""
+    return read_priors_csv(path, GeoFrame(info.crs, info.origin_array), names)
 
 
 # ---------------------------------------------------------------------------- writer
@@ -405,7 +296,7 @@ def write_dataset(root: str | Path, info: DatasetInfo, queries: Sequence[Query],
     if len(set(names)) != len(names):
         raise ValueError("duplicate query names")
     for n in names:
-        _check_name(n, root / QUERIES_TXT, None)
+        check_name(n, root / QUERIES_TXT, None)
     for what, d in (("gt", gt), ("priors", priors)):
         unknown = sorted(set(d or {}) - set(names))
         if unknown:
@@ -422,23 +313,8 @@ def write_dataset(root: str | Path, info: DatasetInfo, queries: Sequence[Query],
     if gt is not None:
         write_poses(root / GT_POSES_TXT, {n: gt[n] for n in names if n in gt})
     if priors is not None:
-        write_text_atomic(root / PRIORS_CSV, _priors_csv(info, [priors[n] for n in names if n in priors]))
+        write_text_atomic(root / PRIORS_CSV, priors_csv(info.georeferenced, [priors[n] for n in names if n in priors]))
     return root
-
-
-def _priors_csv(info: DatasetInfo, priors: Sequence[Prior]) -> str:
-    pos = PRIOR_GEO_COLUMNS if info.georeferenced else PRIOR_LOCAL_COLUMNS
-    cols = ("name",) + pos + PRIOR_OTHER_COLUMNS
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")  # quotes a name that holds a comma
-    w.writerow(cols)
-    for p in priors:
-        if getattr(p, pos[0]) is None or getattr(p, pos[1]) is None:
-            raise ValueError(f"prior {p.name!r} has no {pos[0]}/{pos[1]} (the map is "
-                             f"{'georeferenced' if info.georeferenced else 'local'})")
-        vals = [getattr(p, c) for c in cols[1:]]
-        w.writerow([p.name] + ["" if v is None else repr(float(v)) for v in vals])
-    return buf.getvalue()
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -461,46 +337,3 @@ def _crs_problem(crs: str) -> str | None:
     if not units <= {"metre", "meter"}:
         return f"'crs' {crs!r} has horizontal units {', '.join(sorted(units))}; metres are required"
     return None
-
-
-def _check_name(name: str, path: Path, line: int | None) -> None:
-    if not name or any(c.isspace() for c in name):
-        raise InputError(path, f"name {name!r} may not be empty or contain whitespace", line)
-    p = PurePosixPath(name)
-    if p.is_absolute() or ".." in p.parts or "\\" in name:
-        raise InputError(path, f"name {name!r} must be a relative path inside queries/ (using '/')", line)
-
-
-def _parse_int(text: str, what: str, path: Path, line: int) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise InputError(path, f"{what} must be an integer, got {text!r}", line) from None
-
-
-def _csv_rows(path: Path):
-    """(line number, fields) per CSV line, skipping blank and '#' lines (one record per line)."""
-    for lineno, raw in _text_lines(path):
-        s = raw.strip()
-        if s and not s.startswith("#"):
-            yield lineno, next(csv.reader([raw]))
-
-
-def _text_lines(path: Path):
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # tolerate a BOM from spreadsheet exports
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e}") from None
-    return enumerate(text.splitlines(), start=1)
-
-
-def _check_prior_ranges(v: dict[str, float | None], path: Path, line: int) -> None:
-    if v.get("lat") is not None and not -90 <= v["lat"] <= 90:
-        raise InputError(path, f"lat {v['lat']} is outside [-90, 90]", line)
-    if v.get("lon") is not None and not -180 <= v["lon"] <= 180:
-        raise InputError(path, f"lon {v['lon']} is outside [-180, 180]", line)
-    for c in ("h_acc_m", "v_acc_m"):
-        if v.get(c) is not None and v[c] <= 0:
-            raise InputError(path, f"{c} must be positive, got {v[c]}", line)
-    if v.get("heading_acc_deg") is not None and v["heading_acc_deg"] < 0:
-        raise InputError(path, f"heading_acc_deg must be >= 0, got {v['heading_acc_deg']}", line)

@@ -4,16 +4,16 @@ Poses map local world coordinates to the camera (``X_cam = R(q) X_world + t``), 
 DATASET.md. Names are image paths relative to ``queries/``: they may contain ``/`` but no
 whitespace. Lines starting with ``#`` and blank lines are ignored.
 
-The small parsing helpers here (:func:`data_lines`, :func:`parse_number`) are shared with
-:mod:`meshloc.datasets.dataset` so that every text file of a dataset reports errors the same
-way: ``path:line: problem``.
+The small parsing helpers here (:func:`data_lines`, :func:`parse_number`, :func:`parse_int`,
+:func:`check_name`) are shared with the other readers of the room (dataset, priors, rigs) so
+that every text file of a dataset reports errors the same way: ``path:line: problem``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Collection, Iterator, Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -51,6 +51,23 @@ def parse_number(text: str, what: str | None, path: Path, line: int) -> float:
     if not math.isfinite(v):
         raise InputError(path, f"{what or 'value'} is {text!r}; values must be finite", line)
     return v
+
+
+def check_name(name: str, path: Path, line: int | None) -> None:
+    """A query or image name: a relative path inside queries/ with '/' separators, no whitespace."""
+    if not name or any(c.isspace() for c in name):
+        raise InputError(path, f"name {name!r} may not be empty or contain whitespace", line)
+    p = PurePosixPath(name)
+    if p.is_absolute() or ".." in p.parts or "\\" in name:
+        raise InputError(path, f"name {name!r} must be a relative path inside queries/ (using '/')", line)
+
+
+def parse_int(text: str, what: str, path: Path, line: int) -> int:
+    """An integer, or an InputError naming the column ``what``."""
+    try:
+        return int(text)
+    except ValueError:
+        raise InputError(path, f"{what} must be an integer, got {text!r}", line) from None
 
 
 def parse_pose(tokens: list[str], path: Path, line: int) -> Pose:

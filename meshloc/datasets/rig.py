@@ -31,11 +31,11 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from meshloc.geometry.camera import MODELS, Camera, CameraError
-from meshloc.datasets.dataset import QUERIES_DIR, _check_name, _parse_int
+from meshloc.datasets.dataset import QUERIES_DIR
 from meshloc.errors import InputError
 from meshloc.util.files import write_text_atomic
 from meshloc.geometry.pose import Pose
-from meshloc.datasets.poses import data_lines, parse_number, parse_pose
+from meshloc.datasets.poses import check_name, data_lines, parse_int, parse_number, parse_pose
 
 RIGS_TXT = "rigs.txt"
 
@@ -80,7 +80,7 @@ def read_rigs(path: str | Path, image_dir: str | Path | None = None, require_ima
         rig, image, model = tok[0], tok[1], tok[2].upper()
         if any(c.isspace() for c in rig) or not rig:
             raise InputError(path, f"rig name {rig!r} may not be empty or contain whitespace", lineno)
-        _check_name(image, path, lineno)
+        check_name(image, path, lineno)
         if model not in MODELS:
             raise InputError(path, f"unknown camera model {tok[2]!r}; expected one of {', '.join(MODELS)}", lineno)
         want = MODELS[model]
@@ -92,7 +92,7 @@ def read_rigs(path: str | Path, image_dir: str | Path | None = None, require_ima
             raise InputError(path, f"rig {rig!r} repeats image {image!r} (first on line {seen[image]})", lineno)
         if image in singles:
             raise InputError(path, f"image {image!r} is also a single query in queries.txt", lineno)
-        w, h = (_parse_int(t, what, path, lineno) for t, what in ((tok[3], "width"), (tok[4], "height")))
+        w, h = (parse_int(t, what, path, lineno) for t, what in ((tok[3], "width"), (tok[4], "height")))
         params = tuple(parse_number(t, p, path, lineno) for t, p in zip(tok[5:5 + len(want)], want))
         try:
             camera = Camera(model, w, h, params)

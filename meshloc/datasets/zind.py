@@ -1,7 +1,7 @@
-"""Zillow Indoor Dataset (ZInD) tours -> labelled room meshes and panorama poses.
+"""Zillow Indoor Dataset (ZInD) tours -> floor-plan rooms, their mesh and panorama poses.
 
 >>> floors = load_zind_tour("zind/sample_tour/000")     # one ZindFloor per floor with a scale
->>> f = floors[0]; f.scene                              # MeshScene, metres, z up, crs None
+>>> f = main_floor(floors); f.scene                     # MeshScene, metres, z up, crs None
 >>> f.panos[0].pose, f.panos[0].camera                  # world->camera Pose, EQUIRECTANGULAR
 
 Conventions, as ZInD's own code (``transformations.py``) defines them and as the sample
@@ -24,18 +24,16 @@ tour's panoramas confirm (tests/test_zind.py aligns rendered walls with the real
   ``floor_plans/*.png``, and makes every pano's heading a plain rotation:
   ``yaw = (rotation + 180) mod 360`` (grid azimuth of the centre column, clockwise from +y).
 
-Mesh (:func:`build_scene`): one part per room, floor at z = 0, one flat ceiling per room
-(the median of its partial rooms' heights, which differ by a few cm), walls split so that
-every door / window / opening is its own labelled rectangle. Interior doors and openings
-(a partner object in the next room just behind the wall) are cut out and lined with
-reveals, so views through them and panoramas taken in doorways see the next room; the rest
-stay closed. Every face carries a SEMANTIC_LABELS id and a per-label colour.
+Rooms are :class:`~meshloc.meshes.floorplan.Room` s (floor at z = 0, one flat ceiling per
+room: the median of its partial rooms' heights, which differ by a few cm); the floor's mesh
+is :func:`~meshloc.meshes.floorplan.floorplan_scene` of them.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -47,67 +45,20 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.geometry.pose import Pose
-from meshloc.geometry.scene import MeshPart, MeshScene, SEMANTIC_LABELS
-from renderers.mesh import face_normals
+from meshloc.geometry.scene import SEMANTIC_LABELS, MeshScene
+from meshloc.meshes.floorplan import (
+    DOOR, LABEL_COLORS, OPENING, WALL_OBJECT_KINDS, WINDOW, Room, WallObject, ccw_polygon, floorplan_scene,
+)
 
 ZIND_JSON = "zind_data.json"
-
-LABEL_IDS: dict[str, int] = {name: i for i, name in SEMANTIC_LABELS.items()}
-FLOOR, CEILING, WALL = LABEL_IDS["floor"], LABEL_IDS["ceiling"], LABEL_IDS["wall"]
-DOOR, WINDOW, OPENING = LABEL_IDS["door"], LABEL_IDS["window"], LABEL_IDS["opening"]
-
-# ZInD layout key -> semantic label; the order is the priority where two objects overlap.
-WALL_OBJECT_KINDS: dict[str, int] = {"doors": DOOR, "windows": WINDOW, "openings": OPENING}
-
-# Albedo per label, so that untextured renders read like an empty home (light walls and
-# ceiling, wooden floor, dark doors, bluish glass, green openings to tell them apart).
-LABEL_COLORS: dict[int, tuple[int, int, int]] = {
-    FLOOR: (150, 118, 84),
-    CEILING: (238, 236, 230),
-    WALL: (214, 210, 198),
-    DOOR: (128, 78, 44),
-    WINDOW: (120, 176, 226),
-    OPENING: (84, 190, 110),
-    LABEL_IDS["object"]: (170, 90, 170),
-}
-
-# Wall objects whose end points lie further than this from every room edge are dropped
-# (with a warning); ZInD stores them exactly on the edges (0.0 in the sample tour).
-EDGE_TOL_M = 0.05
-# Breakpoints along a wall closer than this are merged (no sliver quads).
-MIN_SPAN_M = 1e-3
-# Two rooms' doors/openings further apart than this are not the two sides of one passage.
-MAX_WALL_GAP_M = 0.6
-
+ZIND_LICENSE = ("ZInD Terms of Use (https://bridgedataoutput.com/zillowterms): academic / non-commercial "
+                "research use only")
+# what write_zind_dataset writes into a dataset folder
+MESH_PLY = "mesh/{floor}.ply"
+MESH_GLB = "mesh/{floor}.glb"
+TOPDOWN_PNG = "topdown.png"
 
 # ---------------------------------------------------------------------------- records
-@dataclass(frozen=True, eq=False)
-class WallObject:
-    """A door, window or opening: a rectangle on the wall between two floor-plan points."""
-
-    label: int  # DOOR, WINDOW or OPENING
-    p0: np.ndarray  # (2,) world metres
-    p1: np.ndarray
-    bottom: float  # metres above the floor
-    top: float
-
-
-@dataclass(frozen=True, eq=False)
-class ZindRoom:
-    """One ZInD complete room (its partial rooms merged; one partial room with layout_raw), in metres."""
-
-    room_id: str  # e.g. "complete_room_06" ("complete_room_06.partial_room_09" for layout_raw)
-    label: str  # room types of its partial rooms, e.g. "kitchen/hallway"
-    polygon: np.ndarray  # (N, 2) float64, counter-clockwise seen from above
-    ceiling_height: float  # metres above the floor (the floor is z = 0)
-    objects: tuple[WallObject, ...] = ()
-    internal: tuple[np.ndarray, ...] = ()  # free-standing wall pieces (polygons), full height
-
-    @property
-    def area(self) -> float:
-        return float(polygon_area(self.polygon))
-
-
 @dataclass(frozen=True, eq=False)
 class ZindPano:
     """One panorama with its ground-truth pose in the floor's world frame."""
@@ -137,14 +88,14 @@ class ZindFloor:
     tour_dir: Path
     floor_id: str  # e.g. "floor_01"
     meters_per_coordinate: float
-    rooms: list[ZindRoom]
+    rooms: list[Room]
     panos: list[ZindPano]
     warnings: list[str] = field(default_factory=list)
     layout: str = "layout_complete"  # the ZInD layout the rooms come from
 
     @cached_property
     def scene(self) -> MeshScene:
-        return build_scene(self.rooms, source=[str(self.tour_dir / ZIND_JSON)], warnings=self.warnings)
+        return floorplan_scene(self.rooms, source=[str(self.tour_dir / ZIND_JSON)], warnings=self.warnings)
 
     @property
     def name(self) -> str:
@@ -173,18 +124,16 @@ def pano_yaw_deg(transformation: dict[str, Any]) -> float:
     return float(math.degrees(math.atan2(d[0], d[1])) % 360.0)
 
 
-def polygon_area(poly: np.ndarray) -> float:
-    """Signed area (positive when counter-clockwise)."""
-    x, y = np.asarray(poly, dtype=np.float64).T
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+def main_floor(floors: list[ZindFloor], floor_id: str | None = None) -> ZindFloor:
+    """The floor ``floor_id``, or (None) the floor with the most panoramas."""
+    if floor_id is not None:
+        for f in floors:
+            if f.floor_id == floor_id:
+                return f
+        raise InputError(None, f"no floor {floor_id!r} (floors: {', '.join(f.floor_id for f in floors)})")
+    return max(floors, key=lambda f: len(f.panos))
 
 
-def _ccw(poly: np.ndarray, ccw: bool = True) -> np.ndarray:
-    poly = np.asarray(poly, dtype=np.float64)
-    return poly if (polygon_area(poly) > 0) == ccw else poly[::-1].copy()
-
-
-# ---------------------------------------------------------------------------- loading
 def load_zind_tour(tour_dir: str | Path, floors: list[str] | None = None,
                    layout: str = "layout_complete",
                    assume_camera_height_m: float | None = None) -> list[ZindFloor]:
@@ -248,7 +197,7 @@ def _load_floor(tour_dir: Path, path: Path, floor_id: str, floor_data: dict, mpc
     mpc = float(mpc)
     warnings: list[str] = []
 
-    rooms: list[ZindRoom] = []
+    rooms: list[Room] = []
     if layout == "layout_complete":
         for cr, crd in floor_data.items():
             members = [(pr, pn, p) for pr, prd in crd.items() for pn, p in prd.items()]
@@ -299,7 +248,7 @@ def _pano_camera(image: Path) -> Camera:
 
 
 def _checked_room(room_id: str, members: list[tuple[str, str, dict]], mpc: float, path: Path,
-                  floor_id: str, warnings: list[str], key: str) -> ZindRoom | None:
+                  floor_id: str, warnings: list[str], key: str) -> Room | None:
     """:func:`_room_from_layout`, with malformed numbers reported as one InputError line."""
     try:
         return _room_from_layout(room_id, members, mpc, path, floor_id, warnings, key)
@@ -311,7 +260,7 @@ def _checked_room(room_id: str, members: list[tuple[str, str, dict]], mpc: float
 
 
 def _room_from_layout(room_id: str, members: list[tuple[str, str, dict]], mpc: float, path: Path,
-                        floor_id: str, warnings: list[str], key: str = "layout_complete") -> ZindRoom | None:
+                        floor_id: str, warnings: list[str], key: str = "layout_complete") -> Room | None:
     """One room from the panos that share its layout (the primary one defines the geometry)."""
     with_layout = [m for m in members if key in m[2]]
     if not with_layout:
@@ -327,7 +276,7 @@ def _room_from_layout(room_id: str, members: list[tuple[str, str, dict]], mpc: f
     to_world = lambda pts: global_to_world(local_to_global(pts, tr), mpc)  # noqa: E731
     unit = float(tr["scale"]) * mpc  # metres per local unit (= camera height in metres)
     cam_h = float(p["camera_height"])
-    polygon = _ccw(to_world(verts))
+    polygon = ccw_polygon(to_world(verts))
     # One ceiling per complete room: the median over its partial rooms (they differ by a few cm).
     ceilings = {m[0]: float(m[2]["ceiling_height"]) for m in members}
     ceiling = float(np.median(list(ceilings.values()))) * unit
@@ -342,254 +291,62 @@ def _room_from_layout(room_id: str, members: list[tuple[str, str, dict]], mpc: f
             ends = to_world(np.asarray(vals[i:i + 2], dtype=np.float64))
             zb, zt = (float(v) for v in vals[i + 2])
             objects.append(WallObject(label, ends[0], ends[1], (zb + cam_h) * unit, (zt + cam_h) * unit))
-    internal = tuple(_ccw(to_world(np.asarray(poly, dtype=np.float64)))
+    internal = tuple(ccw_polygon(to_world(np.asarray(poly, dtype=np.float64)))
                      for poly in (lay.get("internal", []) or []) if len(poly) >= 3)
     labels = list(dict.fromkeys(str(m[2].get("label", "")) for m in members if m[2].get("is_primary")))
-    return ZindRoom(room_id, "/".join(labels) or str(p.get("label", "")), polygon, ceiling,
-                    tuple(objects), internal)
+    return Room(room_id, polygon, ceiling, "/".join(labels) or str(p.get("label", "")), tuple(objects), internal)
 
 
-# ---------------------------------------------------------------------------- meshing
-@dataclass(frozen=True, eq=False)
-class RoomMesh:
-    """Triangle soup of one room: unshared vertices (3 per face) so colours stay per face."""
+# ---------------------------------------------------------------------------- dataset folder
+def write_zind_dataset(floor: ZindFloor, out: Path, symlink: bool = False, passages: bool = True):
+    """One DATASET.md folder for a :class:`~meshloc.datasets.zind.ZindFloor`; returns the MeshScene written.
 
-    vertices: np.ndarray  # (3F, 3) float64
-    faces: np.ndarray  # (F, 3) int32
-    labels: np.ndarray  # (F,) int32
-    dropped: tuple[str, ...] = ()  # wall objects that fit no edge
-
-
-def triangulate_polygon(shell: np.ndarray, holes: tuple[np.ndarray, ...] = ()) -> np.ndarray:
-    """(T, 3, 2) counter-clockwise triangles covering a polygon minus its holes.
-
-    Shapely's constrained Delaunay triangulation keeps the polygon's own edges (so floor and
-    ceiling meet the walls exactly) and needs no extra triangulation package.
+    Writes mesh/<floor>.ply (per-face ``label`` and colours; the one listed in dataset.json),
+    mesh/<floor>.glb (one node per label), queries/ (the panoramas, copied or symlinked),
+    queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png.
     """
-    import shapely
-    from shapely.geometry import Polygon
+    from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
+    from meshloc.meshes.io import save_scene
 
-    region = Polygon(shell).buffer(0)
-    for h in holes:
-        region = region.difference(Polygon(h).buffer(0))
-    tris = [_ccw(np.asarray(g.exterior.coords, dtype=np.float64)[:3])
-            for g in shapely.get_parts(shapely.constrained_delaunay_triangles(region))]
-    return np.asarray(tris, dtype=np.float64).reshape(-1, 3, 2)
-
-
-def passage_depths(rooms: list[ZindRoom], max_gap_m: float = MAX_WALL_GAP_M) -> dict[tuple[int, int], float]:
-    """Interior doors and openings: (room index, object index) -> reveal depth in metres.
-
-    A door or opening is a passage when another room has a door or opening on a parallel
-    wall just behind it (within ``max_gap_m``, overlapping by half its width): both rooms
-    then cut a hole and line it with reveals half the wall gap deep, so the two meet in
-    the middle of the wall. Passages without a partner (entry doors, garage doors) stay
-    closed labelled rectangles, because nothing is modelled behind them.
-    """
-    items = [(ri, oi, o) for ri, r in enumerate(rooms) for oi, o in enumerate(r.objects)
-             if o.label in (DOOR, OPENING)]
-    out: dict[tuple[int, int], float] = {}
-    for ri, oi, o in items:
-        d = o.p1 - o.p0
-        w = float(np.linalg.norm(d))
-        if w < MIN_SPAN_M:
-            continue
-        u = d / w
-        best = None
-        for rj, oj, q in items:
-            if rj == ri:
-                continue
-            e = q.p1 - q.p0
-            if abs(float(u @ e)) < 0.98 * float(np.linalg.norm(e)):
-                continue  # not parallel
-            rel = np.stack([q.p0 - o.p0, q.p1 - o.p0])
-            gap = float(np.mean(np.abs(rel[:, 0] * u[1] - rel[:, 1] * u[0])))
-            s = rel @ u
-            overlap = min(w, s.max()) - max(0.0, s.min())
-            if gap <= max_gap_m and overlap >= 0.5 * min(w, float(np.ptp(s))):
-                if best is None or gap < best:
-                    best = gap
-        if best is not None:
-            out[(ri, oi)] = max(best / 2, MIN_SPAN_M)
-    return out
-
-
-class _Soup:
-    """Collects triangles with labels; every quad is oriented to a given normal."""
-
-    def __init__(self) -> None:
-        self.tris: list[np.ndarray] = []
-        self.labels: list[int] = []
-
-    def quad(self, label: int, A, B, C, D, normal) -> None:
-        A, B, C, D = (np.asarray(p, dtype=np.float64) for p in (A, B, C, D))
-        if np.dot(np.cross(B - A, C - A), normal) < 0:  # corners given the other way round
-            A, B, C, D = A, D, C, B
-        self.tris.extend([np.stack([A, B, C]), np.stack([A, C, D])])
-        self.labels.extend([label, label])
-
-    def triangle(self, label: int, t: np.ndarray) -> None:
-        self.tris.append(np.asarray(t, dtype=np.float64))
-        self.labels.append(label)
-
-
-def _merge_breaks(v) -> list[float]:
-    out: list[float] = []
-    for x in sorted(float(t) for t in v):
-        if not out or x - out[-1] > MIN_SPAN_M:
-            out.append(x)
-        elif len(out) > 1:  # keep 0 as the first break and the larger value otherwise
-            out[-1] = x
-    return out
-
-
-@dataclass(frozen=True)
-class _OnWall:
-    """A wall object in wall coordinates: s along the edge, z above the floor."""
-
-    label: int
-    s0: float
-    s1: float
-    z0: float
-    z1: float
-    depth: float | None  # None: closed rectangle; else a hole with reveals this deep
-
-
-def _assign_objects(poly: np.ndarray, objects: tuple[WallObject, ...], height: float,
-                    depths: dict[int, float]) -> tuple[list[list[_OnWall]], list[str]]:
-    """Per edge, the objects on it (in label priority order); plus messages for unplaced ones."""
-    n = len(poly)
-    per_edge: list[list[_OnWall]] = [[] for _ in range(n)]
-    dropped = []
-    order = {lab: i for i, lab in enumerate(WALL_OBJECT_KINDS.values())}
-    for oi in sorted(range(len(objects)), key=lambda i: order.get(objects[i].label, 99)):
-        obj = objects[oi]
-        best = None
-        for e in range(n):
-            a, b = poly[e], poly[(e + 1) % n]
-            length = float(np.linalg.norm(b - a))
-            if length < MIN_SPAN_M:
-                continue
-            u = (b - a) / length
-            rel = np.stack([obj.p0 - a, obj.p1 - a])
-            s = rel @ u
-            perp = float(np.max(np.abs(rel[:, 0] * u[1] - rel[:, 1] * u[0])))
-            err = max(perp, -float(s.min()), float(s.max()) - length)
-            if best is None or err < best[0]:
-                best = (err, e, max(0.0, float(s.min())), min(length, float(s.max())))
-        if best is None or best[0] > EDGE_TOL_M:
-            off = f"{best[0]:.3f} m" if best else "no edge"
-            dropped.append(f"{SEMANTIC_LABELS[obj.label]} at {np.round(obj.p0, 2).tolist()}-"
-                           f"{np.round(obj.p1, 2).tolist()} fits no wall (off by {off})")
-            continue
-        _, e, s0, s1 = best
-        z0, z1 = max(0.0, obj.bottom), min(height, obj.top)
-        if s1 - s0 > MIN_SPAN_M and z1 - z0 > MIN_SPAN_M:
-            per_edge[e].append(_OnWall(obj.label, s0, s1, z0, z1, depths.get(oi)))
-    return per_edge, dropped
-
-
-def _add_wall(soup: _Soup, a: np.ndarray, b: np.ndarray, height: float, objects: list[_OnWall]) -> None:
-    """The wall a->b (room on its left) as a grid of cells split at the objects' edges.
-
-    A shared grid (instead of per-object patches) avoids T-junctions inside a wall. Cells of a
-    closed object get its label; cells of a passage are left out and the hole is lined with
-    reveals (labelled as the object) reaching ``depth`` behind the wall.
-    """
-    length = float(np.linalg.norm(b - a))
-    if length < MIN_SPAN_M:
-        return
-    u = (b - a) / length
-    n = np.array([-u[1], u[0], 0.0])  # into the room (counter-clockwise polygon)
-    u3 = np.array([u[0], u[1], 0.0])
-    a3 = np.array([a[0], a[1], 0.0])
-    P = lambda s, z: a3 + u3 * s + np.array([0.0, 0.0, z])  # noqa: E731
-    s_br = _merge_breaks([0.0, length] + [v for o in objects for v in (o.s0, o.s1)])
-    z_br = _merge_breaks([0.0, height] + [v for o in objects for v in (o.z0, o.z1)])
-    for s0, s1 in zip(s_br[:-1], s_br[1:]):
-        for z0, z1 in zip(z_br[:-1], z_br[1:]):
-            sm, zm = (s0 + s1) / 2, (z0 + z1) / 2
-            hit = next((o for o in objects if o.s0 <= sm <= o.s1 and o.z0 <= zm <= o.z1), None)
-            if hit is not None and hit.depth is not None:
-                continue  # hole
-            soup.quad(WALL if hit is None else hit.label, P(s0, z0), P(s1, z0), P(s1, z1), P(s0, z1), n)
-    for o in objects:
-        if o.depth is None:
-            continue
-        back = -n * o.depth
-        for s, facing in ((o.s0, u3), (o.s1, -u3)):  # jambs face the opening's centre
-            soup.quad(o.label, P(s, o.z0), P(s, o.z1), P(s, o.z1) + back, P(s, o.z0) + back, facing)
-        if o.z1 < height - MIN_SPAN_M:  # lintel, facing down
-            soup.quad(o.label, P(o.s0, o.z1), P(o.s1, o.z1), P(o.s1, o.z1) + back, P(o.s0, o.z1) + back,
-                      np.array([0.0, 0.0, -1.0]))
-        if o.z0 > MIN_SPAN_M:  # sill, facing up
-            soup.quad(o.label, P(o.s0, o.z0), P(o.s1, o.z0), P(o.s1, o.z0) + back, P(o.s0, o.z0) + back,
-                      np.array([0.0, 0.0, 1.0]))
-        else:  # threshold: floor across the wall gap, facing up
-            soup.quad(FLOOR, P(o.s0, 0.0), P(o.s1, 0.0), P(o.s1, 0.0) + back, P(o.s0, 0.0) + back,
-                      np.array([0.0, 0.0, 1.0]))
-
-
-def room_mesh(room: ZindRoom, depths: dict[int, float] | None = None) -> RoomMesh:
-    """Floor, ceiling and walls of a room, every normal facing into the room.
-
-    Each door / window / opening is its own labelled rectangle of the wall. Objects listed in
-    ``depths`` (object index -> reveal depth, see :func:`passage_depths`) become holes lined
-    with labelled reveals instead, so that a view through them reaches the next room.
-    Internal polygons become full-height wall prisms facing outwards, and holes in the
-    floor and ceiling.
-    """
-    soup = _Soup()
-    H = room.ceiling_height
-    poly = _ccw(room.polygon)
-    per_edge, dropped = _assign_objects(poly, room.objects, H, depths or {})
-    for e in range(len(poly)):
-        _add_wall(soup, poly[e], poly[(e + 1) % len(poly)], H, per_edge[e])
-    for inner in room.internal:  # clockwise: "into the room" is then away from the prism
-        inner_cw = _ccw(inner, ccw=False)
-        for e in range(len(inner_cw)):
-            _add_wall(soup, inner_cw[e], inner_cw[(e + 1) % len(inner_cw)], H, [])
-    flat = triangulate_polygon(poly, room.internal)
-    for t in flat:
-        soup.triangle(FLOOR, np.column_stack([t, np.zeros(3)]))  # ccw seen from above: normal +z
-    for t in flat:
-        soup.triangle(CEILING, np.column_stack([t[::-1], np.full(3, H)]))  # reversed: normal -z
-    verts = np.concatenate(soup.tris).reshape(-1, 3) if soup.tris else np.zeros((0, 3))
-    faces = np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
-    return RoomMesh(verts, faces, np.asarray(soup.labels, dtype=np.int32), tuple(dropped))
-
-
-def label_face_colors(labels: np.ndarray, normals: np.ndarray | None = None) -> np.ndarray:
-    """(F, 3) uint8 albedo per face; walls shaded by their orientation so corners stay visible."""
-    base = np.array([LABEL_COLORS.get(int(l), (128, 128, 128)) for l in labels], dtype=np.float64).reshape(-1, 3)
-    if normals is not None:
-        light = np.array([math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0])
-        vertical = np.abs(normals[:, 2]) < 0.5
-        shade = np.where(vertical, 0.82 + 0.18 * np.abs(normals @ light), 1.0)
-        base = base * shade[:, None]
-    return np.clip(np.round(base), 0, 255).astype(np.uint8)
-
-
-def build_scene(rooms: list[ZindRoom], source: list[str] | None = None, passages: bool = True,
-                warnings: list[str] | None = None) -> MeshScene:
-    """One labelled, coloured MeshPart per room; local frame = world (crs None, origin 0).
-
-    ``passages``: interior doors and openings become holes with reveals (see
-    :func:`passage_depths`); False keeps every object a closed rectangle (watertight rooms).
-    Objects that fit no wall are reported in ``warnings``.
-    """
-    depths = passage_depths(rooms) if passages else {}
-    parts = []
-    for ri, room in enumerate(rooms):
-        m = room_mesh(room, {oi: d for (rj, oi), d in depths.items() if rj == ri})
-        if warnings is not None:
-            warnings.extend(f"{room.room_id}: {msg}" for msg in m.dropped)
-        v = m.vertices
-        fc = label_face_colors(m.labels, face_normals(v, m.faces)[0])
-        name = re.sub(r"[^A-Za-z0-9_]+", "_", f"{room.room_id}_{room.label}").strip("_")
-        parts.append(MeshPart(name=name, vertices=v, faces=m.faces, colors=np.repeat(fc, 3, axis=0),
-                              face_colors=fc, face_labels=m.labels))
-    return MeshScene(parts=parts, origin=np.zeros(3), crs=None, source=list(source or []))
+    missing = [p.image_path for p in floor.panos if not p.image_path.is_file()]
+    if missing:
+        raise InputError(missing[0], f"panorama not found ({len(missing)} of {len(floor.panos)} missing)")
+    out.mkdir(parents=True, exist_ok=True)
+    scene = floor.scene if passages else floorplan_scene(floor.rooms, passages=False, warnings=floor.warnings)
+    ply, glb = MESH_PLY.format(floor=floor.floor_id), MESH_GLB.format(floor=floor.floor_id)
+    (out / "mesh").mkdir(exist_ok=True)
+    save_scene(scene, out / ply)
+    save_scene(scene, out / glb)
+    if symlink:
+        (out / "queries").mkdir(exist_ok=True)
+        for p in floor.panos:
+            dst = out / "queries" / p.name
+            if dst.is_symlink() or dst.exists():
+                dst.unlink()
+            os.symlink(p.image_path.resolve(), dst)
+    queries = [Query(p.name, p.camera, p.image_path) for p in floor.panos]
+    cam_h = sorted({round(float(p.center[2]), 3) for p in floor.panos})
+    info = DatasetInfo(
+        name=floor.name, kind="indoor", crs=None, origin=(0.0, 0.0, 0.0), mesh=(ply,),
+        source=f"ZInD tour {floor.tour_dir.name} ({floor.tour_dir}), {floor.floor_id}: rooms extruded from "
+               f"{floor.layout}, doors/windows/openings from their wall triplets"
+               + ("" if passages else ", interior passages closed"),
+        license=ZIND_LICENSE,
+        notes=("Local frame: ZInD global floor-plan coordinates x metres_per_coordinate with y mirrored "
+               "(right-handed, z up, floor at z = 0; top-down view as floor_plans/*.png). Poses are "
+               "ZInD's 2D annotations (x, y, heading) at the annotated camera height, level; secondary "
+               "panoramas were localized semi-automatically, not surveyed. Panoramas with "
+               "is_inside=false were taken from outside their room (e.g. a closet doorway). "
+               f"{ply.replace('.ply', '.glb')} holds the same mesh with one node per label."),
+        extra={"zind": {"tour": str(floor.tour_dir), "floor": floor.floor_id,
+                        "meters_per_coordinate": floor.meters_per_coordinate,
+                        "camera_height_m": cam_h,
+                        "rooms": len(floor.rooms),
+                        "outside_room": [p.name for p in floor.panos if not p.is_inside]}},
+    )
+    write_dataset(out, info, queries, gt={p.name: p.pose for p in floor.panos})
+    plot_floor(floor, out / TOPDOWN_PNG)
+    return scene
 
 
 # ---------------------------------------------------------------------------- top-down plot

@@ -1,16 +1,15 @@
-"""The indoor evaluation protocol on a ZInD tour: folds, texturing, perspective crops, metrics.
+"""The indoor evaluation protocol with perspective crops as queries, on a ZInD tour.
 
-For each of ``folds`` random folds of the panoramas:
+:func:`run_indoor_eval` runs the fold protocol (:func:`meshloc.evaluation.folds.run_folds`:
+seeded folds of the panoramas, the mesh textured from the other folds, or its label
+colours with ``texture="labels"``) and, per fold:
 
-1. texture the floor's mesh from the panoramas of the *other* folds
-   (:func:`meshloc.meshes.colorize.colorize` with ``exclude`` = this fold; surfaces no other
-   panorama sees keep their label colour), or keep the label colours (``texture="labels"``);
-2. build the panorama database of the textured mesh (:func:`~.database.build_database`);
-3. cut ``crops`` perspective crops out of every panorama of the fold: random yaw, pitch and
+1. builds the panorama database of the textured mesh (:func:`~meshloc.indoor.database.build_database`);
+2. cuts ``crops`` perspective crops out of every panorama of the fold: random yaw, pitch and
    roll uniform in +-``max_tilt_deg``, horizontal FoV ``fov_deg``; the ground truth is the
    panorama's pose turned by the crop's rotation;
-4. localize every crop (:class:`~.localize.IndoorLocalizer`) with gravity (the crop's pitch
-   and roll) known or not, and keep the pose of every stage.
+3. localizes every crop (:class:`~meshloc.indoor.localize.IndoorLocalizer`) with gravity (the
+   crop's pitch and roll) known or not, and keeps the pose of every stage.
 
 A query's room is *textured* when some panorama of another fold lies in the same room; else
 its room is textured only by what other panoramas see through doors and openings, and the
@@ -18,9 +17,10 @@ method works mostly from the layout.
 
 The report has, per stage ("retrieval", "rerank", "refine") and per subset ("all",
 "textured", "untextured"), :meth:`meshloc.evaluation.metrics.Metrics.to_json` (the outdoor
-``evaluate`` keys) for :data:`THRESHOLDS`, plus ``errors`` (min / max / mean / median
-translation in cm and rotation in degrees, over the queries with a pose), ``by_ambiguity``
-and ``by_margin`` (the same per tertile of A(v) and of cos(v) - A(v)) and ``qps`` (queries per second of the cumulative pipeline).
+``evaluate`` keys) for :data:`~meshloc.evaluation.folds.THRESHOLDS`, plus ``errors`` (min /
+max / mean / median translation in cm and rotation in degrees, over the queries with a
+pose), ``by_ambiguity`` and ``by_margin`` (the same per tertile of A(v) and of cos(v) - A(v))
+and ``qps`` (queries per second of the cumulative pipeline).
 """
 
 from __future__ import annotations
@@ -36,25 +36,25 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.geometry.camera import Camera
+from meshloc.datasets.results import QueryResult
+from meshloc.evaluation.folds import (
+    STAGES, SUBSETS, TEXTURES, THRESHOLDS, Fold, error_summary, fold_report, load_floor, run_folds, stage_table,
+    write_fold_report,
+)
 from meshloc.evaluation.metrics import evaluate
-from meshloc.util.images import read_rgb  # also imported from here by meshloc.panoramic and benchmarks
-from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses, regions_from_zind
-from meshloc.indoor.localize import STAGES, IndoorLocalizer, IndoorResult, LocalizeConfig
+from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
+from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses
+from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig, IndoorResult
+from meshloc.util.presets import build, merge, to_dict
 
-# (metres, degrees): 10 cm / 50 cm / 1 m, each with 5 deg, 10 deg and no rotation bound (180).
-THRESHOLDS: tuple[tuple[float, float], ...] = tuple((m, d) for m in (0.1, 0.5, 1.0) for d in (5.0, 10.0, 180.0))
-SUBSETS = ("all", "textured", "untextured")
-TEXTURES = ("colorize", "labels")
 QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.evaluation.panoramas.run_panorama_eval
-REPORT_JSON = "report.json"
-REPORT_MD = "report.md"
-PER_QUERY_CSV = "per_query.csv"
+STAGE_KEYS = {"retrieval": ("describe", "retrieve"), "rerank": ("describe", "retrieve", "rerender", "rerank"),
+              "refine": ("describe", "retrieve", "rerender", "rerank", "pose_refine")}
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class IndoorEvalConfig:
     folds: int = 4
     crops: int = 4  # perspective crops per panorama
     fov_deg: float = 90.0
@@ -62,13 +62,13 @@ class EvalConfig:
     crop_height: int = 240
     max_tilt_deg: float = 10.0  # pitch and roll uniform in +- this
     seed: int = 0
-    queries: str = "crops"
+    queries: str = "crops"  # "panoramas": meshloc.evaluation.panoramas.run_panorama_eval
     gravity: bool = True  # give the localizer the crop's pitch and roll (an IMU's gravity)
     texture: str = "colorize"
     texel_size_m: float = 0.04
     source_width: int = 1024  # panoramas are downsampled to this width for texturing
     database: DatabaseConfig = field(default_factory=DatabaseConfig)
-    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+    localize: IndoorLocalizerConfig = field(default_factory=IndoorLocalizerConfig)
     max_queries_per_fold: int | None = None  # smoke runs
 
     def __post_init__(self) -> None:
@@ -86,7 +86,7 @@ class EvalConfig:
         if not 0 <= self.max_tilt_deg <= 45:
             problems.append(f"max_tilt_deg must be in [0, 45], got {self.max_tilt_deg}")
         if problems:
-            raise ValueError("EvalConfig: " + "; ".join(problems))
+            raise ValueError("IndoorEvalConfig: " + "; ".join(problems))
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -106,6 +106,18 @@ class Crop:
     pose: Pose
     pitch_deg: float
     roll_deg: float
+
+
+# The named preset of the indoor protocol (a plain dict, see meshloc.util.presets): the settings
+# the README's ZInD figures were measured with.
+PRESETS: dict[str, dict] = {"indoor": to_dict(IndoorEvalConfig())}
+
+
+def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:
+    """The preset ``name`` with ``overrides`` (nested dicts for ``database`` / ``localize``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown indoor preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return build(IndoorEvalConfig, merge(PRESETS[name], overrides))
 
 
 # ---------------------------------------------------------------------------- queries
@@ -128,7 +140,7 @@ def perspective_crop(pano: np.ndarray, pano_camera: Camera, pano_pose: Pose, cam
     return out
 
 
-def make_crops(pano_image: np.ndarray, pano, config: EvalConfig, rng: np.random.Generator) -> list[Crop]:
+def make_crops(pano_image: np.ndarray, pano, config: IndoorEvalConfig, rng: np.random.Generator) -> list[Crop]:
     """``config.crops`` random crops of one :class:`~meshloc.datasets.zind.ZindPano`."""
     cam = Camera.from_fov(config.crop_width, config.crop_height, config.fov_deg)
     pcam = Camera.equirectangular(pano_image.shape[1], pano_image.shape[0])
@@ -143,55 +155,7 @@ def make_crops(pano_image: np.ndarray, pano, config: EvalConfig, rng: np.random.
     return out
 
 
-def fold_split(names: Sequence[str], folds: int, seed: int) -> list[list[str]]:
-    """Random, balanced folds: a seeded permutation dealt round-robin."""
-    perm = np.random.default_rng(seed).permutation(len(names))
-    return [[names[i] for i in sorted(perm[k::folds])] for k in range(folds)]
-
-
-# ---------------------------------------------------------------------------- texturing
-def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str], config: EvalConfig):
-    """(scene, note, stats) textured from the non-excluded panoramas, or the label colours."""
-    if config.texture == "labels":
-        return scene, "label colours (texture=labels)", {}
-    try:
-        from meshloc.meshes.colorize import colorize
-    except ImportError as e:  # the colorize module is optional here
-        return scene, f"label colours (meshloc.meshes.colorize unavailable: {e})", {}
-    srcs = []
-    for p in panos:
-        img = images[p.name]
-        w = config.source_width
-        small = cv2.resize(img, (w, w // 2), interpolation=cv2.INTER_AREA) if img.shape[1] > w else img
-        srcs.append((small, Camera.equirectangular(small.shape[1], small.shape[0]), p.pose, p.name))
-    tex, stats = colorize(scene, srcs, mode="texture", texel_size_m=config.texel_size_m, exclude=exclude)
-    return tex, f"colorize(texture, {config.texel_size_m} m texels, other folds' panoramas)", stats.summary()
-
-
-# ---------------------------------------------------------------------------- metrics
-def error_summary(t_m: Sequence[float], r_deg: Sequence[float]) -> dict:
-    """min / max / mean / median of finite translation (cm) and rotation (deg) errors."""
-    t = np.asarray([x for x in t_m if math.isfinite(x)]) * 100
-    r = np.asarray([x for x in r_deg if math.isfinite(x)])
-
-    def s(a: np.ndarray, nd: int) -> dict:
-        if len(a) == 0:
-            return {"min": None, "max": None, "mean": None, "median": None}
-        return {"min": round(float(a.min()), nd), "max": round(float(a.max()), nd),
-                "mean": round(float(a.mean()), nd), "median": round(float(np.median(a)), nd)}
-
-    return {"n": int(len(t)), "t_cm": s(t, 1), "r_deg": s(r, 2)}
-
-
-def _stage_block(results, gt: dict[str, Pose], times: float) -> dict:
-    m = evaluate(results, gt, THRESHOLDS)
-    errs = [e for e in m.errors]
-    block = m.to_json()
-    block["errors"] = error_summary([e.t_m for e in errs], [e.r_deg for e in errs])
-    block["qps"] = round(len(results) / times, 3) if times > 0 else None
-    return block
-
-
+# ---------------------------------------------------------------------------- records
 def ambiguity_bins(values: Sequence[float | None]) -> tuple[float, float] | None:
     """Tertile edges of the known ambiguity values (None when fewer than 3)."""
     v = np.asarray([x for x in values if x is not None], np.float64)
@@ -207,6 +171,21 @@ class QueryRecord:
     textured: bool
     result: IndoorResult
     gt_rank: int | None  # retrieval rank of the first hypothesis within 0.5 m / 10 deg of the truth
+
+    @property
+    def name(self) -> str:
+        return self.crop.name
+
+    @property
+    def gt(self) -> Pose:
+        return self.crop.pose
+
+    @property
+    def times(self) -> dict[str, float]:
+        return self.result.times
+
+    def query_result(self, stage: str) -> QueryResult:
+        return self.result.query_result(stage)
 
 
 def gt_rank(result: IndoorResult, gt: Pose, t_m: float = 0.5, r_deg: float = 10.0) -> int | None:
@@ -239,21 +218,9 @@ def _strata(records: Sequence[QueryRecord], stage: str, value: Callable[[QueryRe
 
 
 def summarize(records: Sequence[QueryRecord]) -> dict:
-    """The stage x subset blocks, ambiguity strata and QPS (see the module notes)."""
-    out: dict = {"stages": {}, "by_ambiguity": {}, "by_margin": {}, "funnel": {}}
-    stage_keys = {"retrieval": ("describe", "retrieve"), "rerank": ("describe", "retrieve", "rerender", "rerank"),
-                  "refine": ("describe", "retrieve", "rerender", "rerank", "pose_refine")}
+    """The stage x subset blocks, ambiguity strata and the retrieval funnel (see the module notes)."""
+    out: dict = {"stages": stage_table(records, STAGE_KEYS), "by_ambiguity": {}, "by_margin": {}, "funnel": {}}
     for stage in STAGES:
-        out["stages"][stage] = {}
-        for subset in SUBSETS:
-            sel = [r for r in records if subset == "all" or (r.textured == (subset == "textured"))]
-            if not sel:
-                out["stages"][stage][subset] = None
-                continue
-            res = [r.result.query_result(stage) for r in sel]
-            gt = {r.crop.name: r.crop.pose for r in sel}
-            t = sum(sum(r.result.times.get(k, 0.0) for k in stage_keys[stage]) for r in sel)
-            out["stages"][stage][subset] = _stage_block(res, gt, t)
         for key, value in (("by_ambiguity", lambda r: r.result.ambiguity),
                            ("by_margin", lambda r: r.result.ambiguity_margin)):
             strata = _strata(records, stage, value)
@@ -363,75 +330,36 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
     return buf.getvalue()
 
 
-def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: EvalConfig = EvalConfig(), *,
+def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: IndoorEvalConfig = IndoorEvalConfig(), *,
                     floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
-    """The whole protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
-    if config.queries == "panoramas":  # the tour's real panoramas as queries: the panoramic pipeline
-        from meshloc.evaluation.panoramas import run_panorama_eval
-
-        return run_panorama_eval(tour_dir, out, config, floor_id=floor_id, log=log)
+    """The crop protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
     import renderers
-    from meshloc.datasets.zind import load_zind_tour
-    from meshloc.util.files import write_json_atomic, write_text_atomic
 
     t_start = time.perf_counter()
-    floors = load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None)
-    floor = max(floors, key=lambda f: len(f.panos)) if floor_id is None else floors[0]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    names = [p.name for p in floor.panos]
+    floor, images = load_floor(tour_dir, floor_id)
     by_name = {p.name: p for p in floor.panos}
-    folds = fold_split(names, config.folds, config.seed)
-    images = {p.name: read_rgb(p.image_path) for p in floor.panos}
     height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
     db_cfg = replace(config.database, height=height)
-    regions = regions_from_zind(floor)
-    rng = np.random.default_rng(config.seed)
-    records: list[QueryRecord] = []
-    fold_info = []
-    texture_notes = set()
-    for k, fold in enumerate(folds):
+    rng = np.random.default_rng(config.seed)  # crops are drawn fold after fold from one generator
+
+    def localize_fold(fold: Fold) -> tuple[list[QueryRecord], dict]:
         t0 = time.perf_counter()
-        others = [p for p in floor.panos if p.name not in fold]
-        scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold), config)
-        texture_notes.add(note)
+        renderer = renderers.create(db_cfg.backend, fold.scene)
+        db = build_database(fold.scene, floor.rooms, db_cfg, renderer=renderer)
         t1 = time.perf_counter()
-        renderer = renderers.create(db_cfg.backend, scene)
-        db = build_database(scene, regions, db_cfg, renderer=renderer)
-        t2 = time.perf_counter()
-        loc = IndoorLocalizer(db, scene, config.localize, renderer=renderer)
-        crops = [c for n in fold for c in make_crops(images[n], by_name[n], config, rng)]
+        loc = IndoorLocalizer(db, fold.scene, config.localize, renderer=renderer)
+        crops = [c for n in fold.names for c in make_crops(images[n], by_name[n], config, rng)]
         if config.max_queries_per_fold is not None:
             crops = crops[:config.max_queries_per_fold]
-        textured_rooms = {p.room_id for p in others}
+        recs = []
         for c in crops:
             g = (c.pitch_deg, c.roll_deg) if config.gravity else None
             res = loc.localize(c.image, c.camera, gravity=g, name=c.name)
-            records.append(QueryRecord(c, k, c.room_id in textured_rooms, res, gt_rank(res, c.pose)))
-        t3 = time.perf_counter()
-        fold_info.append({"fold": k, "panoramas": fold, "n_queries": len(crops), "db_views": len(db),
-                          "texture_s": round(t1 - t0, 2), "db_build_s": round(t2 - t1, 2),
-                          "localize_s": round(t3 - t2, 2), "colorize": tstats})
-        done = records[-len(crops):] if crops else []
-        ok = sum(1 for r in done if (p := r.result.stage_pose("refine")) is not None and r.crop.pose.error(p)[0] <= 0.5)
-        log(f"fold {k + 1}/{config.folds}: {len(fold)} panoramas, {len(crops)} queries, database {len(db)} views "
-            f"(texture {t1 - t0:.0f} s, build {t2 - t1:.0f} s, localize {t3 - t2:.0f} s); refined within 50 cm: "
-            f"{ok}/{len(crops)}")
-    summary = summarize(records)
-    stage_totals: dict[str, float] = {}
-    for r in records:
-        for kk, v in r.result.times.items():
-            stage_totals[kk] = stage_totals.get(kk, 0.0) + v
-    report = {
-        "tour": str(tour_dir), "floor": floor.floor_id, "config": config.to_json(),
-        "texture": "; ".join(sorted(texture_notes)), "n_queries": len(records),
-        "n_textured": sum(r.textured for r in records), "n_untextured": sum(not r.textured for r in records),
-        "thresholds": [list(t) for t in THRESHOLDS], "db_views_mean": float(np.mean([f["db_views"] for f in fold_info])),
-        **summary,
-        "stage_seconds_per_query": {kk: round(v / max(len(records), 1), 4) for kk, v in stage_totals.items()},
-        "folds": fold_info, "wall_s": round(time.perf_counter() - t_start, 1),
-    }
-    write_json_atomic(out / REPORT_JSON, report)
-    write_text_atomic(out / REPORT_MD, markdown_report(report))
-    write_text_atomic(out / PER_QUERY_CSV, per_query_csv(records))
+            recs.append(QueryRecord(c, fold.index, c.room_id in fold.textured_rooms, res, gt_rank(res, c.pose)))
+        return recs, {"db_views": len(db), "db_build_s": round(t1 - t0, 2),
+                      "localize_s": round(time.perf_counter() - t1, 2)}
+
+    records, fold_info, notes = run_folds(floor, images, config, localize_fold, log)
+    report = fold_report(tour_dir, floor, config.to_json(), records, fold_info, notes, t_start, **summarize(records))
+    write_fold_report(out, report, markdown_report(report), per_query_csv(records))
     return report

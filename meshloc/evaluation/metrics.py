@@ -21,7 +21,6 @@ Conventions (documented in the README):
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -255,55 +254,3 @@ def evaluate(
         stage_times={k: tuple(v) for k, v in stages.items()},
         extra_results=tuple(r.name for r in results if r.name not in gt),
     )
-
-
-# ------------------------------------------------------------------------------ funnel
-def funnel_summary(results: Sequence[QueryResult]) -> dict[str, dict]:
-    """Aggregate the funnel instrumentation, key by key in first-seen order.
-
-    Boolean keys -> ``{"fraction": share true, "n": queries that carry the key}``;
-    numeric keys -> ``{"median": ..., "mean": ..., "n": ...}``. A key mixing booleans and
-    numbers is treated as numeric (True = 1).
-    """
-    values: dict[str, list] = {}
-    for r in results:
-        for k, v in r.funnel.items():
-            values.setdefault(k, []).append(v)
-    out: dict[str, dict] = {}
-    for k, vs in values.items():
-        if all(isinstance(v, bool) for v in vs):
-            out[k] = {"fraction": sum(vs) / len(vs), "n": len(vs)}
-        else:
-            arr = np.asarray(vs, dtype=np.float64)
-            out[k] = {"median": float(np.median(arr)), "mean": float(np.mean(arr)), "n": len(vs)}
-    return out
-
-
-# Phrases for the funnel keys the localizer writes; anything else is printed as "key: value".
-_FUNNEL_PHRASES = (
-    (re.compile(r"gt_in_topk_(\d+(?:\.\d+)?)m\Z"), "retrieval recall@k within {d} m is {v}"),
-    (re.compile(r"gt_in_prior_(\d+(?:\.\d+)?)m\Z"), "the prior filter keeps {v} within {d} m"),
-    (re.compile(r"gt_in_lfr_(\d+(?:\.\d+)?)m\Z"), "LFr keeps {v} within {d} m"),
-    (re.compile(r"gt_chosen_(\d+(?:\.\d+)?)m\Z"), "the chosen view is within {d} m for {v}"),
-)
-
-
-def funnel_sentence(summary: Mapping[str, Mapping]) -> str:
-    """One sentence from :func:`funnel_summary`, e.g. "retrieval recall@k within 25 m is 0.62; ..."."""
-    ns = {s["n"] for s in summary.values()}
-    parts = []
-    for key, s in summary.items():
-        n_note = "" if len(ns) == 1 else f" (n={s['n']})"
-        if "fraction" in s:
-            v = f"{s['fraction']:.2f}"
-            for rx, phrase in _FUNNEL_PHRASES:
-                if m := rx.match(key):
-                    parts.append(phrase.format(d=m.group(1), v=v) + n_note)
-                    break
-            else:
-                parts.append(f"{key}: {v}{n_note}")
-        else:
-            parts.append(f"{key}: median {s['median']:.4g}{n_note}")
-    if not parts:
-        return ""
-    return "; ".join(parts) + (f" (n={ns.pop()})." if len(ns) == 1 else ".")

@@ -1,15 +1,13 @@
 """The indoor fold protocol with the tour's real panoramas themselves as queries.
 
-``meshloc indoor eval --queries panoramas`` (:func:`run_panorama_eval`): for each fold of
-the panoramas (:func:`meshloc.evaluation.indoor.fold_split`, the same seeded folds as the
-perspective protocol),
+``meshloc indoor eval --queries panoramas`` (:func:`run_panorama_eval`) runs the fold
+protocol (:func:`meshloc.evaluation.folds.run_folds`, the same seeded folds and texturing
+as the perspective protocol) and, per fold:
 
-1. texture the floor's mesh from the panoramas of the other folds
-   (:func:`meshloc.evaluation.indoor.texture_scene`);
-2. render database panoramas (RGB + ray-distance depth) on the room grid
-   (:func:`meshloc.indoor.database.grid_points`, ``spacing``) and describe them
+1. renders database panoramas (RGB + ray-distance depth) on the room grid
+   (:func:`meshloc.indoor.database.grid_points`, ``spacing``) and describes them
    (:mod:`meshloc.panoramic.coarse`);
-3. localize every panorama of the fold: coarse top-K -> face re-rank -> metric pose
+2. localizes every panorama of the fold: coarse top-K -> face re-rank -> metric pose
    (:class:`~meshloc.panoramic.pose.PanoramicLocalizer`).
 
 The report has the perspective protocol's keys, with its stage names: ``retrieval`` (the
@@ -21,7 +19,6 @@ coarse+fine with a tolerance of ``tolerance_m`` (the place-recognition metric).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import time
@@ -32,18 +29,24 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from meshloc.datasets.results import QueryResult
+from meshloc.evaluation.folds import (
+    STAGES, SUBSETS, THRESHOLDS, Fold, fold_report, load_floor, run_folds, stage_table, write_fold_report,
+)
 from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
+from meshloc.indoor.database import camera_height_from_poses, grid_points
 from meshloc.localization.refine import RefineConfig
-from meshloc.panoramic.coarse import PanoramaDatabase, StripSpec, create_panorama_descriptor
+from meshloc.panoramic.coarse import PanoramaDatabase
 from meshloc.panoramic.faces import yaw_rotation
 from meshloc.panoramic.fine import FaceReranker, FineConfig
 from meshloc.panoramic.pose import PanoramicLocalizer, PanoramicResult
 from meshloc.panoramic.recall import RECALL_NS, compare, positives_by_distance, recall_json
-from meshloc.geometry.pose import Pose
-from meshloc.datasets.results import QueryResult
+from meshloc.retrieval.strip import StripSpec, create_panorama_descriptor
+from meshloc.util.torch_helpers import torch_threads
 
-STAGES = ("retrieval", "rerank", "refine")
-SUBSETS = ("all", "textured", "untextured")
+STAGE_KEYS = {"retrieval": ("describe", "coarse"), "rerank": ("describe", "coarse", "fine"),
+              "refine": ("describe", "coarse", "fine", "pose")}
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,10 @@ class PanoramaRecord:
     result: PanoramicResult
     database_poses: list[Pose]
 
+    @property
+    def times(self) -> dict[str, float]:
+        return self.result.times
+
     def _candidate_pose(self, db_id: int) -> Pose | None:
         """The candidate's position with the query heading the face shifts found for it."""
         c = next((c for c in self.result.fine.candidates if c.db_id == db_id), None) if self.result.fine else None
@@ -106,93 +113,46 @@ class PanoramaRecord:
 def evaluate_folds(floor, images: dict[str, np.ndarray], config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
                    log: Callable[[str], None] = lambda s: None) -> tuple[list[PanoramaRecord], list[dict], set[str]]:
     """Run the folds on a loaded floor (``floor.panos``: name, pose, room_id; ``floor.scene``;
-    ``floor.rooms``) with ``images`` by panorama name. ``config`` is the indoor
-    :class:`~meshloc.evaluation.indoor.EvalConfig` (folds, seed, texture)."""
-    with _torch_threads(pcfg.torch_threads):
-        return _evaluate_folds(floor, images, config, pcfg, log)
-
-
-@contextlib.contextmanager
-def _torch_threads(n: int | None):
-    if n is None:
-        yield
-        return
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def _evaluate_folds(floor, images, config, pcfg: PanoramaEvalConfig, log) -> tuple[list, list, set]:
+    ``floor.rooms``) with ``images`` by panorama name. ``config`` gives the fold settings
+    (folds, seed, texture: an :class:`~meshloc.evaluation.indoor.IndoorEvalConfig`)."""
     import renderers
-    from meshloc.indoor.database import camera_height_from_poses, grid_points, regions_from_zind
-    from meshloc.evaluation.indoor import fold_split, texture_scene
 
-    names = [p.name for p in floor.panos]
     by_name = {p.name: p for p in floor.panos}
-    folds = fold_split(names, config.folds, config.seed)
     height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
-    xy, _ = grid_points(regions_from_zind(floor), pcfg.spacing, pcfg.margin)
+    xy, _ = grid_points(floor.rooms, pcfg.spacing, pcfg.margin)
     if not len(xy):
         raise ValueError("no grid point fits inside the rooms (check spacing and margin)")
     db_poses = [Pose.from_yaw_pitch([x, y, height], 0.0) for x, y in xy]
     cam = Camera.equirectangular(pcfg.width)
     describer = create_panorama_descriptor(pcfg.descriptor, pcfg.strip)
-    reranker = FaceReranker(pcfg.matcher, pcfg.fine)
-    records: list[PanoramaRecord] = []
-    fold_info, notes = [], set()
-    for k, fold in enumerate(folds):
+    matcher = FaceReranker(pcfg.matcher, pcfg.fine).matcher
+
+    def localize_fold(fold: Fold) -> tuple[list[PanoramaRecord], dict]:
         t0 = time.perf_counter()
-        others = [p for p in floor.panos if p.name not in fold]
-        scene, note, _ = texture_scene(floor.scene, floor.panos, images, set(fold), config)
-        notes.add(note)
-        t1 = time.perf_counter()
-        with renderers.create(config.database.backend, scene) as r:
+        with renderers.create(config.database.backend, fold.scene) as r:
             db = PanoramaDatabase.render(r, cam, db_poses, describer, fit=describer.requires_fit)
-        reranker = FaceReranker(reranker.matcher, pcfg.fine)  # a new database: no cached candidate features
+        reranker = FaceReranker(matcher, pcfg.fine)  # a new database: no cached candidate features
         loc = PanoramicLocalizer(db, describer, reranker, pcfg.gate, pcfg.top_k)
-        t2 = time.perf_counter()
-        textured_rooms = {p.room_id for p in others}
-        queries = fold if config.max_queries_per_fold is None else fold[:config.max_queries_per_fold]
+        t1 = time.perf_counter()
+        queries = fold.names if config.max_queries_per_fold is None else fold.names[:config.max_queries_per_fold]
+        recs = []
         for n in queries:
             img = images[n]
             if img.shape[1] != pcfg.width:
                 img = cv2.resize(img, (pcfg.width, pcfg.width // 2), interpolation=cv2.INTER_AREA)
             res = loc.localize(img, cam, retrieve=pcfg.retrieve)
             p = by_name[n]
-            records.append(PanoramaRecord(n, k, p.room_id, p.room_id in textured_rooms, p.pose, res, db_poses))
-        t3 = time.perf_counter()
-        fold_info.append({"fold": k, "panoramas": list(fold), "n_queries": len(queries), "db_views": len(db),
-                          "texture_s": round(t1 - t0, 2), "db_build_s": round(t2 - t1, 2),
-                          "localize_s": round(t3 - t2, 2)})
-        ok = sum(1 for r in records[len(records) - len(queries):] if r.result.pose.pose is not None
-                 and r.result.pose.pose.error(r.gt)[0] <= 0.5)
-        log(f"fold {k + 1}/{config.folds}: {len(queries)} panorama queries, database {len(db)} panoramas "
-            f"(texture {t1 - t0:.0f} s, build {t2 - t1:.0f} s, localize {t3 - t2:.0f} s); pose within 50 cm: "
-            f"{ok}/{len(queries)}")
-    return records, fold_info, notes
+            recs.append(PanoramaRecord(n, fold.index, p.room_id, p.room_id in fold.textured_rooms, p.pose, res,
+                                       db_poses))
+        return recs, {"db_views": len(db), "db_build_s": round(t1 - t0, 2),
+                      "localize_s": round(time.perf_counter() - t1, 2)}
+
+    with torch_threads(pcfg.torch_threads):
+        return run_folds(floor, images, config, localize_fold, log)
 
 
 def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig) -> dict:
-    from meshloc.evaluation.indoor import _stage_block
-
-    stage_keys = {"retrieval": ("describe", "coarse"), "rerank": ("describe", "coarse", "fine"),
-                  "refine": ("describe", "coarse", "fine", "pose")}
-    out: dict = {"stages": {}}
-    for stage in STAGES:
-        out["stages"][stage] = {}
-        for subset in SUBSETS:
-            sel = [r for r in records if subset == "all" or (r.textured == (subset == "textured"))]
-            if not sel:
-                out["stages"][stage][subset] = None
-                continue
-            t = sum(sum(r.result.times.get(k, 0.0) for k in stage_keys[stage]) for r in sel)
-            out["stages"][stage][subset] = _stage_block([r.query_result(stage) for r in sel],
-                                                        {r.name: r.gt for r in sel}, t)
+    out: dict = {"stages": stage_table(records, STAGE_KEYS)}
     pos = positives_by_distance([r.gt.center for r in records], np.array([p.center for p in records[0].database_poses]),
                                 pcfg.tolerance_m) if records else []
     rep = compare([r.result.coarse_ranking for r in records], [r.result.fine_ranking for r in records], pos,
@@ -207,43 +167,18 @@ def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig) -> di
 def run_panorama_eval(tour_dir: str | Path, out: str | Path, config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
                       *, floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
     """``meshloc indoor eval --queries panoramas``: report.json / report.md / per_query.csv in ``out``."""
-    from meshloc.datasets.zind import load_zind_tour
-    from meshloc.evaluation.indoor import PER_QUERY_CSV, REPORT_JSON, REPORT_MD, THRESHOLDS, read_rgb
-    from meshloc.util.files import write_json_atomic, write_text_atomic
-
     t_start = time.perf_counter()
-    floors = load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None)
-    floor = max(floors, key=lambda f: len(f.panos)) if floor_id is None else floors[0]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    images = {p.name: read_rgb(p.image_path) for p in floor.panos}
+    floor, images = load_floor(tour_dir, floor_id)
     records, fold_info, notes = evaluate_folds(floor, images, config, pcfg, log)
-    summary = summarize(records, pcfg)
-    stage_totals: dict[str, float] = {}
-    for r in records:
-        for k, v in r.result.times.items():
-            stage_totals[k] = stage_totals.get(k, 0.0) + v
     cfg = config.to_json()
     cfg["queries"] = "panoramas"
-    report = {
-        "tour": str(tour_dir), "floor": floor.floor_id, "config": cfg, "panorama": pcfg.to_json(),
-        "texture": "; ".join(sorted(notes)), "n_queries": len(records),
-        "n_textured": sum(r.textured for r in records), "n_untextured": sum(not r.textured for r in records),
-        "thresholds": [list(t) for t in THRESHOLDS],
-        "db_views_mean": float(np.mean([f["db_views"] for f in fold_info])) if fold_info else 0.0,
-        **summary, "by_ambiguity": {}, "by_margin": {}, "funnel": {},
-        "stage_seconds_per_query": {k: round(v / max(len(records), 1), 4) for k, v in stage_totals.items()},
-        "folds": fold_info, "wall_s": round(time.perf_counter() - t_start, 1),
-    }
-    write_json_atomic(out / REPORT_JSON, report)
-    write_text_atomic(out / REPORT_MD, markdown(report))
-    write_text_atomic(out / PER_QUERY_CSV, per_query_csv(records))
+    report = fold_report(tour_dir, floor, cfg, records, fold_info, notes, t_start, panorama=pcfg.to_json(),
+                         **summarize(records, pcfg), by_ambiguity={}, by_margin={}, funnel={})
+    write_fold_report(out, report, markdown(report), per_query_csv(records))
     return report
 
 
 def markdown(report: dict) -> str:
-    from meshloc.evaluation.indoor import THRESHOLDS
-
     ths = [tuple(t) for t in THRESHOLDS]
     lines = [f"# Indoor evaluation with panorama queries: {report['tour']}", "",
              f"{report['n_queries']} real panoramas as queries, {report['config']['folds']} folds, database "

@@ -30,7 +30,7 @@ from meshloc.util.files import write_text_atomic
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from meshloc.evaluation.ablation import AblationResult, RunOutcome
+    from meshloc.evaluation.ablation.results import AblationResult, RunOutcome
 
 FUNNEL_D = (10, 25)
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
@@ -263,7 +263,7 @@ def _pct(v: float | None) -> str:
 
 
 def funnel_html(res: "AblationResult", frows: Sequence[dict[str, Any]]) -> str:
-    from meshloc.evaluation.ablation import funnel_text
+    from meshloc.evaluation.funnel import funnel_sentence
 
     head = ("<tr><th rowspan=2>Run</th><th rowspan=2>k</th><th colspan=2>retrieval top-k</th>"
             "<th colspan=2>after prior filter</th><th colspan=2>chosen view</th><th rowspan=2>median chosen-view "
@@ -283,7 +283,7 @@ def funnel_html(res: "AblationResult", frows: Sequence[dict[str, Any]]) -> str:
         body.append(f"<tr>{''.join(cells)}</tr>")
     sentences = []
     for row, o in zip(res.table.rows, res.runs):
-        s = funnel_text(row.funnel, o.spec, row.metrics["recall"][-1], res.table.thresholds[-1])
+        s = funnel_sentence(row.funnel, o.spec.funnel_run(row.metrics["recall"][-1], res.table.thresholds[-1]))
         sentences.append(f'<p class="sentence"><b>{_e(_label(o))}</b>: {_e(s)}.</p>')
     note = ("A stage keeps a query while some view within d metres (3D) and 45° of yaw of its ground truth is "
             "still in the list: the retrieval list (k views), the views left by the prior filter (SNN / SNNr), "

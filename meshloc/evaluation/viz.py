@@ -94,6 +94,25 @@ def save_localization_image(path: str | Path, loc: "Localization") -> None:
     save_png(path, localization_image(loc))
 
 
+VIZ_DIR = "viz"
+
+
+def viz_file_name(query_name: str) -> str:
+    """``a/b.jpg`` -> ``a__b.png`` (query names may hold folders)."""
+    return query_name.replace("/", "__").rsplit(".", 1)[0] + ".png"
+
+
+def match_image_writer(results_dir: str | Path):
+    """An ``on_query`` callback for :func:`~meshloc.localization.run.localize_dataset` that writes
+    ``results_dir/viz/<query>.png``."""
+    folder = Path(results_dir) / VIZ_DIR
+
+    def write(name: str, loc: "Localization") -> None:
+        save_localization_image(folder / viz_file_name(name), loc)
+
+    return write
+
+
 def _rgb(img: np.ndarray) -> np.ndarray:
     img = np.asarray(img)
     return np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img[..., :3]

@@ -1,4 +1,4 @@
-"""Georeferencing: WGS84 <-> projected CRS <-> local frame, headings and ENU directions.
+"""Georeferencing: WGS84 <-> projected CRS <-> local frame, grid convergence and headings.
 
 Frames (DATASET.md):
 
@@ -18,9 +18,12 @@ In the northern hemisphere of a transverse Mercator zone meridians converge towa
 pole, so east of the central meridian a meridian, drawn on the grid, leans west as it goes
 north: true north lies at grid azimuth ``-gamma < 0``, grid north lies clockwise (east) of
 true north and ``gamma ~ (lon - lon0) sin(lat) > 0``; west of it ``gamma < 0`` (Toufeng,
-2 deg west of UTM 51N's 123 E: ``gamma = -0.856 deg``). ``gamma`` is
-computed numerically by projecting a short step along the meridian, which is exact for the
-conformal projections used for maps (UTM, Lambert) and needs no per-projection formula.
+2 deg west of UTM 51N's 123 E: ``gamma = -0.856 deg``). ``gamma`` and the scale factor are
+PROJ's (``proj_factors``, through :meth:`pyproj.Proj.get_factors`), whose
+``meridian_convergence`` has this sign; it needs no per-projection formula. PROJ takes
+lat/lon on the projection's own datum, so WGS84 points are moved there first; the small
+turn between the two datums' meridians is not modelled (none for CRSs on WGS84, ETRS89 or
+RGF93; about 1e-3 deg for OSGB36).
 
 Transformers are built lazily and cached on each :class:`GeoFrame` (pyproj transformers
 are not free to build and are not shared between threads, so there is no module cache).
@@ -37,10 +40,6 @@ import numpy as np
 
 from meshloc.errors import InputError, MeshlocError
 
-# Step along the meridian used to measure convergence and scale (degrees, ~1.1 m): short
-# enough that curvature is negligible (< 1e-7 deg), long enough for float64 CRS coordinates.
-_STEP_DEG = 1e-5
-
 
 class GeoError(MeshlocError, ValueError):
     """A georeferencing problem: no CRS, an unknown or unsuitable CRS, bad coordinates."""
@@ -56,28 +55,6 @@ class LatLonAlt(NamedTuple):
 
 def _as_float_or_array(a: np.ndarray, scalar: bool):
     return float(a) if scalar else a
-
-
-def enu_basis(lat_deg, lon_deg) -> np.ndarray:
-    """ECEF -> ENU rotation at geodetic lat/lon: rows are east, north, up in ECEF, shape (..., 3, 3).
-
-    ``enu = enu_basis(lat, lon) @ (ecef - ecef_ref)``. Geodetic (ellipsoid-normal) up.
-    """
-    lat, lon = np.broadcast_arrays(np.radians(np.asarray(lat_deg, np.float64)),
-                                   np.radians(np.asarray(lon_deg, np.float64)))
-    sl, cl, sp, cp = np.sin(lon), np.cos(lon), np.sin(lat), np.cos(lat)
-    z = np.zeros_like(lat)
-    east = np.stack([-sl, cl, z], -1)
-    north = np.stack([-sp * cl, -sp * sl, cp], -1)
-    up = np.stack([cp * cl, cp * sl, sp], -1)
-    return np.stack([east, north, up], -2)
-
-
-def rotation_z_deg(angle_deg) -> np.ndarray:
-    """Matrix turning horizontal vectors *clockwise* (seen from above, north -> east) by angle."""
-    a = np.radians(np.asarray(angle_deg, np.float64))
-    c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, s, z], -1), np.stack([-s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,17 +142,26 @@ class GeoFrame:
         return pyproj.Transformer.from_crs(self._horizontal_crs, "EPSG:4326", always_xy=True)
 
     @cached_property
-    def _geodetic_to_ecef(self):
+    def _to_base_geographic(self):
         import pyproj
 
-        # WGS84 3D geographic -> geocentric; alt is used as the ellipsoidal height here
-        return pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+        # PROJ's factors take lon/lat on the projection's own datum (RGF93, OSGB36, ...)
+        return pyproj.Transformer.from_crs("EPSG:4326", self._horizontal_crs.geodetic_crs, always_xy=True)
 
     @cached_property
-    def _ecef_to_geodetic(self):
+    def _projection(self):
         import pyproj
 
-        return pyproj.Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+        return pyproj.Proj(self._horizontal_crs)
+
+    def _factors(self, lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """PROJ's (meridian convergence, meridional scale) at WGS84 lat/lon (arrays of one shape)."""
+        if lat.size == 0:  # PROJ refuses empty buffers
+            return np.zeros(lat.shape), np.zeros(lat.shape)
+        # copies: pyproj reads the buffers, and a broadcast view's buffer holds one value
+        blon, blat = self._to_base_geographic.transform(np.array(lon), np.array(lat))
+        f = self._projection.get_factors(blon, blat)
+        return np.asarray(f.meridian_convergence, np.float64), np.asarray(f.meridional_scale, np.float64)
 
     # ------------------------------------------------------------------ points
     def crs_to_local(self, xyz) -> np.ndarray:
@@ -222,20 +208,14 @@ class GeoFrame:
     def convergence_deg(self, lat, lon):
         """Grid convergence at WGS84 lat/lon: clockwise angle from true north to grid north.
 
-        Measured by projecting a short step along the meridian: its grid azimuth is the grid
-        bearing of true north, ``-gamma``. Zero for an ungeoreferenced map (there the local
-        +y axis is the only north there is).
+        PROJ's ``meridian_convergence``. Zero for an ungeoreferenced map (there the local +y
+        axis is the only north there is).
         """
         scalar = np.ndim(lat) == 0 and np.ndim(lon) == 0
         lat, lon = np.broadcast_arrays(np.asarray(lat, np.float64), np.asarray(lon, np.float64))
         if self.crs is None:
             return _as_float_or_array(np.zeros(lat.shape), scalar)
-        lo = np.clip(lat - _STEP_DEG / 2, -90, 90)
-        hi = np.clip(lat + _STEP_DEG / 2, -90, 90)
-        x0, y0 = self._to_crs.transform(lon, lo)
-        x1, y1 = self._to_crs.transform(lon, hi)
-        gamma = -np.degrees(np.arctan2(np.asarray(x1) - x0, np.asarray(y1) - y0))
-        return _as_float_or_array(np.asarray(gamma, np.float64), scalar)
+        return _as_float_or_array(self._factors(lat, lon)[0], scalar)
 
     def convergence_at_local(self, xyz):
         """Grid convergence (degrees) at local point(s) (..., 3)."""
@@ -258,45 +238,12 @@ class GeoFrame:
         return float(y) if np.ndim(y) == 0 else y
 
     def scale_factor(self, lat, lon):
-        """Point scale factor k of the projection along the meridian (grid metres per ground metre)."""
-        import pyproj
+        """Point scale factor k of the projection along the meridian (grid metres per ground metre).
 
+        PROJ's ``meridional_scale``; maps use conformal projections, where it equals the
+        scale along the parallel.
+        """
         self._require_crs("a scale factor")
-        lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
-        lo, hi = lat - _STEP_DEG / 2, lat + _STEP_DEG / 2
-        x0, y0 = self._to_crs.transform(lon, lo)
-        x1, y1 = self._to_crs.transform(lon, hi)
-        _, _, ground = pyproj.Geod(ellps="WGS84").inv(lon, lo, lon, hi)
-        k = np.hypot(np.asarray(x1) - x0, np.asarray(y1) - y0) / np.asarray(ground)
-        return float(k) if np.ndim(k) == 0 else k
-
-    # ------------------------------------------------------------------ ENU
-    def local_to_enu_rotation(self, at_local) -> np.ndarray:
-        """(…, 3, 3) rotation taking local direction vectors to east/north/up at a local point.
-
-        Only the grid convergence is modelled (a rotation about up); the projection's scale
-        factor (|k - 1| < 1e-3 for UTM) and the deflection of the vertical are not.
-        ``v_enu = M @ v_local``; a world->camera rotation becomes ``R_enu = R_local @ M.T``.
-        """
-        return rotation_z_deg(self.convergence_at_local(at_local))
-
-    def local_to_enu(self, xyz, ref: tuple[float, float, float]) -> np.ndarray:
-        """Local points (..., 3) -> topocentric ENU (metres) about WGS84 ``ref = (lat, lon, alt)``.
-
-        Exact through ECEF, treating ``alt`` as the WGS84 ellipsoidal height (as ODM/OpenSfM
-        do); use it to exchange positions with an ENU reconstruction.
-        """
-        lat, lon, alt = self.local_to_wgs84(xyz)
-        ex, ey, ez = self._geodetic_to_ecef.transform(lon, lat, alt)
-        rx, ry, rz = self._geodetic_to_ecef.transform(ref[1], ref[0], ref[2])
-        d = np.stack([np.asarray(ex) - rx, np.asarray(ey) - ry, np.asarray(ez) - rz], -1)
-        return d @ enu_basis(ref[0], ref[1]).T
-
-    def enu_to_local(self, enu, ref: tuple[float, float, float]) -> np.ndarray:
-        """Inverse of :meth:`local_to_enu`."""
-        self._require_crs("ENU conversion")
-        enu = np.asarray(enu, np.float64)
-        rx, ry, rz = self._geodetic_to_ecef.transform(ref[1], ref[0], ref[2])
-        ecef = enu @ enu_basis(ref[0], ref[1]) + np.array([rx, ry, rz])
-        lon, lat, h = self._ecef_to_geodetic.transform(ecef[..., 0], ecef[..., 1], ecef[..., 2])
-        return self.wgs84_to_local(lat, lon, h)
+        scalar = np.ndim(lat) == 0 and np.ndim(lon) == 0
+        lat, lon = np.broadcast_arrays(np.asarray(lat, np.float64), np.asarray(lon, np.float64))
+        return _as_float_or_array(self._factors(lat, lon)[1], scalar)

@@ -1,6 +1,7 @@
 """Rigid poses, world -> camera: ``X_cam = R @ X_world + t`` (COLMAP / visuallocalization.net).
 
-Quaternions are (w, x, y, z), Hamilton convention, as in COLMAP. Yaw/pitch angles used by
+Quaternions are (w, x, y, z), Hamilton convention, as in COLMAP (converted by scipy's
+``Rotation``, scalar first). Yaw/pitch angles used by
 the samplers are defined in the local world frame (x east, y north, z up):
 
 - ``yaw``: azimuth of the optical axis in degrees, clockwise from +y (grid north), so
@@ -23,37 +24,22 @@ class PoseError(ValueError):
 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix."""
+    """Unit quaternion (w, x, y, z) -> 3x3 rotation matrix (a non-unit one is normalised)."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, dtype=np.float64)
     n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-12:
+    if not np.isfinite(n) or n < 1e-12:  # scipy takes NaN, and only refuses an exact zero
         raise PoseError(f"quaternion must be finite and non-zero, got {q.tolist()}")
-    w, x, y, z = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return Rotation.from_quat(q, scalar_first=True).as_matrix()
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, dtype=np.float64)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2 * np.sqrt(tr + 1)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2 * np.sqrt(1 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2 * np.sqrt(1 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2 * np.sqrt(1 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
+    """3x3 rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    # Pose checks R is a rotation; assume_valid skips scipy's re-orthonormalisation (10x faster)
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64), assume_valid=True).as_quat(scalar_first=True)
     return -q if q[0] < 0 else q
 
 

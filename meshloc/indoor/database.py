@@ -17,7 +17,6 @@ On disk, like the outdoor map folder (:mod:`meshloc.mapping.map_folder`)::
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -33,22 +32,14 @@ from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, pixel_fea
     structure_image
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshScene
+from meshloc.meshes.floorplan import Room
+from meshloc.util.manifest import MANIFEST, read_manifest, write_manifest
 
 FORMAT = "meshloc-indoor-db"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
 VIEWS = "views.parquet"
 RINGS = "rings.npy"
 PANORAMAS = "panoramas"
-
-
-@dataclass(frozen=True, eq=False)
-class RoomRegion:
-    """A room's floor polygon (world metres, any orientation) and its free-standing wall pieces."""
-
-    room_id: str
-    polygon: np.ndarray  # (N, 2)
-    internal: tuple[np.ndarray, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -81,11 +72,6 @@ class DatabaseConfig:
 
 
 # ---------------------------------------------------------------------------- grid
-def regions_from_zind(floor) -> list[RoomRegion]:
-    """Room regions of a :class:`~meshloc.datasets.zind.ZindFloor`."""
-    return [RoomRegion(r.room_id, np.asarray(r.polygon), tuple(r.internal)) for r in floor.rooms]
-
-
 def _inside(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Even-odd point-in-polygon test, (M,) bool."""
     x, y = pts[:, 0][:, None], pts[:, 1][:, None]
@@ -107,7 +93,7 @@ def _edge_distance(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
 
 
-def _free(region: RoomRegion, pts: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+def _free(region: Room, pts: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(inside and clear of walls by ``margin``, clearance) for points of one region."""
     poly = np.asarray(region.polygon, np.float64)
     ok = _inside(poly, pts)
@@ -119,7 +105,7 @@ def _free(region: RoomRegion, pts: np.ndarray, margin: float) -> tuple[np.ndarra
     return ok & (clear >= margin), np.where(ok, clear, -1.0)
 
 
-def grid_points(regions: Sequence[RoomRegion], spacing: float, margin: float) -> tuple[np.ndarray, list[str]]:
+def grid_points(regions: Sequence[Room], spacing: float, margin: float) -> tuple[np.ndarray, list[str]]:
     """(P, 2) grid points and their room ids; see the module notes.
 
     The grid is anchored at multiples of ``spacing`` in world coordinates, so that a point
@@ -203,7 +189,7 @@ class PanoDatabase:
         """Write the folder; the manifest goes last so that a partial folder is never loaded."""
         import pandas as pd
 
-        from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
+        from meshloc.util.files import atomic_path, save_npy_atomic
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -223,9 +209,8 @@ class PanoDatabase:
                             [cv2.IMWRITE_JPEG_QUALITY, 95])
                 if r.label is not None:
                     cv2.imwrite(str(out / PANORAMAS / f"{i:07d}_label.png"), (r.label + 1).astype(np.uint8))
-        man = {"format": FORMAT, "version": FORMAT_VERSION, "status": "complete", "n_views": len(self),
-               "ring_shape": list(self.rings.shape), "config": self.config.to_json(), **self.manifest}
-        write_json_atomic(out / MANIFEST, man)
+        write_manifest(out, FORMAT, FORMAT_VERSION, {"n_views": len(self), "ring_shape": list(self.rings.shape),
+                                                     "config": self.config.to_json(), **self.manifest})
         return out
 
     @classmethod
@@ -234,14 +219,8 @@ class PanoDatabase:
 
         root = Path(root)
         path = root / MANIFEST
-        if not path.is_file():
-            raise InputError(path, "no manifest: not a complete indoor database (build it with `meshloc indoor build`)")
-        try:
-            man = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(path, f"invalid JSON: {e.msg}", e.lineno) from None
-        if man.get("format") != FORMAT or man.get("status") != "complete":
-            raise InputError(path, f"not a complete {FORMAT} manifest")
+        man = read_manifest(root, FORMAT, FORMAT_VERSION, "indoor database",
+                            "not a complete indoor database (build it with `meshloc indoor build`)")
         try:
             config = DatabaseConfig.from_json(man["config"])
         except (KeyError, TypeError, ValueError) as e:
@@ -252,7 +231,7 @@ class PanoDatabase:
             raise InputError(root / RINGS, f"shape {rings.shape} disagrees with {VIEWS} ({len(views)} rows) "
                                            f"and the manifest ({man.get('ring_shape')})")
         pos = views[["x", "y", "z"]].to_numpy(np.float64)
-        extra = {k: v for k, v in man.items() if k not in ("format", "version", "status", "n_views",
+        extra = {k: v for k, v in man.items() if k not in ("format", "format_version", "status", "n_views",
                                                              "ring_shape", "config")}
         return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra)
 
@@ -264,7 +243,7 @@ def camera_height_from_poses(poses: Sequence[Pose]) -> float:
     return float(np.median([p.center[2] for p in poses]))
 
 
-def build_database(scene: MeshScene, regions: Sequence[RoomRegion], config: DatabaseConfig,
+def build_database(scene: MeshScene, regions: Sequence[Room], config: DatabaseConfig,
                    renderer=None, progress: Callable[[int, int], None] | None = None) -> PanoDatabase:
     """Render the grid panoramas of ``scene`` and compute their rings.
 

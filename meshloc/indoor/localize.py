@@ -22,7 +22,7 @@ import numpy as np
 
 from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
-from meshloc.indoor.refine import RefineConfig, RefineOutcome, refine
+from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
 from meshloc.geometry.pose import Pose
@@ -32,16 +32,16 @@ STAGES = ("retrieval", "rerank", "refine")
 
 
 @dataclass(frozen=True)
-class LocalizeConfig:
+class IndoorLocalizerConfig:
     top_k: int = 16  # hypotheses kept from retrieval (and re-rendered)
     peaks_per_pano: int = 2  # yaw peaks per panorama (symmetric rooms have two good yaws)
     peak_sep_deg: float = 30.0
     rerank: RerankConfig = field(default_factory=RerankConfig)
-    refine: RefineConfig = field(default_factory=RefineConfig)
+    refine: IndoorRefineConfig = field(default_factory=IndoorRefineConfig)
 
     def __post_init__(self) -> None:
         if self.top_k < 1 or self.peaks_per_pano < 1:
-            raise ValueError(f"LocalizeConfig: top_k and peaks_per_pano must be >= 1, got {self.top_k}, "
+            raise ValueError(f"IndoorLocalizerConfig: top_k and peaks_per_pano must be >= 1, got {self.top_k}, "
                              f"{self.peaks_per_pano}")
 
 
@@ -109,7 +109,7 @@ class IndoorResult:
 class IndoorLocalizer:
     """Localizes queries against one :class:`PanoDatabase` of one scene (renderer built once)."""
 
-    def __init__(self, db: PanoDatabase, scene, config: LocalizeConfig = LocalizeConfig(), renderer=None) -> None:
+    def __init__(self, db: PanoDatabase, scene, config: IndoorLocalizerConfig = IndoorLocalizerConfig(), renderer=None) -> None:
         if renderer is None:
             import renderers
 

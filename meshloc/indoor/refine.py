@@ -54,7 +54,7 @@ class SearchConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig:
+class IndoorRefineConfig:
     mode: str = "search"
     search: SearchConfig = field(default_factory=SearchConfig)
     matcher: str = "xfeat"
@@ -186,7 +186,7 @@ def refine_search(query_image: np.ndarray, query_camera: Camera, init: Pose, ren
 
 
 def refine_pnp(query_image: np.ndarray, query_camera: Camera, init: Pose, renderer, matcher,
-               config: RefineConfig = RefineConfig(), gravity_cam: np.ndarray | None = None) -> RefineOutcome:
+               config: IndoorRefineConfig = IndoorRefineConfig(), gravity_cam: np.ndarray | None = None) -> RefineOutcome:
     """Render at ``init``, match, lift, PnP (the outdoor refinement); no_fix when not accepted."""
     from meshloc.localization.refine import RefineConfig as PnPConfig
     from meshloc.localization.refine import refine_pose
@@ -208,7 +208,7 @@ def refine_pnp(query_image: np.ndarray, query_camera: Camera, init: Pose, render
 
 
 def refine(query_image: np.ndarray, query_camera: Camera, init: Pose, renderer, normals: np.ndarray,
-           config: RefineConfig = RefineConfig(), *, gravity_known: bool = True, matcher=None) -> RefineOutcome:
+           config: IndoorRefineConfig = IndoorRefineConfig(), *, gravity_known: bool = True, matcher=None) -> RefineOutcome:
     """Refine ``init`` with ``config.mode`` (see the module notes)."""
     if config.mode == "none":
         return RefineOutcome(init, None, "none", None)

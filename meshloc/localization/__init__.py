@@ -1,6 +1,10 @@
 """Stages of the outdoor localizer: initialization strategies and render-and-match refinement.
 
 The :class:`~meshloc.localization.localizer.Localizer` in :mod:`meshloc.localization.localizer` chains them.
+
+Holds: The outdoor Localizer: its config and presets, query checks, strategies (GFr, SNN, LFr),
+  render-and-match refinement, map-view features, dataset runs.
+May import: geometry, meshes, datasets, features, retrieval, mapping, util, errors, renderers.
 """
 
 from meshloc.localization.refine import RefineConfig, Refinement, Round, refine_pose

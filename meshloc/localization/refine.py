@@ -50,7 +50,7 @@ MAX_STEP_M = 50.0
 
 @dataclass(frozen=True)
 class RefineConfig:
-    render_scale: float = 1.0  # render at this fraction of the query resolution
+    render_scale: float | None = None  # render at this fraction of the query resolution; None: matching resolution
     iterations: int = 1
     solver: str = "opencv"
     threshold_px: float = 3.0  # RANSAC inlier threshold, pixels at matching resolution
@@ -62,7 +62,7 @@ class RefineConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not 0.05 <= self.render_scale <= 2.0:
+        if self.render_scale is not None and not 0.05 <= self.render_scale <= 2.0:
             raise MeshlocError(f"render_scale must be in [0.05, 2], got {self.render_scale}")
         if self.iterations < 1:
             raise MeshlocError(f"iterations must be >= 1, got {self.iterations}")
@@ -155,9 +155,12 @@ def query_pixel_scale(query_camera: Camera, render_camera: Camera, max_size: int
     return max(s_query, s_render)
 
 
-def _accept(pnp: PnPResult, cfg: RefineConfig, scale: float, gravity: np.ndarray | None,
+def accept_round(pnp: PnPResult, cfg: RefineConfig, scale: float, gravity: np.ndarray | None,
             n_lifted: int) -> tuple[str | None, float | None]:
-    """(reason or None, gravity error) for a solved round."""
+    """(reason or None, gravity error) of a solved PnP: the no_fix gate shared by every localizer.
+
+    ``scale`` converts the config's pixel thresholds (matching resolution) to the pixels the
+    solver worked in."""
     if pnp.pose is None:
         why = (pnp.reason or "no hypothesis").removeprefix(PNP_FAILED).lstrip(": ") or "no hypothesis"
         return f"{PNP_FAILED}: {why} ({n_lifted} lifted points)", None
@@ -195,7 +198,10 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
         raise MeshlocError(f"query image is {query_image.shape[1]}x{query_image.shape[0]} but its camera says "
                            f"{query_camera.width}x{query_camera.height}")
     times: dict[str, float] = {}
-    rcam = render_camera_for(query_camera, config.render_scale)
+    render_scale = config.render_scale
+    if render_scale is None:  # the resolution the matcher sees: more pixels would only be downscaled
+        render_scale = min(1.0, matcher.max_size / max(query_camera.width, query_camera.height))
+    rcam = render_camera_for(query_camera, render_scale)
     scale = query_pixel_scale(query_camera, rcam, matcher.max_size)
     threshold = config.threshold_px * scale
     if query_features is None:  # "extract" is timed only when it happens here
@@ -233,7 +239,7 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
         pnp = solve_pnp(matches.kpts0[v], lifted.points3d[v], query_camera, solver=config.solver,
                         threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
         times["pnp"] += time.perf_counter() - t3
-        reason, g_err = _accept(pnp, config, scale, gravity, lifted.n_valid)
+        reason, g_err = accept_round(pnp, config, scale, gravity, lifted.n_valid)
         rounds.append(Round(pose, rcam, ren, matches, lifted, pnp, reason, g_err))
         if pnp.pose is None or np.linalg.norm(pnp.pose.center - pose.center) > MAX_STEP_M:
             break

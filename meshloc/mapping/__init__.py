@@ -6,7 +6,11 @@
 
 Stages (each a plain function, each resumable from ``MAP/work/``): :mod:`.plan` (where the
 cameras go), :mod:`.build` (fit, render + describe in chunks, finalize), :mod:`.workers`
-(the per-process renderer and descriptor), :mod:`.folder` (the map folder and its reader).
+(the per-process renderer and descriptor), :mod:`.map_folder` (the map folder and its reader), :mod:`.executors` (local or Dask).
+
+Holds: Outdoor map building: OSM roads, viewpoints, plan, build (chunks, executors, workers), the
+  map folder.
+May import: geometry, meshes, datasets, features, retrieval, util, errors, renderers.
 """
 
 from meshloc.mapping.build import build_map, fit_subset

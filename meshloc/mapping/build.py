@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import contextlib
 import json
-import logging
 import math
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -40,8 +39,9 @@ from meshloc.mapping.config import MapConfig, config_diff
 from meshloc.mapping.map_folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
                                     MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, render_name)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
-from meshloc.mapping.workers import (ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec,
-                                     dask_describe, dask_render, folder_fingerprint, import_plugins)
+from meshloc.mapping.executors import make_executor
+from meshloc.util.manifest import write_manifest
+from meshloc.mapping.workers import ViewBatch, WorkerSpec, folder_fingerprint, import_plugins
 
 PLAN_JSON = "plan.json"
 PLAN_VIEWS = "views.parquet"
@@ -54,112 +54,6 @@ ChunkCallback = Callable[[int, int, int], None]  # (chunk index, chunks done, ch
 
 def chunk_name(k: int) -> str:
     return f"chunk_{k:05d}.npz"
-
-
-# ---------------------------------------------------------------------------- executors
-class _LocalExecutor:
-    """Everything in this process, one chunk after the other (``workers=0``: for debugging)."""
-
-    def __init__(self, spec: WorkerSpec, scene=None) -> None:
-        self.spec = spec
-        self.scene = scene
-        self._vw: ViewWorker | None = None
-        self.description = "single process"
-
-    @property
-    def view_worker(self) -> ViewWorker:
-        if self._vw is None:
-            self._vw = ViewWorker(self.spec, scene=self.scene)
-        return self._vw
-
-    def render(self, batches: list[ViewBatch]) -> Iterator[tuple[ViewBatch, list[np.ndarray]]]:
-        for b in batches:
-            yield b, self.view_worker.render(b)[0]
-
-    def describe(self, batches: list[ViewBatch], folder: str, key: str, descriptor=None) -> Iterator[ChunkResult]:
-        if descriptor is not None:
-            self.view_worker.set_descriptor(key, descriptor)
-        for b in batches:
-            yield self.view_worker.describe_chunk(b, folder, key)
-
-    def close(self) -> None:
-        if self._vw is not None:
-            self._vw.close()
-            self._vw = None
-
-
-class _DaskExecutor:
-    """Chunks as Dask tasks on a local cluster (``workers=N``) or an existing one (``scheduler``)."""
-
-    def __init__(self, spec: WorkerSpec, workers: int, scheduler: str | None) -> None:
-        from distributed import Client, LocalCluster
-
-        self.spec = spec
-        self.cluster = None
-        if scheduler is not None:
-            try:
-                self.client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError) as e:
-                raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
-            self.description = f"Dask scheduler {scheduler}"
-        else:
-            # processes, one thread each: renderers and torch models are per process, and
-            # GL contexts must not be shared between threads
-            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
-            self.client = Client(self.cluster)
-            self.description = f"local Dask cluster, {workers} worker processes"
-        try:
-            self.client.register_plugin(MapWorkerPlugin(spec), name=spec.plugin_name)
-        except BaseException:
-            self.close()
-            raise
-
-    def _stream(self, futures: list) -> Iterator[Any]:
-        from distributed import as_completed
-
-        try:
-            for fut in as_completed(futures):
-                res = fut.result()  # re-raises a worker's exception here
-                fut.release()
-                yield res
-        finally:
-            self.client.cancel([f for f in futures if not f.done()])
-
-    def render(self, batches: list[ViewBatch]) -> Iterator[tuple[ViewBatch, list[np.ndarray]]]:
-        name = self.spec.plugin_name
-        futs = [self.client.submit(_render_tagged, name, b, pure=False) for b in batches]
-        yield from self._stream(futs)
-
-    def describe(self, batches: list[ViewBatch], folder: str, key: str, descriptor=None) -> Iterator[ChunkResult]:
-        name = self.spec.plugin_name
-        futs = [self.client.submit(dask_describe, name, b, folder, key, pure=False) for b in batches]
-        yield from self._stream(futs)
-
-    def close(self) -> None:
-        try:
-            if self.cluster is None:  # a shared cluster: release this build's renderers there
-                try:
-                    self.client.unregister_worker_plugin(self.spec.plugin_name)
-                except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
-                    pass
-            self.client.close()
-        finally:
-            if self.cluster is not None:
-                self.cluster.close()
-                self.cluster = None
-
-
-def _render_tagged(plugin_name: str, batch: ViewBatch) -> tuple[ViewBatch, list[np.ndarray]]:
-    return batch, dask_render(plugin_name, batch)
-
-
-def _executor(spec: WorkerSpec, config: MapConfig, scene=None):
-    if config.scheduler is not None:
-        return _DaskExecutor(spec, 0, config.scheduler)
-    if config.workers >= 1:
-        return _DaskExecutor(spec, config.workers, None)
-    return _LocalExecutor(spec, scene)
 
 
 # ---------------------------------------------------------------------------- folder state
@@ -282,7 +176,7 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
     executor = None
     try:
         if fresh_descriptor is not None:
-            executor = _executor(spec, config, plan.scene)
+            executor = make_executor(spec, config, plan.scene)
             say(f"workers: {executor.description}")
             _fit_stage(fresh_descriptor, plan, config, ddir, executor, times, say)
             fresh_descriptor = None  # the workers (and this process) use the saved one
@@ -299,7 +193,7 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
         pending = [batches[k] for k in range(n_chunks) if k not in done_set]
         if pending:
             if executor is None:
-                executor = _executor(spec, config, plan.scene)
+                executor = make_executor(spec, config, plan.scene)
                 say(f"workers: {executor.description}")
             say(f"render + describe: {sum(len(b) for b in pending)} views in {len(pending)} chunks"
                 + (f" ({len(done)} chunks done before)" if done else ""))
@@ -448,7 +342,8 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
 
 def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dinfo: dict,
               batches: list[ViewBatch], times: _Times, n_fit: int) -> MapFolder:
-    import meshloc
+    from importlib.metadata import version
+
     from meshloc.geometry.camera import Camera
     from meshloc.retrieval import FeatureIndex
 
@@ -494,7 +389,6 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
                   "render_describe_wall": wall, "index": index_s, "finalize": finalize_s}
     build_time["total"] = build_time["plan"] + build_time["fit"] + wall + finalize_s
     manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "status": "complete",
         "dataset": str(inputs.dataset), "mesh": plan.mesh, "crs": frame.crs, "origin": frame.origin.tolist(),
         "sampler": {"kind": plan.sampler, "spacing": config.spacing if plan.sampler == "road" else None,
                     "grid_spacing": config.effective_grid_spacing if plan.sampler == "grid" else None,
@@ -517,8 +411,8 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
         "workers": {"workers": config.workers, "scheduler": config.scheduler},
         "bbox": bbox, "config_hash": chash, "config": config.content_json(),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "meshloc_version": meshloc.__version__,
+        "meshloc_version": version("meshloc"),
     }
-    write_json_atomic(out / MANIFEST, manifest)  # the map exists from this moment on
+    write_manifest(out, FORMAT, FORMAT_VERSION, manifest)  # the map exists from this moment on
     shutil.rmtree(work, ignore_errors=True)
     return MapFolder.load(out)

@@ -12,9 +12,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from meshloc.util.files import canonical_hash, sha256_file  # noqa: F401  (re-exported for mapping)
+
+if TYPE_CHECKING:
+    from meshloc.retrieval.strip import StripSpec
 
 SAMPLERS = ("auto", "road", "grid")
 INDEX_KINDS = ("auto", "flat", "ivfpq")
@@ -87,6 +90,26 @@ class MapConfig:
     def effective_grid_spacing(self) -> float:
         return float(self.spacing if self.grid_spacing is None else self.grid_spacing)
 
+    def panoramic(self, width: int = 1024, spec: StripSpec | None = None) -> "MapConfig":
+        """This configuration as a panoramic map: one EQUIRECTANGULAR panorama of ``width`` x
+        ``width / 2`` per sampled point (yaw 0, level) instead of the ``yaws`` perspective
+        views, described by ``pano-strip`` (strips of ``spec``, default ``StripSpec()``) around
+        the configured descriptor, its options kept. The map builder itself needs no change.
+        An already panoramic configuration is returned as it is."""
+        # imported here: building a config needs neither cv2 nor the descriptor registry
+        from meshloc.retrieval.strip import CoarseError, PanoramaDescriber, StripSpec
+
+        if int(width) < 64 or int(width) % 2:
+            raise CoarseError(f"panorama width must be even and >= 64, got {width}")
+        if self.descriptor == PanoramaDescriber.name:
+            return self
+        spec = StripSpec() if spec is None else spec
+        return dataclasses.replace(
+            self, camera=f"EQUIRECTANGULAR {int(width)} {int(width) // 2}", yaws=1, pitch=0.0,
+            descriptor=PanoramaDescriber.name,
+            descriptor_options={"descriptor": self.descriptor, "descriptor_options": dict(self.descriptor_options),
+                                **spec.to_json()})
+
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["plugins"] = list(self.plugins)
@@ -103,6 +126,22 @@ class MapConfig:
         for k in RUN_FIELDS:
             d.pop(k)
         return d
+
+
+# Named presets: plain dicts of MapConfig fields over the defaults (see meshloc.localization.config).
+PRESETS: dict[str, dict[str, Any]] = {
+    # street level along the OSM roads: every 5 m, 8 yaws, 1.6 m above the ground, 640x480 views
+    "city": {},
+    # a drone survey (odm-toufeng): a grid 20 m apart, 80 m above the ground, looking 60 deg down
+    "drone": {"sampler": "grid", "grid_spacing": 20.0, "height": 80.0, "pitch": -60.0},
+}
+
+
+def map_config_from_preset(name: str = "city", **overrides: Any) -> MapConfig:
+    """The preset ``name`` over the defaults, with ``overrides`` (MapConfig fields)."""
+    if name not in PRESETS:
+        raise ValueError(f"MapConfig: unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return MapConfig(**{**PRESETS[name], **overrides})
 
 
 def config_hash(config: MapConfig, dataset_dir: str | Path, inputs: dict[str, Any]) -> str:

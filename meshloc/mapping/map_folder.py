@@ -14,11 +14,11 @@ MAP/
 
 A folder without a complete manifest is not a map: :meth:`MapFolder.load` refuses it, so an
 interrupted build can never be used by mistake (``meshloc map build --resume`` finishes it).
+The convention is shared with the indoor database (:mod:`meshloc.util.manifest`).
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from meshloc.errors import InputError
+from meshloc.util.manifest import MANIFEST
+from meshloc.util.manifest import read_manifest as read_folder_manifest
 
 if TYPE_CHECKING:
     from meshloc.geometry.camera import Camera
@@ -36,7 +38,6 @@ if TYPE_CHECKING:
 FORMAT = "meshloc-map"
 FORMAT_VERSION = 1
 
-MANIFEST = "manifest.json"
 VIEWS = "views.parquet"
 DESCRIPTORS = "descriptors.npy"
 INDEX = "index.faiss"
@@ -53,25 +54,10 @@ def render_name(i: int) -> str:
 
 def read_manifest(root: Path) -> dict[str, Any]:
     """The manifest of a *complete* map, or InputError saying why the folder is not one."""
-    path = root / MANIFEST
-    if not root.is_dir():
-        raise InputError(root, "map folder not found")
-    if not path.is_file():
-        why = ("its build did not finish (resume it with `meshloc map build --resume`)"
-               if (root / WORK_DIR).exists() else "not a map folder")
-        raise InputError(path, f"no manifest: {why}")
-    try:
-        m = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(path, f"unreadable manifest ({type(e).__name__}: {e})") from None
-    if not isinstance(m, dict) or m.get("format") != FORMAT:
-        raise InputError(path, f"not a {FORMAT} manifest")
-    if m.get("format_version") != FORMAT_VERSION:
-        raise InputError(path, f"unknown map format version {m.get('format_version')!r}; "
-                               f"this meshloc reads version {FORMAT_VERSION}")
-    if m.get("status") != "complete":
-        raise InputError(path, f"map build is not complete (status {m.get('status')!r})")
-    return m
+    root = Path(root)
+    hint = ("its build did not finish (resume it with `meshloc map build --resume`)"
+            if (root / WORK_DIR).exists() else "not a map folder")
+    return read_folder_manifest(root, FORMAT, FORMAT_VERSION, "map", hint)
 
 
 @dataclass(eq=False)

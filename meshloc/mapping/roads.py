@@ -281,10 +281,10 @@ def _download(crs: str, origin: np.ndarray, clip, classes):
         raise ValueError("load_roads(online=True) needs clip_bounds: the area to download")
     xmin, ymin, xmax, ymax = clip.bounds
     tr = pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-    xs = np.array([xmin, xmax, xmax, xmin]) + origin[0]
-    ys = np.array([ymin, ymin, ymax, ymax]) + origin[1]
-    lon, lat = tr.transform(xs, ys)
-    bbox = (float(np.min(lon)), float(np.min(lat)), float(np.max(lon)), float(np.max(lat)))
+    # points along the edges too: a grid's straight edge is curved in lon/lat, and the box of
+    # the corners alone can cut off its bulge
+    bbox = tuple(float(v) for v in tr.transform_bounds(xmin + origin[0], ymin + origin[1], xmax + origin[0],
+                                                       ymax + origin[1], densify_pts=21))
     flt = '["highway"]' if isinstance(classes, str) else f'["highway"~"^({"|".join(sorted(classes))})$"]'
     try:
         with _quiet_osmnx() as ox:

@@ -25,14 +25,15 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.lifting import lift_keypoints
 from meshloc.localization.refine import (NO_CANDIDATES, TOO_FEW_LIFTED, TOO_FEW_MATCHES, RefineConfig,
-                                         _accept as accept_pnp)
-from meshloc.panoramic.coarse import CoarseResult, PanoramaDatabase, PanoramaDescriber
+                                         accept_round)
+from meshloc.panoramic.coarse import CoarseResult, PanoramaDatabase
 from meshloc.panoramic.faces import compose_panorama, face_to_pano
 from meshloc.panoramic.fine import CandidateScore, FaceReranker, FineResult, QueryViews
 from meshloc.panoramic.recall import merge_rankings
 from meshloc.geometry.pnp import PnPResult, RigView, solve_generalized_pnp
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import QueryResult
+from meshloc.retrieval.strip import PanoramaDescriber
 
 
 @dataclass(eq=False)
@@ -100,7 +101,7 @@ def estimate_pose(query: QueryViews, candidate: CandidateScore, db_pose: Pose, d
     out.pnp = solve_generalized_pnp([v for v in views if len(v.points2d)], threshold_px=config.threshold_px * scale,
                                     max_iterations=config.ransac_iterations, seed=config.seed)
     out.times["pnp"] = time.perf_counter() - t1
-    reason, _ = accept_pnp(out.pnp, config, scale, gravity, out.n_lifted)
+    reason, _ = accept_round(out.pnp, config, scale, gravity, out.n_lifted)
     out.reason = reason
     out.pose = out.pnp.pose if reason is None else None
     return out
@@ -215,7 +216,7 @@ def localize_dataset(localizer: PanoramicLocalizer, dataset_dir, out_dir=None, *
 
     from meshloc.datasets.dataset import Dataset
     from meshloc.datasets.rig import RIGS_TXT, read_rigs
-    from meshloc.localization.localizer import read_query_image
+    from meshloc.localization.query import read_query_image
     from meshloc.datasets.results import write_results
 
     ds = Dataset.load(dataset_dir)

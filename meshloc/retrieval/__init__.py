@@ -17,9 +17,20 @@ Registered descriptors (``DESCRIPTORS``; dims are the defaults):
   ``checkpoint=PATH`` (or ``allow_network=True`` for the authors' torch.hub models).
 - ``netvlad``: VGG16 + NetVLAD, 32768 dims (``whiten_dim=4096`` with a whitening layer).
 - ``megaloc``: DINOv2 ViT-B/14 + SALAD-style head, 8448 dims (an in-spirit definition).
+- ``pano-strip``: any of the above on the elevation band of an equirectangular panorama,
+  circularly padded across the 0/360 seam by default (:mod:`meshloc.retrieval.strip`; the
+  inner descriptor's dim).
+
+One file per network under ``nets/`` (``cosplace.py``, ``eigenplaces.py``, ``netvlad.py``,
+``megaloc.py``; trunks and pooling layers in ``backbones.py``, checkpoint / torch.hub loading
+in ``network.py``).
 
 Importing this package does not import torch or faiss; networks are built on first use
 (learned ones at construction, so a bad checkpoint fails before any rendering).
+
+Holds: Global descriptors (one network per file under nets/), the panorama strip descriptor, the
+  FAISS and spatial indices.
+May import: geometry, features, util, errors.
 """
 
 from __future__ import annotations
@@ -29,31 +40,23 @@ from typing import Any
 
 from meshloc.retrieval.base import GlobalDescriptor, RetrievalError, check_compatible
 from meshloc.retrieval.index import FeatureIndex, SpatialIndex
-from meshloc.retrieval.nets.learned import CosPlace, EigenPlaces, MegaLoc, NetVLAD
+from meshloc.retrieval.nets.cosplace import CosPlace
+from meshloc.retrieval.nets.eigenplaces import EigenPlaces
+from meshloc.retrieval.nets.megaloc import MegaLoc
+from meshloc.retrieval.nets.netvlad import NetVLAD
+from meshloc.retrieval.strip import PanoramaDescriber, StripSpec, create_panorama_descriptor, panorama_strip
 from meshloc.retrieval.vlad import GemXFeat, VladXFeat
 
 DESCRIPTORS: dict[str, type[GlobalDescriptor]] = {
-    cls.name: cls for cls in (VladXFeat, GemXFeat, CosPlace, EigenPlaces, NetVLAD, MegaLoc)
+    cls.name: cls for cls in (VladXFeat, GemXFeat, CosPlace, EigenPlaces, NetVLAD, MegaLoc, PanoramaDescriber)
 }
 DEFAULT_DESCRIPTOR = "vlad-xfeat"
-
-# Descriptors defined outside this package register themselves when their module is imported;
-# name them here so that a saved map loads in a process that never imported that module.
-LAZY_DESCRIPTORS: dict[str, str] = {"pano-strip": "meshloc.panoramic.coarse"}
-
-
-def _ensure_registered(name: str) -> None:
-    if name not in DESCRIPTORS and name in LAZY_DESCRIPTORS:
-        import importlib
-
-        importlib.import_module(LAZY_DESCRIPTORS[name])
 
 
 def create_descriptor(name: str, **options: Any) -> GlobalDescriptor:
     """Build the descriptor ``name`` with its keyword options (see each class)."""
     from meshloc.retrieval.base import build
 
-    _ensure_registered(name)
     return build(DESCRIPTORS, name, options)
 
 
@@ -61,16 +64,8 @@ def load_descriptor(folder: str | Path, **runtime: Any) -> GlobalDescriptor:
     """Rebuild a saved descriptor (``descriptor.json`` + ``state.npz``) and check it computes the
     same thing: refuses an unknown name, another version, other weights or a different dim.
     ``runtime`` may override only device / batch_size / checkpoint / allow_network / weights."""
-    import json
-
     from meshloc.retrieval.base import load
 
-    info = Path(folder) / "descriptor.json"
-    if info.is_file():
-        try:
-            _ensure_registered(json.loads(info.read_text()).get("name", ""))
-        except (ValueError, AttributeError):
-            pass  # load() reports the malformed file with its name
     return load(DESCRIPTORS, folder, runtime)
 
 
@@ -84,6 +79,6 @@ def available() -> list[str]:
 
 __all__ = [
     "DEFAULT_DESCRIPTOR", "DESCRIPTORS", "CosPlace", "EigenPlaces", "FeatureIndex", "GemXFeat", "GlobalDescriptor",
-    "MegaLoc", "NetVLAD", "RetrievalError", "SpatialIndex", "VladXFeat", "available", "check_compatible",
-    "create_descriptor", "load_descriptor",
+    "MegaLoc", "NetVLAD", "PanoramaDescriber", "RetrievalError", "SpatialIndex", "StripSpec", "VladXFeat", "available",
+    "check_compatible", "create_descriptor", "create_panorama_descriptor", "load_descriptor", "panorama_strip",
 ]

@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Sequence
 import numpy as np
 
 from meshloc.errors import MeshlocError
+from meshloc.util.images import check_image as check_gray_or_rgb
 from meshloc.util.files import save_npz_atomic, write_json_atomic
 
 INFO_FILE = "descriptor.json"
@@ -215,18 +216,9 @@ def check_compatible(expected: dict[str, Any], actual: dict[str, Any], where: st
 
 # ---------------------------------------------------------------------- small shared helpers
 def check_image(image: np.ndarray, who: str) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise RetrievalError(f"{who}: image must be uint8, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[..., 0]
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise RetrievalError(f"{who}: image must be HxWx3 RGB or HxW gray, got shape {image.shape}")
-    if min(image.shape[:2]) < 8:
-        raise RetrievalError(f"{who}: image is too small: {image.shape[1]}x{image.shape[0]}")
-    return image
+    """An image a descriptor accepts (:func:`meshloc.util.images.check_image`), grey made RGB."""
+    image = check_gray_or_rgb(np.asarray(image), f"{who} input", "image", gray=True, min_size=8)
+    return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
 
 
 def resize_exact(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -9,6 +9,10 @@ Modules: :mod:`~meshloc.synth.params` (parameters, seeded streams), :mod:`~meshl
 :mod:`~meshloc.synth.meshes` (textured primitives), :mod:`~meshloc.synth.city` (the two scenes),
 :mod:`~meshloc.synth.queries` (poses, rendering, camera effects, priors),
 :mod:`~meshloc.synth.osm` (OSM XML writer), :mod:`~meshloc.synth.generate` (the folder).
+
+Holds: Every generated scene: the synthetic city (layout, textures, meshes, queries, OSM), generated
+  rooms, the generated street, mesh primitives.
+May import: geometry, meshes, datasets, util, errors, renderers.
 """
 
 from meshloc.synth.city import BUILDING_LABELS, CITY_LABELS, City, build_city

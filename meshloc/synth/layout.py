@@ -12,6 +12,10 @@ Local frame: metres, x east, y north, the city centred on (0, 0), ground at z = 
   (terraced: no gaps; detached: gaps and set-backs), so the block interior is a courtyard.
 - Street furniture: trees and street lights (in both scenes); parked and moving cars,
   pedestrians, bollards and sign posts are *occluders* (query scene only).
+
+Why this module is long: it is one generator whose steps feed each other in a fixed seeded
+order (grid -> streets -> blocks -> lots -> furniture); splitting it would only pass the
+half-built layout and its random generator from file to file.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meshloc.indoor.database import RoomRegion
+from meshloc.meshes.floorplan import Room
 from meshloc.geometry.scene import MeshPart, MeshScene
 
 FLOOR, CEILING, WALL, OBJECT = 0, 1, 2, 6
@@ -108,12 +108,12 @@ def _room_part(room: BoxRoom, tile_m: float) -> MeshPart:
     return MeshPart(room.room_id, v, f, face_colors=fc, face_labels=np.asarray(s.labels, np.int32))
 
 
-def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5) -> tuple[MeshScene, list[RoomRegion]]:
+def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5) -> tuple[MeshScene, list[Room]]:
     """A scene with one closed box per room, and the rooms' regions for the database grid."""
     parts = [_room_part(r, tile_m) for r in rooms]
     regions = []
     for r in rooms:
         x0, y0 = r.origin
         X, Y = r.size
-        regions.append(RoomRegion(r.room_id, np.array([(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)])))
+        regions.append(Room(r.room_id, np.array([(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)]), r.height))
     return MeshScene(parts), regions

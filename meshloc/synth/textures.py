@@ -8,6 +8,9 @@ local features need non-repeating detail to be matched unambiguously.
 
 Images are float32 RGB in [0, 255] while being composed, ``uint8`` when returned; row 0 is
 the top of the image (the top of a facade).
+
+Why this module is long: it is a catalogue of small, independent drawing functions (one per
+facade element or material) that share the same few primitives; each reads on its own.
 """
 
 from __future__ import annotations

@@ -61,3 +61,27 @@ def encode_image(image: np.ndarray, ext: str = ".png", quality: int | None = Non
     if not ok:  # pragma: no cover - OpenCV fails only on arrays it cannot encode
         raise RuntimeError(f"could not encode a {a.shape} {a.dtype} image as {ext}")
     return buf.tobytes()
+
+
+def check_image(image: np.ndarray, where: str | Path | None = None, what: str = "image", *,
+                gray: bool = False, min_size: int = 1) -> np.ndarray:
+    """The one check of an image array: uint8, (H, W, 3) RGB (or (H, W) / (H, W, 1) grey when
+    ``gray``), at least ``min_size`` pixels a side. Returns it contiguous (grey as (H, W));
+    :class:`~meshloc.errors.InputError` naming ``where`` otherwise."""
+    want = "a uint8 HxWx3 RGB or HxW gray array" if gray else "an RGB uint8 array (H, W, 3)"
+    if not isinstance(image, np.ndarray):
+        raise InputError(where, f"{what} must be {want}, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise InputError(where, f"{what} must be {want}, got dtype {image.dtype}")
+    if gray and image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if not ((image.ndim == 3 and image.shape[2] == 3) or (gray and image.ndim == 2)):
+        raise InputError(where, f"{what} must be {want}, got shape {image.shape}")
+    if min(image.shape[:2]) < min_size:
+        raise InputError(where, f"{what} is too small: {image.shape[1]}x{image.shape[0]} (at least {min_size} px a side)")
+    return np.ascontiguousarray(image)
+
+
+def check_rgb(image: np.ndarray, where: str | Path | None = None, what: str = "image") -> np.ndarray:
+    """:func:`check_image` for RGB only."""
+    return check_image(image, where, what)

@@ -1,6 +1,7 @@
 """Torch helpers shared by the learned matchers (meshloc.features) and global descriptors
 (meshloc.retrieval): device selection, checkpoint reading without executing pickled code,
-strict state-dict loading with one clear error, weight fingerprints, image tensors, mutual NN.
+strict state-dict loading with one clear error, weight fingerprints, image tensors, mutual NN,
+and the one way to run with a given number of torch threads (:func:`torch_threads`).
 
 Errors are raised as the caller's ``error_cls`` (FeatureError, RetrievalError), each one line
 naming the file; ``who`` (the model's name) is added where the caller passes it.
@@ -9,10 +10,11 @@ Imported only when a network is built.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -25,6 +27,24 @@ _NESTED_KEYS = ("state_dict", "model_state_dict", "model", "net", "params")
 # Prefixes added by DataParallel / Lightning / torch.compile; stripped before a model's own rewrites.
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")
 _RUNNING_STATS = ("running_mean", "running_var")
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run with ``n`` torch intra-op threads, then restore the previous setting (None: leave it).
+
+    On a machine whose cores are shared, a single thread is many times faster than OpenMP
+    threads spinning against each other (measured: LighterGlue 0.3 s vs 5 s per pair).
+    """
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _needed_by(who: str | None) -> str:

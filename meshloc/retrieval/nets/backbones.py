@@ -1,9 +1,11 @@
-"""Minimal backbone definitions whose state-dict keys match torchvision / DINOv2 hub models.
+"""Minimal backbone definitions whose state-dict keys match torchvision / DINOv2 hub models,
+and the pooling layers the place-recognition models put on them (GeM, NetVLAD, SALAD).
 
 torchvision is not a dependency, so the few backbones the place-recognition models need are
 defined here with the same module names (``conv1``, ``bn1``, ``layer1.0.downsample.1`` ...;
 VGG ``features.N``; DINOv2 ``blocks.N.attn.qkv`` ...), so that published checkpoints load
-without conversion. Only inference paths are implemented.
+without conversion. Only inference paths are implemented. This module imports torch: the
+model files (``cosplace.py`` ...) import it only when they build a network.
 """
 
 from __future__ import annotations

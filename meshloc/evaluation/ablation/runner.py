@@ -1,0 +1,215 @@
+"""Running an ablation grid: one localizer per row over shared parts, query-major.
+
+The grid runs query-major (every run on query 1, then every run on query 2, ...) so that the
+work two runs share is done once and held only as long as it is needed
+(:mod:`~meshloc.evaluation.ablation.caches`). Each run writes ``OUT/runs/<init>__<matcher>/``
+(results.csv + poses.txt, which ``meshloc evaluate`` scores, plus run.json and
+metrics.json); the table is computed from those folders, exactly as ``meshloc evaluate``
+computes it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from meshloc.datasets import Dataset
+from meshloc.datasets.results import QueryResult, read_results, write_results
+from meshloc.errors import InputError, MeshlocError
+from meshloc.evaluation.ablation.caches import (
+    Account, CachedDescriptor, CachedIndex, CachedMatcher, CachedRenderer, SharedViewFeatures, SharedWork,
+)
+from meshloc.evaluation.ablation.results import AblationResult, RunOutcome
+from meshloc.evaluation.ablation.spec import AblationSpec, RunSpec, select_queries
+from meshloc.evaluation.ablation.table import AblationTable, TableRow
+from meshloc.evaluation.funnel import funnel_sentence, funnel_summary
+from meshloc.evaluation.metrics import evaluate
+from meshloc.localization.localizer import Localization, Localizer
+from meshloc.localization.query import LocalizationError, QueryPackage, read_query_image
+from meshloc.localization.refine import BAD_INPUT
+from meshloc.localization.run import check_same_frame
+from meshloc.localization.strategies import NEEDS_PRIOR, NEEDS_RETRIEVAL
+from meshloc.localization.view_features import ViewFeatures
+from meshloc.util.files import write_json_atomic, write_text_atomic
+
+RUNS_DIR = "runs"
+TABLE_FILES = ("table.md", "table.csv", "table.json")
+MATCH_IMAGE_WIDTH = 960  # match images kept for the report are downscaled to this width (JPEG)
+
+
+def match_jpeg(loc: Localization) -> bytes | None:
+    """The run's match image of one query, downscaled, as JPEG bytes for the report."""
+    import cv2
+
+    from meshloc.evaluation.viz import localization_image
+
+    img = localization_image(loc)
+    if img.shape[1] > MATCH_IMAGE_WIDTH:
+        s = MATCH_IMAGE_WIDTH / img.shape[1]
+        img = cv2.resize(img, (MATCH_IMAGE_WIDTH, max(1, round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return buf.tobytes() if ok else None
+
+
+def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[list[Localizer], Any, SharedWork | None]:
+    """One Localizer per row over one loaded descriptor, index, renderer and set of matchers
+    (each matcher built, and its weights checked, before any work); with ``spec.cache`` their
+    parts are the caching wrappers of one :class:`SharedWork`."""
+    import renderers
+    from meshloc import features
+
+    base = spec.base
+    retrieval = any(r.config.strategy in NEEDS_RETRIEVAL for r in runs)
+    descriptor = m.descriptor() if retrieval else None
+    index = m.index() if retrieval else None
+    renderer = renderers.create(base.backend or m.manifest.get("renderer", "embree"), m.load_scene())
+    matchers = {name: features.create(name, max_size=base.max_size, max_keypoints=base.max_keypoints,
+                                      weights=base.weights) for name in spec.matchers}
+    work = None
+    if spec.cache:
+        work = SharedWork(m, renderer, spec.view_image_cache,
+                          search_k=min(m.n_views, max([r.retrieval_k or 1 for r in runs])))
+    locs = []
+    for r in runs:
+        matcher = matchers[r.matcher]
+        if work is None:
+            locs.append(Localizer(m, descriptor, index, renderer, matcher, r.config,
+                                  view_features=ViewFeatures(m, renderer, matcher, r.config.feature_cache)))
+            continue
+        locs.append(Localizer(
+            m, None if descriptor is None else CachedDescriptor(descriptor, work),
+            None if index is None else CachedIndex(index, work), CachedRenderer(renderer, work),
+            CachedMatcher(matcher, work, r.config.strategy), r.config,
+            view_features=SharedViewFeatures(work, r.matcher, matcher, r.config.feature_cache)))
+    return locs, renderer, work
+
+
+def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spec: AblationSpec = AblationSpec(),
+                 progress: bool = True, report: bool = True, log: Callable[[str], None] = print,
+                 command: str | None = None) -> AblationResult:
+    """Run the grid of ``spec`` and write OUT/runs/*, OUT/table.{md,csv,json} (+ OUT/report.html).
+
+    ``map_dir``: a map folder or a loaded :class:`~meshloc.mapping.MapFolder`. Only queries
+    with ground truth take part (the table needs it); a query the localizer cannot attempt
+    (bad image, no prior for a prior-based strategy) is a ``no_fix`` of that run.
+    """
+    from tqdm import tqdm
+
+    from meshloc.mapping import MapFolder
+
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    ds = Dataset.load(dataset_dir, require_images=False)
+    if not ds.gt:
+        raise InputError(ds.root / "gt_poses.txt", "missing or empty: an ablation table needs ground-truth poses")
+    names = select_queries([n for n in ds.names if n in ds.gt], spec.n_queries)
+    runs = spec.runs()
+    m = MapFolder.load(map_dir) if isinstance(map_dir, (str, Path)) else map_dir
+    check_same_frame(m, ds)
+    needs_prior = any(r.config.strategy in NEEDS_PRIOR for r in runs)
+    if needs_prior and not ds.priors:
+        raise InputError(ds.root / "priors.csv", "missing: the strategies "
+                         + ", ".join(sorted({r.config.strategy for r in runs} & NEEDS_PRIOR)) + " need priors")
+
+    locs, renderer, work = _run_localizers(m, runs, spec)
+    try:
+        log(f"ablation: {len(runs)} runs x {len(names)} queries ({', '.join(r.key for r in runs)})")
+        results: dict[str, list[QueryResult]] = {r.key: [] for r in runs}
+        images: dict[tuple[str, str], bytes] = {}
+        by_name = {q.name: q for q in ds.queries}
+        bar = tqdm(total=len(runs) * len(names), desc="ablate", unit="run-query", disable=not progress,
+                   dynamic_ncols=True)
+        for name in names:
+            q = by_name[name]
+            if work is not None:
+                work.start_query()
+            pkg, read_error = None, None
+            t0 = time.perf_counter()
+            try:
+                image = read_query_image(q.image_path)
+                pkg = QueryPackage(name, image, q.camera, ds.priors.get(name), None, ds.gt.get(name))
+            except MeshlocError as e:
+                read_error = f"{BAD_INPUT}: {e}"
+            read_times = {"read": time.perf_counter() - t0}  # read once, charged to every run
+            for r, loc in zip(runs, locs):
+                bar.set_postfix_str(f"{r.key} {name}", refresh=False)
+                res, lz = _run_one(loc, r, name, pkg, read_error, dict(read_times), work)
+                results[r.key].append(res)
+                if spec.match_images and lz is not None and report:
+                    jpg = match_jpeg(lz)
+                    if jpg is not None:
+                        images[(r.key, name)] = jpg
+                bar.update(1)
+        bar.close()
+    finally:
+        renderer.close()
+
+    # Write every run's folder, then score it by reading it back: the table is exactly what
+    # `meshloc evaluate` gives on that folder.
+    gt = {n: ds.gt[n] for n in names}
+    outcomes = []
+    rows = []
+    for r, loc in zip(runs, locs):
+        folder = out_dir / RUNS_DIR / r.key
+        write_results(folder, results[r.key])
+        back = read_results(folder)
+        metrics = evaluate(back, gt, spec.thresholds)
+        write_json_atomic(folder / "metrics.json", metrics.to_json())
+        reasons = Counter(x.reason.split(":")[0] for x in back if x.reason)
+        write_json_atomic(folder / "run.json", {
+            "map": str(Path(m.root).resolve()), "dataset": str(ds.root.resolve()), "init": r.init,
+            "matcher": r.matcher, "config": r.config.to_dict(), "n_queries": len(back),
+            "n_ok": sum(x.status == "ok" for x in back), "no_fix_reasons": dict(reasons),
+            "shared_cache": spec.cache,
+        })
+        outcomes.append(RunOutcome(r, folder, back, metrics))
+        rows.append(TableRow(r.init, r.matcher, f"{RUNS_DIR}/{r.key}", r.is_oracle, metrics.to_json(),
+                             funnel_summary(back), r.retrieval_k))
+    table = AblationTable(spec.thresholds, tuple(rows))
+    res = AblationResult(out_dir, spec, outcomes, table, ds, m, names, time.perf_counter() - t_start,
+                         dict(work.counts) if work else {}, dict(work.hits) if work else {}, images, command)
+    write_tables(res)
+    if report:
+        from meshloc.evaluation.report import write_report
+
+        write_report(res, out_dir / "report.html")
+    return res
+
+
+def _run_one(loc: Localizer, r: RunSpec, name: str, pkg: QueryPackage | None, read_error: str | None,
+             times: dict[str, float], work: SharedWork | None) -> tuple[QueryResult, Localization | None]:
+    """One run on one query; a query it cannot attempt is a no_fix with the reason."""
+    if read_error is not None:
+        return QueryResult(name, "no_fix", reason=read_error, times=times), None
+    if work is not None:
+        work.account = Account(r.config.strategy)
+    try:
+        lz = loc.run(pkg, times)
+        return (lz.result if work is None else work.account.apply(lz.result)), lz
+    except LocalizationError as e:
+        return QueryResult(name, "no_fix", reason=str(e), times=times), None
+    except MeshlocError as e:
+        return QueryResult(name, "no_fix", reason=f"{BAD_INPUT}: {e}", times=times), None
+    finally:
+        if work is not None:
+            work.account = None
+
+
+def write_tables(res: AblationResult) -> None:
+    t = res.table
+    write_text_atomic(res.out_dir / "table.md", t.to_markdown())
+    write_text_atomic(res.out_dir / "table.csv", t.to_csv())
+    j = t.to_json()
+    j.update({
+        "map": str(Path(res.map.root).resolve()), "dataset": str(res.dataset.root.resolve()),
+        "queries": res.names, "seconds": round(res.seconds, 2), "shared_cache": res.spec.cache,
+        "work_counts": res.work_counts, "work_hits": res.work_hits,
+        "funnel_text": [funnel_sentence(row.funnel, o.spec.funnel_run(row.metrics["recall"][-1], t.thresholds[-1]))
+                        for row, o in zip(t.rows, res.runs)],
+    })
+    if res.command:
+        j["command"] = res.command
+    write_json_atomic(res.out_dir / "table.json", j)

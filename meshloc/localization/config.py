@@ -1,0 +1,118 @@
+"""Settings of the outdoor localizer, and the named presets they start from.
+
+A :class:`LocalizerConfig` holds the initialization settings and nests the refinement's
+:class:`~meshloc.localization.refine.RefineConfig`. Presets are plain dicts (as hloc's
+``confs``): print them, copy one, override what you need::
+
+    >>> from meshloc.localization.config import PRESETS, config_from_preset
+    >>> PRESETS["city"]["refine"]["min_inliers"]
+    30
+    >>> cfg = config_from_preset("city", matcher="sift", refine={"iterations": 2})
+
+``meshloc localize --preset NAME`` and ``meshloc ablate --preset NAME`` take their defaults
+from here; every command-line option overrides one key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from meshloc.errors import MeshlocError
+from meshloc.localization.refine import RefineConfig
+from meshloc.localization.strategies import STRATEGIES
+from meshloc.util.presets import build, merge, to_dict
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Settings of :class:`~meshloc.localization.localizer.Localizer`; pixel thresholds are at
+    matching resolution.
+
+    Defaults and why (figures from ``benchmarks/localize.py``):
+
+    - ``refine.min_inliers=30``: refinements started from map views that cannot overlap the
+      query (48 per matcher on the generated city) reach at most 17 PnP inliers with XFeat and
+      XFeat-LighterGlue and 6 with SIFT; from the true pose the 10th percentile is 132
+      (XFeat) and 200 (LighterGlue), and the real drone query has 140-780. 30 leaves a
+      margin of 1.75x over the worst wrong case.
+    - ``refine.max_reproj_px=2.0`` (median over the inliers): inliers are all within
+      ``threshold_px=3``; correct XFeat poses have medians of 1.1-1.7 px, SIFT 0.2-1.1 px.
+    - ``refine.render_scale=None``: render at the resolution the matcher sees
+      (``max_size``); more pixels would be rendered only to be downscaled again.
+    - ``refine.iterations=1``; 2 re-renders at the first estimate and fixed both first-round
+      poses that were off by 1.7-2.9 m on the generated city (at ~0.8 s more).
+    """
+
+    strategy: str = "gfr-snnr-lfr"
+    matcher: str = "xfeat-lighterglue"
+    top_k: int = 10  # gfr-lfr: retrieval candidates re-ranked by LFr (gfr: recall@k of the funnel)
+    snn_radii: tuple[float, ...] = (5.0, 10.0, 20.0)  # snn-lfr: widened while no view is found
+    snn_max_candidates: int = 64  # snn-lfr: the nearest views kept for LFr (bounds its cost)
+    snnr_retrieve: int = 50  # gfr-snnr-lfr: retrieval list ...
+    snnr_keep: int = 5  # ... of which the nearest to the prior are kept
+    prior_max_dist_m: float = 50.0  # gfr-snnr-lfr: a view farther than this from the prior is no candidate
+    lfr_verify: bool = True  # LFr counts fundamental-matrix (MAGSAC++) inliers, not raw matches
+    lfr_min_matches: int = 15  # below this for the best LFr candidate: no_fix "too few matches"
+    max_size: int = 1000  # images are downscaled to this longest side for matching
+    max_keypoints: int = 2048
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    backend: str | None = None  # None: the renderer the map was built with
+    descriptor: str | None = None  # expected global descriptor; None: the map's
+    weights: str | None = None  # matcher weights for matchers that need them
+    feature_cache: int = 256  # map views whose local features are kept in memory
+    threads: int | None = None  # torch threads while localizing (restored after); None: leave as is
+
+    def __post_init__(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise MeshlocError(f"unknown strategy {self.strategy!r}; expected one of {', '.join(STRATEGIES)}")
+        for name in ("top_k", "snn_max_candidates", "snnr_retrieve", "snnr_keep", "max_keypoints", "feature_cache"):
+            if getattr(self, name) < 1:
+                raise MeshlocError(f"{name} must be >= 1, got {getattr(self, name)}")
+        radii = list(self.snn_radii)
+        if not radii or any(not r > 0 for r in radii) or radii != sorted(radii):
+            raise MeshlocError(f"snn_radii must be positive and ascending, got {self.snn_radii}")
+        if self.threads is not None and self.threads < 1:
+            raise MeshlocError(f"threads must be >= 1, got {self.threads}")
+        if self.lfr_min_matches < 0:
+            raise MeshlocError(f"lfr_min_matches must be >= 0, got {self.lfr_min_matches}")
+        if not isinstance(self.refine, RefineConfig):
+            raise MeshlocError(f"refine must be a RefineConfig, got {type(self.refine).__name__}")
+        object.__setattr__(self, "snn_radii", tuple(float(r) for r in self.snn_radii))
+
+    @property
+    def retrieval_k(self) -> int:
+        """Length of the retrieval list the strategy asks for."""
+        return self.snnr_retrieve if self.strategy == "gfr-snnr-lfr" else self.top_k
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (the shape of :data:`PRESETS`), e.g. for run.json."""
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "LocalizerConfig":
+        """From a nested dict (``refine`` a dict of :class:`RefineConfig` fields); unknown keys are refused."""
+        return build(cls, d)
+
+    def with_refine(self, **changes: Any) -> "LocalizerConfig":
+        """A copy with some refinement settings changed."""
+        return dataclasses.replace(self, refine=dataclasses.replace(self.refine, **changes))
+
+
+# Named presets: plain, printable dicts; config_from_preset() builds a LocalizerConfig from one.
+PRESETS: dict[str, dict[str, Any]] = {
+    # Street level against a city mesh (the generated city, photogrammetry meshes): the defaults.
+    "city": LocalizerConfig().to_dict(),
+    # A drone photo against an aerial mesh (odm-toufeng): the prior is a good GNSS fix, so the
+    # views near it are re-ranked directly; SIFT was the most accurate matcher on the real photo.
+    "drone": {**LocalizerConfig().to_dict(), "strategy": "snn-lfr", "matcher": "sift",
+              "refine": {**LocalizerConfig().to_dict()["refine"], "iterations": 2}},
+}
+
+
+def config_from_preset(name: str = "city", **overrides: Any) -> LocalizerConfig:
+    """The preset ``name`` with ``overrides`` (``refine`` may be a dict of refinement settings)."""
+    if name not in PRESETS:
+        raise MeshlocError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return LocalizerConfig.from_dict(merge(PRESETS[name], overrides))

@@ -1,0 +1,122 @@
+"""Where a map build runs its chunks: in this process, or as Dask tasks (a local cluster or a
+given scheduler). Both yield results as they complete; the builder writes them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from meshloc.errors import MeshlocError
+from meshloc.mapping.config import MapConfig
+from meshloc.mapping.workers import ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec, dask_describe, \
+    dask_render
+
+
+class LocalExecutor:
+    """Everything in this process, one chunk after the other (``workers=0``: for debugging)."""
+
+    def __init__(self, spec: WorkerSpec, scene=None) -> None:
+        self.spec = spec
+        self.scene = scene
+        self._vw: ViewWorker | None = None
+        self.description = "single process"
+
+    @property
+    def view_worker(self) -> ViewWorker:
+        if self._vw is None:
+            self._vw = ViewWorker(self.spec, scene=self.scene)
+        return self._vw
+
+    def render(self, batches: list[ViewBatch]) -> Iterator[tuple[ViewBatch, list[np.ndarray]]]:
+        for b in batches:
+            yield b, self.view_worker.render(b)[0]
+
+    def describe(self, batches: list[ViewBatch], folder: str, key: str, descriptor=None) -> Iterator[ChunkResult]:
+        if descriptor is not None:
+            self.view_worker.set_descriptor(key, descriptor)
+        for b in batches:
+            yield self.view_worker.describe_chunk(b, folder, key)
+
+    def close(self) -> None:
+        if self._vw is not None:
+            self._vw.close()
+            self._vw = None
+
+
+class DaskExecutor:
+    """Chunks as Dask tasks on a local cluster (``workers=N``) or an existing one (``scheduler``)."""
+
+    def __init__(self, spec: WorkerSpec, workers: int, scheduler: str | None) -> None:
+        from distributed import Client, LocalCluster
+
+        self.spec = spec
+        self.cluster = None
+        if scheduler is not None:
+            try:
+                self.client = Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError) as e:
+                raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
+            self.description = f"Dask scheduler {scheduler}"
+        else:
+            # processes, one thread each: renderers and torch models are per process, and
+            # GL contexts must not be shared between threads
+            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+            self.description = f"local Dask cluster, {workers} worker processes"
+        try:
+            self.client.register_plugin(MapWorkerPlugin(spec), name=spec.plugin_name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _stream(self, futures: list) -> Iterator[Any]:
+        from distributed import as_completed
+
+        try:
+            for fut in as_completed(futures):
+                res = fut.result()  # re-raises a worker's exception here
+                fut.release()
+                yield res
+        finally:
+            self.client.cancel([f for f in futures if not f.done()])
+
+    def render(self, batches: list[ViewBatch]) -> Iterator[tuple[ViewBatch, list[np.ndarray]]]:
+        name = self.spec.plugin_name
+        futs = [self.client.submit(_render_tagged, name, b, pure=False) for b in batches]
+        yield from self._stream(futs)
+
+    def describe(self, batches: list[ViewBatch], folder: str, key: str, descriptor=None) -> Iterator[ChunkResult]:
+        name = self.spec.plugin_name
+        futs = [self.client.submit(dask_describe, name, b, folder, key, pure=False) for b in batches]
+        yield from self._stream(futs)
+
+    def close(self) -> None:
+        try:
+            if self.cluster is None:  # a shared cluster: release this build's renderers there
+                try:
+                    self.client.unregister_worker_plugin(self.spec.plugin_name)
+                except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
+                    pass
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+                self.cluster = None
+
+
+def _render_tagged(plugin_name: str, batch: ViewBatch) -> tuple[ViewBatch, list[np.ndarray]]:
+    return batch, dask_render(plugin_name, batch)
+
+
+def make_executor(spec: WorkerSpec, config: MapConfig, scene=None) -> "LocalExecutor | DaskExecutor":
+    """A Dask executor for ``config.scheduler`` or ``config.workers >= 1``, else the local one."""
+    if config.scheduler is not None:
+        return DaskExecutor(spec, 0, config.scheduler)
+    if config.workers >= 1:
+        return DaskExecutor(spec, config.workers, None)
+    return LocalExecutor(spec, scene)
