@@ -125,6 +125,12 @@ def build_cmd(
     fit_views: Optional[int] = typer.Option(None, "--fit-views", min=1,
                                             help="Renders the descriptor is fitted on. [preset: 256]"),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the fit subset. [preset: 0]"),
+    local_features: Optional[str] = typer.Option(None, "--local-features",
+                                                 help="Local features stored per view for LFr and the first "
+                                                      "refinement round: none, xfeat, sift, orb, disk, aliked. "
+                                                      "[preset: xfeat]"),
+    local_max_keypoints: Optional[int] = typer.Option(None, "--local-max-keypoints", min=16,
+                                                      help="Keypoints stored per view. [preset: 1024]"),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin",
                                                help="Module to import first, everywhere (custom descriptors)."),
     panorama: bool = typer.Option(False, "--panorama",
@@ -156,12 +162,33 @@ def build_cmd(
                   index=index, index_options=parse_options(index_opt, "--index-opt") if index_opt else None,
                   keep_renders=keep_renders or None,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
+                  local_features=local_features, local_max_keypoints=local_max_keypoints,
                   plugins=tuple(plugin) if plugin else None)
     if panorama:
         cfg = cfg.panoramic(width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,
                   log=lambda msg: typer.echo(msg, err=True))
     typer.echo(m.summary())
+
+
+@map_app.command("add-features")
+@user_errors
+def add_features_cmd(
+    map_dir: Path = typer.Argument(..., help="Map folder."),
+    family: str = typer.Option(..., "--family", help="Feature family to add: xfeat, sift, orb, disk, aliked."),
+    max_keypoints: int = typer.Option(1024, "--max-keypoints", min=16, help="Keypoints stored per view."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace this family's store if the map has one."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Store another matcher family's local features in an existing map (RGB from kept renders when
+    there are any, depth by ray casting), for LFr and the first refinement round of that family."""
+    from meshloc.mapping import MapFolder
+    from meshloc.mapping.feature_store import add_features
+
+    e = add_features(MapFolder.load(map_dir), family, max_keypoints, progress=progress, overwrite=overwrite)
+    typer.echo(f"{family}: {e['n_keypoints']} keypoints in {e['n_views']} views "
+               f"({e['keypoints_per_view']:.0f} per view, {e['bytes_per_view'] / 1024:.1f} KiB per view) "
+               f"-> {map_dir}/features/{family}/")
 
 
 @map_app.command("info")

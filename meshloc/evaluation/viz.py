@@ -75,7 +75,13 @@ def localization_image(loc: "Localization", max_lines: int = 300) -> np.ndarray:
     if ref is None or ref.best is None:
         return match_image(loc.image, None, title=title)
     b = ref.best
-    return match_image(loc.image, b.render.rgb, b.matches.kpts0, b.matches.kpts1, b.inliers, title=title,
+    if b.render is not None:
+        other = b.render.rgb
+    elif b.view_id is not None and loc.view_image is not None:  # a round on the view's stored features
+        other = loc.view_image(b.view_id)
+    else:
+        return match_image(loc.image, None, title=title)
+    return match_image(loc.image, other, b.matches.kpts0, b.matches.kpts1, b.inliers, title=title,
                        max_lines=max_lines)
 
 

@@ -130,6 +130,10 @@ class Matcher(abc.ABC):
     """
 
     name: ClassVar[str]
+    # Matchers of one family extract the same Features (same network and settings), so a map's
+    # stored features of a family serve all of them (xfeat and xfeat-lighterglue). None: the
+    # matcher has no sparse features to store (detector-free).
+    family: ClassVar[str | None] = None
 
     def __init__(
         self, max_size: int = 1000, max_keypoints: int = 2048, weights: str | Path | None = None, device: str = "cpu"
@@ -166,9 +170,24 @@ class Matcher(abc.ABC):
             feats = feats.select(inside_mask(feats.keypoints, check_mask(mask, (h, w))))
         return feats
 
+    def stored_features(self, keypoints: np.ndarray, descriptors: np.ndarray, image_size: tuple[int, int],
+                        net_size: tuple[int, int], scale: tuple[float, float]) -> Features:
+        """Features rebuilt from a map's feature store (descriptors as this matcher keeps them)."""
+        return Features(np.asarray(keypoints, np.float64), np.ones(len(keypoints), np.float32),
+                        self._stored_descriptors(descriptors), tuple(image_size),
+                        {"scale": tuple(scale), "net_size": tuple(net_size)})
+
+    def _stored_descriptors(self, descriptors: np.ndarray) -> Any:
+        return np.ascontiguousarray(descriptors, np.float32)
+
     @abc.abstractmethod
     def match_features(self, f0: Features, f1: Features) -> Matches:
         """Match two feature sets extracted by this matcher."""
+
+    def match_cheap(self, f0: Features, f1: Features) -> Matches:
+        """A fast match for ranking many candidates (LFr); the full matcher unless a subclass has a
+        cheaper one of the same features (e.g. mutual nearest neighbours instead of LightGlue)."""
+        return self.match_features(f0, f1)
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         return self.match_features(self.extract(img0), self.extract(img1))

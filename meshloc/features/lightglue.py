@@ -109,9 +109,13 @@ class _LightGlueMatcher(Matcher):
     def match_features(self, f0: Features, f1: Features) -> Matches:
         return lightglue_match(self.matcher, f0, f1, self._device)
 
+    def _stored_descriptors(self, descriptors: np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(descriptors, np.float32)).to(self._device)
+
 
 class DiskLightGlue(_LightGlueMatcher):
     name = "disk-lightglue"
+    family = "disk"
     extractor_file = "disk-depth-save.pth"
     matcher_file = "disk_lightglue.pth"
     preset = "disk"
@@ -134,6 +138,7 @@ class DiskLightGlue(_LightGlueMatcher):
 
 class AlikedLightGlue(_LightGlueMatcher):
     name = "aliked-lightglue"
+    family = "aliked"
     extractor_file = "aliked-n16.pth"
     matcher_file = "aliked_lightglue.pth"
     preset = "aliked"

@@ -68,6 +68,7 @@ class _OpenCVMatcher(Matcher):
 
 class SiftMatcher(_OpenCVMatcher):
     name = "sift"
+    family = "sift"
 
     def _make_detector(self) -> Any:
         # precise upscale: the default 2x first octave reports every keypoint 0.25 px too far right
@@ -77,8 +78,12 @@ class SiftMatcher(_OpenCVMatcher):
 
 class OrbMatcher(_OpenCVMatcher):
     name = "orb"
+    family = "orb"
     norm = cv2.NORM_HAMMING
     scale_factor = 1.2
+
+    def _stored_descriptors(self, descriptors: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(descriptors, np.uint8)  # binary: Hamming distance
 
     def _make_detector(self) -> Any:
         # FAST threshold lowered from 20: rendered views are often low-contrast

@@ -55,6 +55,7 @@ class LocalizerConfig:
     prior_max_dist_m: float = 50.0  # gfr-snnr-lfr: a view farther than this from the prior is no candidate
     lfr_verify: bool = True  # LFr counts fundamental-matrix (MAGSAC++) inliers, not raw matches
     lfr_min_matches: int = 15  # below this for the best LFr candidate: no_fix "too few matches"
+    lfr_cheap: bool = False  # rank LFr candidates with the matcher's cheap match (XFeat-LighterGlue: mutual NN)
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -62,6 +63,9 @@ class LocalizerConfig:
     descriptor: str | None = None  # expected global descriptor; None: the map's
     weights: str | None = None  # matcher weights for matchers that need them
     feature_cache: int = 256  # map views whose local features are kept in memory
+    # use the map's stored local features (when their family is the matcher's) for LFr and for
+    # the first refinement round: no map-view render or extraction at query time
+    stored_features: bool = True
     threads: int | None = None  # torch threads while localizing (restored after); None: leave as is
 
     def __post_init__(self) -> None:

@@ -48,7 +48,7 @@ from meshloc.localization.strategies import (
     NEEDS_GT, NEEDS_LFR, NEEDS_PRIOR, NEEDS_RETRIEVAL, LfrScore, best_lfr, lfr_scores, snn_candidates, snn_rerank,
     views_near,
 )
-from meshloc.localization.view_features import ViewFeatures, ViewFeatureSource
+from meshloc.localization.view_features import StoredViewFeatures, ViewFeatures, ViewFeatureSource
 from meshloc.util.torch_helpers import torch_threads
 
 FUNNEL_DISTANCES_M = (10, 25)
@@ -79,6 +79,7 @@ class Localization:
     camera: Camera
     init: Initialization | None = None
     refinement: Refinement | None = None
+    view_image: Any = None  # view id -> RGB of that map view (a round that matched stored features shows it)
 
 
 class StageTimer:
@@ -139,7 +140,10 @@ class Localizer:
         renderer = renderers.create(backend, m.load_scene())
         matcher = features.create(config.matcher, max_size=config.max_size, max_keypoints=config.max_keypoints,
                                   weights=config.weights)
-        return cls(m, descriptor, index, renderer, matcher, config, owns_renderer=True)
+        view_features = None
+        if config.stored_features and matcher.family in m.feature_families:
+            view_features = StoredViewFeatures(m, m.feature_store(matcher.family), matcher, config.feature_cache)
+        return cls(m, descriptor, index, renderer, matcher, config, view_features=view_features, owns_renderer=True)
 
     @property
     def backend(self) -> str:
@@ -194,15 +198,25 @@ class Localizer:
         t_refine = None
         if init.reason is None:
             t0 = time.perf_counter()
+            stored = None
+            if init.view_id is not None and hasattr(self.view_features, "stored"):
+                stored = self.view_features.stored(init.view_id)  # the first round from stored 2D-3D points
             ref = refine_pose(image, camera, init.pose, self.renderer, self.matcher, cfg.refine,
-                              query_features=init.query_features, gravity=q.gravity)
+                              query_features=init.query_features, gravity=q.gravity, stored=stored)
             t_refine = time.perf_counter() - t0
             for k, v in ref.times.items():
                 times[k] = times.get(k, 0.0) + v
         result = self._result(q, init, ref, times, t_init, t_refine)
-        return Localization(result, image, camera, init, ref)
+        return Localization(result, image, camera, init, ref, self.view_image)
 
     # ------------------------------------------------------------------ internals
+    def view_image(self, view_id: int) -> np.ndarray:
+        """A map view's RGB: its kept render, or a render at its pose (for match images)."""
+        img = self.map.cached_render(int(view_id))
+        if img is None:
+            img = self.renderer.render(self.map.camera, self.map.view_pose(int(view_id))).rgb
+        return img
+
     def as_prior(self, prior: Prior | Sequence[float] | None, name: str) -> Prior | None:
         """A :class:`Prior` in the map's frame, from a Prior or local (x, y[, z])."""
         if prior is None or isinstance(prior, Prior):
@@ -252,7 +266,8 @@ class Localizer:
                 init.query_features = self.matcher.extract(image)
             with StageTimer(times, "lfr"):
                 init.lfr = lfr_scores(init.query_features, init.candidates, self.view_features, self.matcher,
-                                      verify=cfg.lfr_verify, threshold_px=cfg.refine.threshold_px)
+                                      verify=cfg.lfr_verify, threshold_px=cfg.refine.threshold_px,
+                                      cheap=cfg.lfr_cheap)
             best = best_lfr(init.lfr)
             view = best.view_id
             if best.n_verified < cfg.lfr_min_matches:

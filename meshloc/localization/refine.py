@@ -11,6 +11,11 @@ Pixel thresholds are given at *matching* resolution (what the matcher saw after 
 to ``max_size``) and converted here to query pixels by the coarser of the two images (one
 pixel of a render at half resolution spans two query pixels).
 
+With a map feature store the *first* round needs no render: the chosen view's stored
+keypoints already have their 3D points (:class:`StoredView2D3D`, lifted at build time with the
+same rules), so the query is matched to them and PnP solved directly; later rounds render
+at the estimate as above.
+
 A round is accepted only when it has at least ``min_inliers`` inliers, a median inlier
 reprojection error of at most ``max_reproj_px`` and, with gravity, a down direction within
 ``gravity_tol_deg``; otherwise the refinement is a ``no_fix`` with the first failing reason.
@@ -27,7 +32,7 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.errors import MeshlocError
 from meshloc.features import Features, Matcher, Matches
-from meshloc.geometry.lifting import Lifted, lift_keypoints
+from meshloc.geometry.lifting import Lifted, LiftReason, lift_keypoints
 from meshloc.geometry.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
 from meshloc.geometry.pose import Pose
 from renderers.base import Renderer, RenderResult
@@ -75,18 +80,32 @@ class RefineConfig:
                 raise MeshlocError(f"{name} must be positive, got {getattr(self, name)}")
 
 
+@dataclass(frozen=True, eq=False)
+class StoredView2D3D:
+    """A map view's stored features with their world points (from the map's feature store)."""
+
+    view_id: int
+    features: Features
+    points3d: np.ndarray  # (n, 3) world, NaN rows where not lifted
+    valid: np.ndarray  # (n,) bool
+    camera: Camera  # the map's camera the view was rendered with
+    pose: Pose
+
+
 @dataclass(eq=False)
 class Round:
-    """One render -> match -> lift -> PnP round."""
+    """One render -> match -> lift -> PnP round (``render`` is None for a stored-features round)."""
 
     render_pose: Pose
     render_camera: Camera
-    render: RenderResult
+    render: RenderResult | None
     matches: Matches  # kpts0 in query pixels, kpts1 in render pixels
     lifted: Lifted | None
     pnp: PnPResult | None
     reason: str | None  # None: acceptable
     gravity_err_deg: float | None = None
+    view_id: int | None = None  # the stored view this round matched (no render)
+    threshold_px: float | None = None  # the PnP threshold of this round, query pixels
 
     @property
     def n_inliers(self) -> int:
@@ -182,15 +201,47 @@ def _round_key(r: Round) -> tuple:
     return (r.reason is None, r.n_inliers, r.pnp is not None)
 
 
+def stored_round(query_features: Features, query_camera: Camera, stored: StoredView2D3D, matcher: Matcher,
+                 config: RefineConfig, gravity: np.ndarray | None, times: dict[str, float]) -> Round:
+    """The first round from a map view's stored 2D-3D points: match, PnP, gate."""
+    scale = query_pixel_scale(query_camera, stored.camera, matcher.max_size)
+    threshold = config.threshold_px * scale
+    t0 = time.perf_counter()
+    matches = matcher.match_features(query_features, stored.features)
+    t1 = time.perf_counter()
+    times["match"] += t1 - t0
+    common = dict(view_id=stored.view_id, threshold_px=threshold)
+    if len(matches) < config.min_inliers:
+        return Round(stored.pose, stored.camera, None, matches, None, None,
+                     f"{TOO_FEW_MATCHES}: {len(matches)} < {config.min_inliers}", **common)
+    idx = matches.idx1
+    valid = stored.valid[idx]
+    reason = np.where(valid, LiftReason.OK, LiftReason.MISS).astype(np.int8)
+    lifted = Lifted(stored.points3d[idx], valid, reason, np.full(len(idx), np.nan))
+    times["lift"] += time.perf_counter() - t1
+    if lifted.n_valid < config.min_inliers:
+        return Round(stored.pose, stored.camera, None, matches, lifted, None,
+                     f"{TOO_FEW_LIFTED}: {lifted.n_valid} of {len(matches)} < {config.min_inliers}", **common)
+    t2 = time.perf_counter()
+    pnp = solve_pnp(matches.kpts0[valid], lifted.points3d[valid], query_camera, solver=config.solver,
+                    threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
+    times["pnp"] += time.perf_counter() - t2
+    why, g_err = accept_round(pnp, config, scale, gravity, lifted.n_valid)
+    return Round(stored.pose, stored.camera, None, matches, lifted, pnp, why, g_err, **common)
+
+
 def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, renderer: Renderer,
                 matcher: Matcher, config: RefineConfig = RefineConfig(), *,
-                query_features: Features | None = None, gravity: np.ndarray | None = None) -> Refinement:
+                query_features: Features | None = None, gravity: np.ndarray | None = None,
+                stored: StoredView2D3D | None = None) -> Refinement:
     """Refine ``init_pose`` (world -> camera) of the query by render-and-match rounds.
 
     ``query_image`` is RGB uint8 with the size of ``query_camera`` (a non-panoramic COLMAP
     camera; distortion is handled by the PnP solver, the render uses the pinhole equivalent).
     ``query_features``: the query's features from ``matcher`` if already extracted.
     ``gravity``: the measured down direction (world -z) in the camera frame.
+    ``stored``: the initial view's stored 2D-3D points; the first round then uses them instead
+    of a render (``init_pose`` is that view's pose).
     """
     if query_camera.is_panorama:
         raise MeshlocError("refinement needs a perspective query camera, got EQUIRECTANGULAR")
@@ -212,7 +263,17 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
 
     rounds: list[Round] = []
     pose = init_pose
-    for _ in range(config.iterations):
+    n_render = config.iterations
+    if stored is not None:
+        first = stored_round(query_features, query_camera, stored, matcher, config, gravity, times)
+        rounds.append(first)
+        n_render -= 1
+        if first.pnp is None or first.pnp.pose is None or \
+                np.linalg.norm(first.pnp.pose.center - pose.center) > MAX_STEP_M:
+            n_render = 0
+        else:
+            pose = first.pnp.pose
+    for _ in range(n_render):
         t0 = time.perf_counter()
         ren = renderer.render(rcam, pose)
         t1 = time.perf_counter()
@@ -240,11 +301,11 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
                         threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
         times["pnp"] += time.perf_counter() - t3
         reason, g_err = accept_round(pnp, config, scale, gravity, lifted.n_valid)
-        rounds.append(Round(pose, rcam, ren, matches, lifted, pnp, reason, g_err))
+        rounds.append(Round(pose, rcam, ren, matches, lifted, pnp, reason, g_err, threshold_px=threshold))
         if pnp.pose is None or np.linalg.norm(pnp.pose.center - pose.center) > MAX_STEP_M:
             break
         pose = pnp.pose
 
     best = max(rounds, key=_round_key)  # max keeps the earliest of equals
     est = best.pnp.pose if best.reason is None and best.pnp is not None else None
-    return Refinement(est, best.reason, rounds, best, threshold, times)
+    return Refinement(est, best.reason, rounds, best, best.threshold_px or threshold, times)

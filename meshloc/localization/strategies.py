@@ -93,16 +93,18 @@ def verified_count(kpts0: np.ndarray, kpts1: np.ndarray, threshold_px: float, se
 
 
 def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Callable[[int], Features],
-               matcher: Matcher, verify: bool = True, threshold_px: float = 3.0) -> list[LfrScore]:
+               matcher: Matcher, verify: bool = True, threshold_px: float = 3.0, cheap: bool = False) -> list[LfrScore]:
     """Match the query against each candidate view and count the (verified) matches.
 
     ``threshold_px`` is the epipolar threshold at matching resolution; it is scaled to the
-    coarser original image of each pair.
+    coarser original image of each pair. ``cheap``: rank with :meth:`Matcher.match_cheap`
+    (the refinement then matches the chosen view with the full matcher).
     """
+    match = matcher.match_cheap if cheap else matcher.match_features
     out = []
     for i in ids:
         f = view_features(int(i))
-        m = matcher.match_features(query_features, f)
+        m = match(query_features, f)
         n_ver = len(m)
         if verify:
             s = max(max(query_features.extra.get("scale", (1.0, 1.0))), max(f.extra.get("scale", (1.0, 1.0))))

@@ -36,6 +36,7 @@ import numpy as np
 from meshloc.errors import InputError, MeshlocError
 from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
 from meshloc.mapping.config import MapConfig, config_diff
+from meshloc.mapping.feature_store import FEATURES_DIR
 from meshloc.mapping.map_folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
                                     MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, render_name)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
@@ -168,7 +169,8 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
     frame = inputs.frame
     spec = WorkerSpec(key=chash, mesh=tuple(m["path"] for m in plan.mesh), crs=frame.crs,
                       origin=tuple(float(v) for v in frame.origin), camera=config.camera, backend=config.backend,
-                      plugins=config.plugins, keep_renders=config.keep_renders)
+                      plugins=config.plugins, keep_renders=config.keep_renders,
+                      local_features=config.local_family, local_max_keypoints=config.local_max_keypoints)
     if config.workers or config.scheduler:
         plan.scene = None  # workers load their own; this process need not hold the mesh meanwhile
     n_chunks = math.ceil(plan.n_views / config.chunk_size)
@@ -295,13 +297,16 @@ def _fit_stage(desc, plan: MapPlan, config: MapConfig, ddir: Path, executor, tim
     os.replace(tmp, ddir)  # the fit stage is done once work/descriptor exists
 
 
-def _chunk_ok(path: Path, batch: ViewBatch, dim: int) -> bool:
+def _chunk_ok(path: Path, batch: ViewBatch, dim: int, local: bool = False) -> bool:
     if not path.is_file():
         return False
     try:
         with np.load(path) as z:
-            return (np.array_equal(z["ids"], batch.ids) and z["descriptors"].shape == (len(batch), dim)
-                    and z["descriptors"].dtype == np.float32)
+            ok = (np.array_equal(z["ids"], batch.ids) and z["descriptors"].shape == (len(batch), dim)
+                  and z["descriptors"].dtype == np.float32)
+            if local:  # the local features of every view came with it
+                ok = ok and "f_counts" in z.files and len(z["f_counts"]) == len(batch)
+            return ok
     except (OSError, ValueError, KeyError, EOFError):
         return False  # an unreadable chunk is redone
 
@@ -327,10 +332,14 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
                     for i, jpg in zip(res.ids.tolist(), res.jpegs):
                         with atomic_path(out / RENDERS_DIR / render_name(i)) as tmp:
                             tmp.write_bytes(jpg)
+                extra = {}
+                if res.features is not None:  # the chunk's local features, prefixed "f_"
+                    extra = {f"f_{k}": v for k, v in res.features.arrays().items()}
+                    extra.update(extract_s=np.float64(res.features.extract_s), lift_s=np.float64(res.features.lift_s))
                 with atomic_path(chunk_dir / chunk_name(res.chunk)) as tmp:
                     with open(tmp, "wb") as f:  # the chunk file marks the chunk done: written last
                         np.savez(f, ids=res.ids, descriptors=res.descriptors.astype(np.float32),
-                                 render_s=np.float64(res.render_s), describe_s=np.float64(res.describe_s))
+                                 render_s=np.float64(res.render_s), describe_s=np.float64(res.describe_s), **extra)
                 now = time.perf_counter()
                 times.add("render_describe_wall", now - t_last)
                 t_last = now
@@ -338,6 +347,13 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
                 bar.update(len(b))
                 if on_chunk is not None:
                     on_chunk(res.chunk, n_done, n_chunks)
+
+
+def write_store_from_chunks(out: Path, family: str, config: MapConfig, chunk_files: list[Path]) -> dict[str, Any]:
+    """The feature store of ``family`` from the build's chunk files (their ``f_`` arrays)."""
+    from meshloc.mapping.feature_store import store_info, write_store
+
+    return write_store(out / FEATURES_DIR / family, chunk_files, store_info(family, config.local_max_keypoints))
 
 
 def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dinfo: dict,
@@ -349,15 +365,19 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
 
     t0 = time.perf_counter()
     work = out / WORK_DIR
-    parts, render_s, describe_s = [], 0.0, 0.0
+    parts, render_s, describe_s, extract_s, lift_s = [], 0.0, 0.0, 0.0, 0.0
+    family = config.local_family
     for b in batches:
         path = work / CHUNKS_DIR / chunk_name(b.chunk)
-        if not _chunk_ok(path, b, dinfo["dim"]):
+        if not _chunk_ok(path, b, dinfo["dim"], local=family is not None):
             raise MeshlocError(f"{path}: chunk missing or damaged; rerun with --resume")
         with np.load(path) as z:
             parts.append(np.asarray(z["descriptors"], np.float32))
             render_s += float(z["render_s"])
             describe_s += float(z["describe_s"])
+            if family is not None:
+                extract_s += float(z["extract_s"])
+                lift_s += float(z["lift_s"])
     descriptors = np.ascontiguousarray(np.concatenate(parts))
 
     t_index = time.perf_counter()
@@ -375,6 +395,12 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
     if (out / DESCRIPTOR_DIR).exists():
         shutil.rmtree(out / DESCRIPTOR_DIR)
     os.replace(tmp_dir, out / DESCRIPTOR_DIR)
+    local = {}
+    if family is not None:
+        t_store = time.perf_counter()
+        local[family] = write_store_from_chunks(out, family, config, [work / CHUNKS_DIR / chunk_name(b.chunk)
+                                                                      for b in batches])
+        local[family]["store_s"] = round(time.perf_counter() - t_store, 3)
 
     frame = inputs.frame
     v = plan.views
@@ -386,7 +412,8 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
     wall = times.get("render_describe_wall")
     finalize_s = time.perf_counter() - t0
     build_time = {"plan": times.get("plan"), "fit": times.get("fit"), "render": render_s, "describe": describe_s,
-                  "render_describe_wall": wall, "index": index_s, "finalize": finalize_s}
+                  "extract": extract_s, "lift": lift_s, "render_describe_wall": wall, "index": index_s,
+                  "finalize": finalize_s}
     build_time["total"] = build_time["plan"] + build_time["fit"] + wall + finalize_s
     manifest = {
         "dataset": str(inputs.dataset), "mesh": plan.mesh, "crs": frame.crs, "origin": frame.origin.tolist(),
@@ -398,6 +425,7 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
         "camera": Camera.from_colmap(config.camera).to_colmap(),
         "renderer": config.backend,
         "descriptor": dinfo,
+        "local_features": local,
         "fit": {"views": n_fit, "seed": config.seed, "max_views": config.fit_views},
         "index": {**index.info(), "requested": config.index, "options": config.index_options},
         "counts": {"n_points": plan.n_points, "n_views": n, "n_views_planned": plan.n_views_planned,

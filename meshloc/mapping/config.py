@@ -53,6 +53,10 @@ class MapConfig:
     seed: int = 0
     max_views: int | None = None  # keep an evenly spread subset of the planned views (quick tests)
     plugins: tuple[str, ...] = ()  # modules imported first everywhere (custom descriptors/renderers)
+    # local features of every view, stored with the map (meshloc.mapping.feature_store): a
+    # matcher family ("xfeat", "sift", "orb", "disk", "aliked") or "none"
+    local_features: str = "xfeat"
+    local_max_keypoints: int = 1024
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "descriptor_options", dict(self.descriptor_options))
@@ -81,10 +85,21 @@ class MapConfig:
             problems.append(f"workers must be an integer >= 0, got {self.workers!r}")
         if not (isinstance(self.fit_views, int) and self.fit_views >= 1):
             problems.append(f"fit_views must be an integer >= 1, got {self.fit_views!r}")
+        from meshloc.mapping.feature_store import FAMILY_MATCHER
+
+        if self.local_features != "none" and self.local_features not in FAMILY_MATCHER:
+            problems.append(f"local_features must be none or one of {', '.join(FAMILY_MATCHER)}, "
+                            f"got {self.local_features!r}")
+        if not (isinstance(self.local_max_keypoints, int) and self.local_max_keypoints >= 1):
+            problems.append(f"local_max_keypoints must be an integer >= 1, got {self.local_max_keypoints!r}")
         if self.max_views is not None and not (isinstance(self.max_views, int) and self.max_views >= 1):
             problems.append(f"max_views must be an integer >= 1, got {self.max_views!r}")
         if problems:
             raise ValueError("MapConfig: " + "; ".join(problems))
+
+    @property
+    def local_family(self) -> str | None:
+        return None if self.local_features == "none" else self.local_features
 
     @property
     def effective_grid_spacing(self) -> float:

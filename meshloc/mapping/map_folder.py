@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from meshloc.errors import InputError
+from meshloc.mapping.feature_store import FEATURES_DIR, FeatureStore
 from meshloc.util.manifest import MANIFEST
 from meshloc.util.manifest import read_manifest as read_folder_manifest
 
@@ -45,7 +46,7 @@ DESCRIPTOR_DIR = "descriptor"
 RENDERS_DIR = "renders"
 WORK_DIR = "work"
 # everything a build may create; --overwrite removes exactly these (manifest first)
-MAP_ENTRIES = (MANIFEST, VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR, RENDERS_DIR, WORK_DIR)
+MAP_ENTRIES = (MANIFEST, VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR, FEATURES_DIR, RENDERS_DIR, WORK_DIR)
 
 
 def render_name(i: int) -> str:
@@ -187,6 +188,25 @@ class MapFolder:
             self._cache["scene"] = load_map_scene(paths, self.frame)[0]
         return self._cache["scene"]
 
+    @property
+    def feature_families(self) -> list[str]:
+        """Families of local features stored with the map (see :mod:`meshloc.mapping.feature_store`)."""
+        return list((self.manifest.get("local_features") or {}).keys())
+
+    def feature_store(self, family: str) -> FeatureStore | None:
+        """The stored local features of ``family``, memory-mapped and checked against the manifest
+        (None when the map has none of that family)."""
+        rec = (self.manifest.get("local_features") or {}).get(family)
+        if rec is None:
+            return None
+        key = f"features:{family}"
+        if key not in self._cache:
+            store = FeatureStore(self.root / FEATURES_DIR / family, expected=rec)
+            if store.n_views != self.n_views:
+                raise InputError(store.folder, f"feature store holds {store.n_views} views, the map {self.n_views}")
+            self._cache[key] = store
+        return self._cache[key]
+
     def cached_render(self, i: int) -> np.ndarray | None:
         """The stored RGB render of view ``i`` (built with keep_renders), else None."""
         p = self.root / RENDERS_DIR / render_name(i)
@@ -222,6 +242,9 @@ def manifest_summary(m: dict[str, Any], root: Path | None = None) -> str:
         f"renderer   {m['renderer']}",
         f"descriptor {d['name']} v{d['version']}, dim {d['dim']}",
         f"index      {ix['kind']}, {ix.get('ntotal')} vectors",
+        "features   " + ("; ".join(f"{fam}: {e['keypoints_per_view']:.0f} keypoints and "
+                                   f"{e['bytes_per_view'] / 1024:.1f} KiB per view"
+                                   for fam, e in (m.get("local_features") or {}).items()) or "none stored"),
         "build      " + ", ".join(f"{k} {v:.1f}s" for k, v in t.items() if isinstance(v, (int, float)))
         + (f"; {m['views_per_s']:.1f} views/s" if m.get("views_per_s") else ""),
     ]

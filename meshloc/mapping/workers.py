@@ -48,6 +48,9 @@ class WorkerSpec:
     backend: str
     plugins: tuple[str, ...] = ()
     keep_renders: bool = False
+    local_features: str | None = None  # feature-store family, or None
+    local_max_keypoints: int = 1024
+    max_rel_jump: float = 0.05  # depth-discontinuity rule of the lifting (as the refinement's)
 
     @property
     def plugin_name(self) -> str:
@@ -77,6 +80,7 @@ class ChunkResult:
     render_s: float
     describe_s: float
     worker: str = ""
+    features: Any = None  # meshloc.mapping.feature_store.ChunkFeatures, with local features
 
 
 def import_plugins(modules: tuple[str, ...] | list[str]) -> None:
@@ -114,6 +118,11 @@ class ViewWorker:
             load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)))[0]
         self.renderer = renderers.create(spec.backend, self.scene)
         self._descriptor: tuple[str, Any] | None = None
+        self.extractor = None
+        if spec.local_features is not None:
+            from meshloc.mapping.feature_store import ViewExtractor
+
+            self.extractor = ViewExtractor(spec.local_features, spec.local_max_keypoints)
 
     def set_descriptor(self, key: str, descriptor) -> None:
         """Use an already loaded descriptor for fingerprint ``key`` (the single-process build)."""
@@ -126,26 +135,41 @@ class ViewWorker:
             self._descriptor = (key, load_descriptor(Path(folder)))
         return self._descriptor[1]
 
-    def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:
+    def poses(self, batch: ViewBatch) -> list:
         from meshloc.geometry.pose import Pose
 
+        return [Pose.from_yaw_pitch(np.array([x, y, z]), float(yaw), float(pitch))
+                for x, y, z, yaw, pitch in np.asarray(batch.poses, np.float64)]
+
+    def render_results(self, batch: ViewBatch) -> tuple[list, list, float]:
+        """(poses, RenderResults, seconds) of a batch."""
         t0 = time.perf_counter()
-        images = []
-        for x, y, z, yaw, pitch in np.asarray(batch.poses, np.float64):
-            pose = Pose.from_yaw_pitch(np.array([x, y, z]), float(yaw), float(pitch))
-            images.append(self.renderer.render(self.camera, pose).rgb)
-        return images, time.perf_counter() - t0
+        poses = self.poses(batch)
+        return poses, [self.renderer.render(self.camera, p) for p in poses], time.perf_counter() - t0
+
+    def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:
+        _, res, seconds = self.render_results(batch)
+        return [r.rgb for r in res], seconds
 
     def describe_chunk(self, batch: ViewBatch, folder: str, key: str) -> ChunkResult:
-        images, render_s = self.render(batch)
+        poses, renders, render_s = self.render_results(batch)
+        images = [r.rgb for r in renders]
         desc = self.descriptor(folder, key)
-        t0 = time.perf_counter()
-        d = np.asarray(desc.describe(images), dtype=np.float32)
-        describe_s = time.perf_counter() - t0
+        features = None
+        if self.extractor is None:
+            t0 = time.perf_counter()
+            d = np.asarray(desc.describe(images), dtype=np.float32)
+            describe_s = time.perf_counter() - t0
+        else:
+            from meshloc.mapping.feature_store import chunk_features
+
+            d, feats, describe_s, extract_s = self.extractor.describe_and_extract(desc, images)
+            features = chunk_features(feats, renders, self.camera, poses, self.spec.max_rel_jump, extract_s)
         if d.shape[0] != len(batch):
             raise RuntimeError(f"descriptor {desc.name!r} returned {d.shape[0]} rows for {len(batch)} images")
         jpegs = [encode_image(im, ".jpg", JPEG_QUALITY) for im in images] if self.spec.keep_renders else None
-        return ChunkResult(batch.chunk, np.asarray(batch.ids, np.int64), d, jpegs, render_s, describe_s, self.name)
+        return ChunkResult(batch.chunk, np.asarray(batch.ids, np.int64), d, jpegs, render_s, describe_s, self.name,
+                           features)
 
     def close(self) -> None:
         self.renderer.close()

@@ -149,7 +149,7 @@ class XFeatDense:
         return module_fingerprint(self.net)
 
 
-class _XFeatDescriptor(GlobalDescriptor):
+class XFeatDescriptor(GlobalDescriptor):
     """Shared construction for the XFeat-based descriptors (lazy network, size check)."""
 
     def __init__(self, input_size: Sequence[int], batch_size: int, device: str, weights: str | Path | None) -> None:
@@ -177,6 +177,20 @@ class _XFeatDescriptor(GlobalDescriptor):
             self._fingerprint = self.dense.fingerprint()
         return self._fingerprint
 
+    def _describe_batch(self, images: np.ndarray) -> np.ndarray:
+        return self._from_dense(*self.dense.tensors(images))
+
+    def _from_dense(self, desc, rel) -> np.ndarray:
+        """(B, dim) float32 (not yet normalised) from XFeat's dense map (B, h*w, 64) and reliability."""
+        raise NotImplementedError
+
+    def describe_dense(self, desc, rel) -> np.ndarray:
+        """(B, dim) float32 unit rows from a dense map XFeat already computed for these images at
+        ``input_size`` (e.g. by :meth:`meshloc.features.xfeat.XFeatMatcher.extract_with_dense`)."""
+        if not self.fitted:
+            raise RetrievalError(f"{self.name}: not fitted; call fit(images) on the map's renders first")
+        return l2_normalize(self._from_dense(desc, rel))
+
     def local_descriptors(self, images: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per image: (dense descriptors (n, 64) float32 unit rows, reliability (n,)) at input_size."""
         out = []
@@ -188,7 +202,7 @@ class _XFeatDescriptor(GlobalDescriptor):
         return out
 
 
-class VladXFeat(_XFeatDescriptor):
+class VladXFeat(XFeatDescriptor):
     """VLAD over XFeat's dense map with a vocabulary and PCA-whitening fitted on the map's renders."""
 
     name = "vlad-xfeat"
@@ -297,10 +311,9 @@ class VladXFeat(_XFeatDescriptor):
             w = rel if self.weighting == "reliability" else None
             return vlad_batch(desc, self._device_state()[0], w, self.power).cpu().numpy()
 
-    def _describe_batch(self, images: np.ndarray) -> np.ndarray:
+    def _from_dense(self, desc, rel) -> np.ndarray:
         import torch
 
-        desc, rel = self.dense.tensors(images)
         with torch.inference_mode():
             state = self._device_state()
             v = vlad_batch(desc, state[0], rel if self.weighting == "reliability" else None, self.power)
@@ -337,7 +350,7 @@ class VladXFeat(_XFeatDescriptor):
             self.pca, self.dim = None, self.n_clusters * 64
 
 
-class GemXFeat(_XFeatDescriptor):
+class GemXFeat(XFeatDescriptor):
     """Generalised-mean pooling of XFeat's dense map; needs no fit (a cheap baseline).
 
     XFeat descriptors are signed, GeM needs non-negative inputs: the positive and negative parts
@@ -360,10 +373,9 @@ class GemXFeat(_XFeatDescriptor):
         return {"p": self.p, "input_size": list(self.input_size), "batch_size": self.batch_size,
                 "device": self.device, "weights": self.weights}
 
-    def _describe_batch(self, images: np.ndarray) -> np.ndarray:
+    def _from_dense(self, desc, rel) -> np.ndarray:
         import torch
 
-        desc, _ = self.dense.tensors(images)
         with torch.inference_mode():
             return gem_signed(desc, self.p).cpu().numpy()
 
