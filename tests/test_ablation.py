@@ -463,3 +463,17 @@ def test_funnel_sentence_of_a_run():
     assert funnel_sentence({"gt_in_topk_25m": {"fraction": 0.4, "n": 3}, "gt_chosen_25m": {"fraction": 0.2, "n": 3}},
                            gfr.funnel_run(None, (5.0, 10.0))) == ("retrieval recall@10 within 25 m is 0.40; the top-1 view is "
                                                    "within 25 m for 0.20")
+
+
+def test_dask_grid_equals_single_process(tiny, tmp_path):
+    ds, map_dir = tiny
+    spec = tiny_spec(strategies=("gfr-snnr-lfr",), matchers=("orb",), n_queries=4)
+    one = run_ablation(map_dir, ds, tmp_path / "one", spec, progress=False, report=False, log=lambda s: None)
+    two = run_ablation(map_dir, ds, tmp_path / "two", spec, progress=False, report=False, log=lambda s: None,
+                       workers=2)
+    assert one.table.to_json()["rows"][0]["metrics"]["recall"] == two.table.to_json()["rows"][0]["metrics"]["recall"]
+    for a, b in zip(one.runs[0].results, two.runs[0].results):
+        assert (a.name, a.status, a.reason, a.n_inliers, a.init_view_id) == (b.name, b.status, b.reason, b.n_inliers,
+                                                                             b.init_view_id)
+    assert (tmp_path / "one/runs/gfr-snnr-lfr__orb/poses.txt").read_text() == \
+           (tmp_path / "two/runs/gfr-snnr-lfr__orb/poses.txt").read_text()

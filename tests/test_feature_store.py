@@ -252,3 +252,23 @@ def test_add_features_stores_another_family_without_rerendering(world, tmp_path)
     assert st.descriptors.dtype == np.uint8 and st.n_views == m.n_views
     again = CliRunner().invoke(app, ["map", "add-features", str(m2), "--family", "orb", "--no-progress"])
     assert again.exit_code == 2 and "already stores" in again.output
+
+
+def test_dask_localization_equals_single_process(world, tmp_path):
+    from meshloc.datasets.results import read_results
+    from meshloc.localization.config import config_from_preset
+    from meshloc.localization.run import localize_queries
+
+    ds, map_dir, _ = world
+    cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})
+    one = localize_queries(map_dir, cfg, ds, tmp_path / "one", workers=0, progress=False)
+    two = localize_queries(map_dir, cfg, ds, tmp_path / "two", workers=2, progress=False)
+    assert [r.name for r in one] == [r.name for r in two]
+    for a, b in zip(one, two):
+        assert (a.status, a.reason, a.n_inliers, a.init_view_id) == (b.status, b.reason, b.n_inliers, b.init_view_id)
+        if a.pose is not None:
+            assert np.allclose(a.pose.R, b.pose.R, atol=1e-12) and np.allclose(a.pose.t, b.pose.t, atol=1e-9)
+    assert sum(r.status == "ok" for r in one) >= 5
+    # the folders say the same, but for the times and who ran them
+    assert (tmp_path / "one" / "poses.txt").read_text() == (tmp_path / "two" / "poses.txt").read_text()
+    assert [r.name for r in read_results(tmp_path / "two")] == [r.name for r in one]

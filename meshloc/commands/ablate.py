@@ -67,6 +67,9 @@ def register(app: typer.Typer) -> None:
         no_cache: bool = typer.Option(False, "--no-cache", help="Do not share work across runs (same results, "
                                                                "for checking)."),
         no_report: bool = typer.Option(False, "--no-report", help="Skip report.html."),
+        workers: int = typer.Option(0, "--workers", min=0, help="0: this process; N: a local Dask cluster of N "
+                                                                 "processes, each loading the map once."),
+        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="An existing Dask cluster."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table."""
@@ -83,7 +86,7 @@ def register(app: typer.Typer) -> None:
                             thresholds=tuple(parse_thresholds(thresholds)), base=base, cache=not no_cache)
         command = "meshloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
         res = run_ablation(map_dir, dataset, out, spec, progress=not quiet, report=not no_report,
-                           log=typer.echo, command=command)
+                           log=typer.echo, command=command, workers=workers, scheduler=scheduler)
         typer.echo("")
         typer.echo(res.table.to_markdown())
         files = ", ".join(str(out / f) for f in ("table.md", "table.csv", "table.json"))

@@ -34,21 +34,18 @@ def parse_names(text: str | None) -> list[str] | None:
 
 
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
-                 progress: bool = True) -> str:
+                 progress: bool = True, workers: int = 0, scheduler: str | None = None) -> str:
     """Localize, write the results folder, return the summary text."""
-    from meshloc.evaluation.viz import match_image_writer
-    from meshloc.localization.localizer import Localizer
-    from meshloc.localization.run import localize_dataset
+    from meshloc.evaluation.viz import MatchImageWriter
+    from meshloc.localization.run import localize_queries
 
     t0 = time.perf_counter()
-    with Localizer.from_map(map_dir, config) as loc:
-        t_load = time.perf_counter() - t0
-        results = localize_dataset(loc, dataset, out, progress=progress, names=names,
-                                   on_query=match_image_writer(out) if viz else None)
+    results = localize_queries(map_dir, config, dataset, out, workers=workers, scheduler=scheduler,
+                               progress=progress, names=names, on_query=MatchImageWriter(out) if viz else None)
     n_ok = sum(r.status == "ok" for r in results)
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
-    lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}); "
-             f"map loaded in {t_load:.1f} s, {time.perf_counter() - t0:.1f} s in all"]
+    lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}) "
+             f"in {time.perf_counter() - t0:.1f} s"]
     if reasons:
         lines.append("no_fix: " + ", ".join(f"{k} {v}" for k, v in reasons.most_common()))
     lines.append(f"wrote {out}/poses.txt, {out}/results.csv" + (f", {out}/viz/" if viz else ""))
@@ -120,9 +117,15 @@ def register(app: typer.Typer) -> None:
         queries: Optional[str] = typer.Option(None, "--queries", help="Only these queries (comma separated)."),
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                               help="Torch threads (1 is fastest when the cores are shared)."),
+        workers: int = typer.Option(0, "--workers", min=0, help="0: this process; N: a local Dask cluster of N "
+                                                                 "processes, each loading the map once."),
+        scheduler: Optional[str] = typer.Option(None, "--scheduler", help="An existing Dask cluster, e.g. "
+                                                                          "tcp://host:8786 (workers see the paths)."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
         """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
+        if workers and scheduler:
+            raise typer.BadParameter("give --workers or --scheduler, not both", param_hint="--workers/--scheduler")
         config = preset_config(preset, {
             "strategy": strategy, "matcher": matcher, "top_k": top_k, "max_size": max_size, "backend": backend,
             "descriptor": descriptor, "weights": None if weights is None else str(weights), "threads": threads,
@@ -130,4 +133,5 @@ def register(app: typer.Typer) -> None:
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
             "refine.gravity_tol_deg": gravity_tol,
         })
-        typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet))
+        typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
+                                workers=workers, scheduler=scheduler))

@@ -108,15 +108,15 @@ def viz_file_name(query_name: str) -> str:
     return query_name.replace("/", "__").rsplit(".", 1)[0] + ".png"
 
 
-def match_image_writer(results_dir: str | Path):
-    """An ``on_query`` callback for :func:`~meshloc.localization.run.localize_dataset` that writes
-    ``results_dir/viz/<query>.png``."""
-    folder = Path(results_dir) / VIZ_DIR
+class MatchImageWriter:
+    """An ``on_query`` callback for :func:`~meshloc.localization.run.localize_queries` that writes
+    ``results_dir/viz/<query>.png`` (picklable, so Dask workers can run it)."""
 
-    def write(name: str, loc: "Localization") -> None:
-        save_localization_image(folder / viz_file_name(name), loc)
+    def __init__(self, results_dir: str | Path) -> None:
+        self.folder = Path(results_dir) / VIZ_DIR
 
-    return write
+    def __call__(self, name: str, loc: "Localization") -> None:
+        save_localization_image(self.folder / viz_file_name(name), loc)
 
 
 def _rgb(img: np.ndarray) -> np.ndarray:

@@ -1,16 +1,23 @@
-"""Localize a whole DATASET.md folder with a :class:`~meshloc.localization.localizer.Localizer`
-and write the results folder (poses.txt, results.csv, run.json).
+"""Localize a whole DATASET.md folder and write the results folder (poses.txt, results.csv, run.json).
 
->>> with Localizer.from_map("out/map", config) as loc:
+>>> results = localize_queries("out/map", config, "data/city", "out/results", workers=2)
+>>> with Localizer.from_map("out/map", config) as loc:            # or with a Localizer at hand
 ...     results = localize_dataset(loc, "data/city", "out/results")
+
+:func:`localize_queries` spreads the queries over processes (:class:`meshloc.util.dask_pool.Pool`:
+``workers=0`` this process, ``workers=N`` a local Dask cluster, ``scheduler=ADDR`` an existing
+one); each process loads the map once (:class:`DatasetLocalizer`) and results stream back. A
+query's result does not depend on where it ran, so the folder is the same either way.
 
 Bad input of one query (unreadable image, wrong image size, missing prior) gives that query
 a ``no_fix`` with the reason; the others go on. ``on_query(name, localization)`` is called
-after each query that was attempted (the CLI writes match images with it).
+after each query that was attempted (the CLI writes match images with it); with workers it
+runs in the worker, so it must be picklable.
 """
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -92,10 +99,66 @@ def localize_dataset(loc: Localizer, dataset_dir: str | Path, out_dir: str | Pat
 
 def write_run(out_dir: Path, loc: Localizer, dataset: Path, results: Sequence[QueryResult], **extra: Any) -> None:
     """run.json: map, dataset, settings, counts and no_fix reasons of a results folder."""
+    write_run_json(out_dir, loc.map.root, loc.config, loc.backend, dataset, results, **extra)
+
+
+def write_run_json(out_dir: Path, map_root, config, backend: str, dataset: Path, results: Sequence[QueryResult],
+                   **extra: Any) -> None:
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
     write_json_atomic(Path(out_dir) / RUN_FILE, {
-        "map": str(Path(loc.map.root).resolve()), "dataset": str(Path(dataset).resolve()),
-        "config": loc.config.to_dict(), "backend": loc.backend,
+        "map": str(Path(map_root).resolve()), "dataset": str(Path(dataset).resolve()),
+        "config": config.to_dict(), "backend": backend,
         "n_queries": len(results), "n_ok": sum(r.status == "ok" for r in results), "no_fix_reasons": dict(reasons),
         **extra,
     })
+
+
+class DatasetLocalizer:
+    """What one process holds to localize a dataset's queries by name: the Localizer, the dataset."""
+
+    def __init__(self, map_dir: str, config, dataset_dir: str, on_query: Callable | None = None) -> None:
+        self.loc = Localizer.from_map(map_dir, config)
+        self.ds = Dataset.load(dataset_dir, require_images=False)
+        self.queries = {q.name: q for q in self.ds.queries}
+        self.on_query = on_query
+
+    def run(self, name: str) -> QueryResult:
+        res, lz = localize_one(self.loc, self.ds, self.queries[name])
+        if self.on_query is not None and lz is not None:
+            self.on_query(name, lz)
+        return res
+
+    def close(self) -> None:
+        self.loc.close()
+
+
+def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_dir: str | Path, *,
+                     workers: int = 0, scheduler: str | None = None, progress: bool = True,
+                     names: Sequence[str] | None = None, on_query: Callable | None = None) -> list[QueryResult]:
+    """Localize the dataset's queries (or ``names``) in ``workers`` processes; write the results folder."""
+    from tqdm import tqdm
+
+    from meshloc.mapping import MapFolder
+    from meshloc.util.dask_pool import Pool
+
+    ds = Dataset.load(dataset_dir, require_images=False)
+    m = MapFolder.load(map_dir)
+    check_same_frame(m, ds)  # here, before any worker starts: one clear error
+    queries = select_names(ds, names)
+    factory = functools.partial(DatasetLocalizer, str(Path(map_dir).resolve()), config,
+                                str(Path(dataset_dir).resolve()), on_query)
+    results: list[QueryResult | None] = [None] * len(queries)
+    n_ok = 0
+    with Pool(factory, workers=workers, scheduler=scheduler, threads=config.threads or 1,
+              name="meshloc-localize") as pool, \
+            tqdm(total=len(queries), desc="localize", unit="query", disable=not progress, dynamic_ncols=True) as bar:
+        for i, res in pool.map("run", [(q.name,) for q in queries]):
+            results[i] = res
+            n_ok += res.status == "ok"
+            bar.update(1)
+            bar.set_postfix(ok=f"{n_ok}/{bar.n}")
+        description = pool.description
+    write_results(out_dir, results)
+    backend = config.backend or m.manifest.get("renderer", "embree")
+    write_run_json(out_dir, m.root, config, backend, ds.root, results, workers=description)
+    return results

@@ -10,6 +10,7 @@ computes it.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from meshloc.localization.refine import BAD_INPUT
 from meshloc.localization.run import check_same_frame
 from meshloc.localization.strategies import NEEDS_PRIOR, NEEDS_RETRIEVAL
 from meshloc.localization.view_features import ViewFeatures
+from meshloc.util.dask_pool import Pool
 from meshloc.util.files import write_json_atomic, write_text_atomic
 
 RUNS_DIR = "runs"
@@ -87,14 +89,66 @@ def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[li
     return locs, renderer, work
 
 
+class GridWorker:
+    """What one process holds to run the grid: the map's parts, one Localizer per row, the shared work.
+
+    :meth:`run_query` runs every row on one query; the processes of a
+    :class:`~meshloc.util.dask_pool.Pool` split the queries between them, and a query's results
+    do not depend on which process ran it (the caches change only the time).
+    """
+
+    def __init__(self, map_dir: Any, dataset_dir: str, spec: AblationSpec, match_images: bool,
+                 allow_outside_paths: bool = False) -> None:
+        from meshloc.mapping import MapFolder
+
+        self.map = MapFolder.load(map_dir) if isinstance(map_dir, (str, Path)) else map_dir
+        self.ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
+        self.by_name = {q.name: q for q in self.ds.queries}
+        self.spec, self.runs, self.match_images = spec, spec.runs(), match_images
+        self.locs, self.renderer, self.work = _run_localizers(self.map, self.runs, spec)
+
+    def run_query(self, name: str) -> tuple[list[QueryResult], dict[str, bytes], Counter, Counter]:
+        """(one result per row, match JPEGs by row key, work done, cache hits) for query ``name``."""
+        work = self.work
+        before = (Counter(work.counts), Counter(work.hits)) if work is not None else (Counter(), Counter())
+        if work is not None:
+            work.start_query()
+        q = self.by_name[name]
+        pkg, read_error = None, None
+        t0 = time.perf_counter()
+        try:
+            image = read_query_image(q.image_path)
+            pkg = QueryPackage(name, image, q.camera, self.ds.priors.get(name), None, self.ds.gt.get(name))
+        except MeshlocError as e:
+            read_error = f"{BAD_INPUT}: {e}"
+        read_times = {"read": time.perf_counter() - t0}  # read once, charged to every run
+        row, jpegs = [], {}
+        for r, loc in zip(self.runs, self.locs):
+            res, lz = _run_one(loc, r, name, pkg, read_error, dict(read_times), work)
+            row.append(res)
+            if self.match_images and lz is not None:
+                jpg = match_jpeg(lz)
+                if jpg is not None:
+                    jpegs[r.key] = jpg
+        if work is None:
+            return row, jpegs, Counter(), Counter()
+        return row, jpegs, Counter(work.counts) - before[0], Counter(work.hits) - before[1]
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
 def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spec: AblationSpec = AblationSpec(),
                  progress: bool = True, report: bool = True, log: Callable[[str], None] = print,
-                 command: str | None = None) -> AblationResult:
+                 command: str | None = None, workers: int = 0, scheduler: str | None = None,
+                 allow_outside_paths: bool = False) -> AblationResult:
     """Run the grid of ``spec`` and write OUT/runs/*, OUT/table.{md,csv,json} (+ OUT/report.html).
 
     ``map_dir``: a map folder or a loaded :class:`~meshloc.mapping.MapFolder`. Only queries
     with ground truth take part (the table needs it); a query the localizer cannot attempt
     (bad image, no prior for a prior-based strategy) is a ``no_fix`` of that run.
+    ``workers`` / ``scheduler``: split the queries over processes (:class:`GridWorker`); the
+    table is the same, only the times differ.
     """
     from tqdm import tqdm
 
@@ -114,45 +168,33 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
         raise InputError(ds.root / "priors.csv", "missing: the strategies "
                          + ", ".join(sorted({r.config.strategy for r in runs} & NEEDS_PRIOR)) + " need priors")
 
-    locs, renderer, work = _run_localizers(m, runs, spec)
-    try:
-        log(f"ablation: {len(runs)} runs x {len(names)} queries ({', '.join(r.key for r in runs)})")
-        results: dict[str, list[QueryResult]] = {r.key: [] for r in runs}
-        images: dict[tuple[str, str], bytes] = {}
-        by_name = {q.name: q for q in ds.queries}
-        bar = tqdm(total=len(runs) * len(names), desc="ablate", unit="run-query", disable=not progress,
-                   dynamic_ncols=True)
-        for name in names:
-            q = by_name[name]
-            if work is not None:
-                work.start_query()
-            pkg, read_error = None, None
-            t0 = time.perf_counter()
-            try:
-                image = read_query_image(q.image_path)
-                pkg = QueryPackage(name, image, q.camera, ds.priors.get(name), None, ds.gt.get(name))
-            except MeshlocError as e:
-                read_error = f"{BAD_INPUT}: {e}"
-            read_times = {"read": time.perf_counter() - t0}  # read once, charged to every run
-            for r, loc in zip(runs, locs):
-                bar.set_postfix_str(f"{r.key} {name}", refresh=False)
-                res, lz = _run_one(loc, r, name, pkg, read_error, dict(read_times), work)
-                results[r.key].append(res)
-                if spec.match_images and lz is not None and report:
-                    jpg = match_jpeg(lz)
-                    if jpg is not None:
-                        images[(r.key, name)] = jpg
-                bar.update(1)
-        bar.close()
-    finally:
-        renderer.close()
+    log(f"ablation: {len(runs)} runs x {len(names)} queries ({', '.join(r.key for r in runs)})")
+    results: dict[str, list[QueryResult | None]] = {r.key: [None] * len(names) for r in runs}
+    images: dict[tuple[str, str], bytes] = {}
+    counts: Counter[str] = Counter()
+    hits: Counter[str] = Counter()
+    grid = m if workers == 0 and scheduler is None else str(Path(m.root).resolve())  # workers load it by path
+    factory = functools.partial(GridWorker, grid, str(ds.root), spec, spec.match_images and report,
+                                allow_outside_paths)
+    with Pool(factory, workers=workers, scheduler=scheduler, threads=spec.base.threads or 1,
+              name="meshloc-ablate") as pool, \
+            tqdm(total=len(runs) * len(names), desc="ablate", unit="run-query", disable=not progress,
+                 dynamic_ncols=True) as bar:
+        for i, (row, jpegs, c, h) in pool.map("run_query", [(n,) for n in names]):
+            for r, res in zip(runs, row):
+                results[r.key][i] = res
+            images.update({(key, names[i]): jpg for key, jpg in jpegs.items()})
+            counts.update(c)
+            hits.update(h)
+            bar.update(len(runs))
+            bar.set_postfix_str(names[i], refresh=False)
 
     # Write every run's folder, then score it by reading it back: the table is exactly what
     # `meshloc evaluate` gives on that folder.
     gt = {n: ds.gt[n] for n in names}
     outcomes = []
     rows = []
-    for r, loc in zip(runs, locs):
+    for r in runs:
         folder = out_dir / RUNS_DIR / r.key
         write_results(folder, results[r.key])
         back = read_results(folder)
@@ -170,7 +212,7 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
                              funnel_summary(back), r.retrieval_k))
     table = AblationTable(spec.thresholds, tuple(rows))
     res = AblationResult(out_dir, spec, outcomes, table, ds, m, names, time.perf_counter() - t_start,
-                         dict(work.counts) if work else {}, dict(work.hits) if work else {}, images, command)
+                         dict(counts), dict(hits), images, command)
     write_tables(res)
     if report:
         from meshloc.evaluation.report import write_report

@@ -1,0 +1,157 @@
+"""Work spread over processes: each process builds one heavy object once, tasks call its methods.
+
+A localizer, an ablation grid or a map-view renderer loads a map, a mesh, a GL context or
+torch models: seconds, and nothing that can be pickled. :class:`Pool` therefore ships a small
+picklable *factory* instead; every process calls it once, on its first task, and keeps the
+object. Tasks are ``(method name, arguments)`` and their results stream back as they
+complete (:meth:`Pool.map` yields ``(index, result)``).
+
+``workers=0`` runs everything in this process (the same code path, no Dask); ``workers=N``
+starts a local Dask cluster of N single-threaded processes; ``scheduler=ADDR`` uses an
+existing cluster (its workers must see the same paths). Torch gets ``threads`` intra-op
+threads per process (default 1): on shared cores, several threads per process fight.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+from meshloc.errors import MeshlocError
+
+try:
+    from distributed import WorkerPlugin as _WorkerPluginBase
+except ImportError:  # pragma: no cover - dask[distributed] is a dependency
+    _WorkerPluginBase = object
+
+
+def _set_threads(n: int | None) -> None:
+    if n is None:
+        return
+    try:
+        import torch
+
+        torch.set_num_threads(int(n))
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+class Hosted(_WorkerPluginBase):
+    """The per-process home of the object ``factory()`` builds (on first use, under a lock)."""
+
+    def __init__(self, name: str, factory: Callable[[], Any], threads: int | None = 1) -> None:
+        self.name = name
+        self.factory = factory
+        self.threads = threads
+        self._obj: Any = None
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict:  # only the factory travels; the object is made where it runs
+        return {"name": self.name, "factory": self.factory, "threads": self.threads}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["name"], state["factory"], state["threads"])
+
+    def setup(self, worker) -> None:  # Dask: in every worker process, also ones that join later
+        _set_threads(self.threads)
+
+    def teardown(self, worker) -> None:
+        close = getattr(self._obj, "close", None)
+        if close is not None:
+            close()
+        self._obj = None
+
+    def call(self, method: str, args: tuple) -> Any:
+        with self._lock:  # one task at a time per process: GL contexts and torch models are not thread-safe
+            if self._obj is None:
+                self._obj = self.factory()
+            return getattr(self._obj, method)(*args)
+
+
+def _dask_call(name: str, method: str, args: tuple) -> Any:
+    from distributed import get_worker
+
+    w = get_worker()
+    try:
+        plugin = w.plugins[name]
+    except KeyError:
+        raise RuntimeError(f"worker {w.address} has no plugin {name!r}") from None
+    return plugin.call(method, args)
+
+
+class Pool:
+    """Processes that each hold ``factory()``; see the module notes."""
+
+    def __init__(self, factory: Callable[[], Any], workers: int = 0, scheduler: str | None = None,
+                 threads: int | None = 1, name: str = "meshloc") -> None:
+        if workers < 0:
+            raise MeshlocError(f"workers must be >= 0, got {workers}")
+        self.name = f"{name}-{uuid.uuid4().hex[:12]}"
+        self.hosted = Hosted(self.name, factory, threads)
+        self.client = self.cluster = None
+        if scheduler is None and workers == 0:
+            self.description = "single process"
+            return
+        from distributed import Client, LocalCluster
+
+        if scheduler is not None:
+            try:
+                self.client = Client(scheduler, timeout="20s")
+            except (OSError, TimeoutError) as e:
+                raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
+            self.description = f"Dask scheduler {scheduler}"
+        else:
+            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+            self.description = f"local Dask cluster, {workers} worker processes"
+        try:
+            self.client.register_plugin(self.hosted, name=self.name)
+        except BaseException:
+            self.close()
+            raise
+
+    def map(self, method: str, items: Iterable[tuple]) -> Iterator[tuple[int, Any]]:
+        """``(i, obj.method(*items[i]))`` for every item, in the order they complete."""
+        items = list(items)
+        if self.client is None:
+            for i, args in enumerate(items):
+                yield i, self.hosted.call(method, tuple(args))
+            return
+        from distributed import as_completed
+
+        futures = {self.client.submit(_dask_call, self.name, method, tuple(args), pure=False): i
+                   for i, args in enumerate(items)}
+        try:
+            for fut in as_completed(list(futures)):
+                res = fut.result()  # re-raises a worker's exception here
+                i = futures[fut]
+                fut.release()
+                yield i, res
+        finally:
+            self.client.cancel([f for f in futures if not f.done()])
+
+    def close(self) -> None:
+        if self.client is None:
+            self.hosted.teardown(None)
+            return
+        try:
+            if self.cluster is None:  # a shared cluster: release our objects there
+                try:
+                    self.client.unregister_worker_plugin(self.name)
+                except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
+                    pass
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+                self.cluster = None
+
+    def __enter__(self) -> "Pool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
