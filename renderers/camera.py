@@ -33,6 +33,14 @@ MODELS: dict[str, tuple[str, ...]] = {
 }
 
 
+# Largest camera accepted, checked before anything is allocated for it. 2^14 a side is the
+# largest framebuffer / texture GL implementations give (GL_MAX_TEXTURE_SIZE 16384 on llvmpipe
+# and current GPUs); 2^27 pixels is a 16384x8192 panorama (the largest equirectangular in
+# common use; a 100 Mpx photo fits), whose float64 rays alone take 3 GiB.
+MAX_SIDE = 1 << 14
+MAX_PIXELS = 1 << 27
+
+
 class CameraError(ValueError):
     """An invalid camera definition."""
 
@@ -54,6 +62,9 @@ class CameraModel:
             raise CameraError(f"{self.model} takes {want} parameters, got {len(self.params)}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise CameraError(f"image size must be positive, got {self.width}x{self.height}")
+        if max(int(self.width), int(self.height)) > MAX_SIDE or int(self.width) * int(self.height) > MAX_PIXELS:
+            raise CameraError(f"image size {self.width}x{self.height} is above the limit of {MAX_SIDE} pixels a side "
+                              f"and {MAX_PIXELS // (1 << 20)} Mpx (2^27 pixels) in all")
         if not all(np.isfinite(self.params)):
             raise CameraError(f"camera parameters must be finite, got {self.params}")
         object.__setattr__(self, "width", int(self.width))

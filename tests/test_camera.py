@@ -104,3 +104,14 @@ def test_colmap_string_round_trip_and_errors():
         Camera.from_colmap("PINHOLE 640 480 nan 500 320 240")
     with pytest.raises(CameraError, match="positive"):
         Camera.from_colmap("PINHOLE 0 480 500 500 320 240")
+
+
+def test_size_limit_is_checked_before_any_allocation():
+    from renderers.camera import MAX_PIXELS, MAX_SIDE
+
+    assert (MAX_SIDE, MAX_PIXELS) == (16384, 16384 * 8192)
+    Camera.equirectangular(16384)  # the largest panorama in common use fits
+    Camera.pinhole(11648, 8736, 9000.0)  # so does a 100 Mpx photo
+    for w, h in ((16385, 10), (10, 16385), (16384, 16384), (100000, 100000)):
+        with pytest.raises(CameraError, match=f"{w}x{h} is above the limit of 16384 pixels a side and 128 Mpx"):
+            Camera.pinhole(w, h, 1000.0)

@@ -29,7 +29,7 @@ from meshloc.util.images import read_rgb
 
 import renderers
 
-pytest.importorskip("embreex")  # third-party ray caster; in-repo modules are imported plainly
+import embreex  # noqa: E402,F401  a hard dependency (the ray caster): a missing one fails here
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"

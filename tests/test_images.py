@@ -83,3 +83,29 @@ def test_encode_image_round_trips(tmp_path):
     dec = [cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for b in (lo, hi)]
     err = [np.abs(d.astype(int) - rgb).mean() for d in dec]
     assert err[0] > err[1]
+
+
+@pytest.mark.parametrize("w,h", [(64, 48), (640, 480)])
+def test_truncated_jpeg_is_refused_not_filled_with_grey(tmp_path, w, h):
+    """OpenCV alone returns a truncated JPEG with its missing part grey; read_rgb refuses it."""
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur((rng.random((h, w, 3)) * 255).astype(np.uint8), (0, 0), 2)
+    full = encode_image(img, ".jpg", 90)
+    (tmp_path / "full.jpg").write_bytes(full)
+    ref = cv2.cvtColor(cv2.imread(str(tmp_path / "full.jpg")), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(read_rgb(tmp_path / "full.jpg"), ref)  # same decoder, same pixels
+    sos = full.index(b"\xff\xda")  # start of the entropy-coded scan
+    for cut in ((sos + len(full)) // 2, len(full) - 2):  # mid-scan, and only the end-of-image marker gone
+        (tmp_path / "cut.jpg").write_bytes(full[:cut])
+        with pytest.raises(InputError, match=r"cut\.jpg: image is truncated"):
+            read_rgb(tmp_path / "cut.jpg")
+    (tmp_path / "cut.jpg").write_bytes(full[: sos // 2])  # inside the headers
+    with pytest.raises(InputError, match=r"cut\.jpg: image is truncated"):
+        read_rgb(tmp_path / "cut.jpg")
+    (tmp_path / "bad.jpg").write_bytes(b"\xff\xd8" + bytes(range(256)) * 4)  # a JPEG start, then noise
+    with pytest.raises(InputError, match=r"bad\.jpg: image is damaged or truncated: it does not decode"):
+        read_rgb(tmp_path / "bad.jpg")
+    png = encode_image(img, ".png")
+    (tmp_path / "cut.png").write_bytes(png[: len(png) // 2])
+    with pytest.raises(InputError, match=r"cut\.png: cannot read image"):
+        read_rgb(tmp_path / "cut.png")

@@ -82,3 +82,27 @@ def test_hashes(tmp_path):
     text = '{"a":{"x":"%s","y":true},"b":[1,2.5,null]}' % tmp_path
     assert canonical_hash(obj) == hashlib.sha256(text.encode()).hexdigest()
     assert canonical_hash({"a": 1, "b": 2}) == canonical_hash({"b": 2, "a": 1})
+
+
+# ---------------------------------------------------------------------------- paths confined to a folder
+def test_resolve_inside(tmp_path):
+    from meshloc.errors import InputError
+    from meshloc.util.paths import resolve_inside
+
+    root = tmp_path / "ds"
+    (root / "mesh").mkdir(parents=True)
+    (tmp_path / "out.png").write_bytes(b"x")
+    assert resolve_inside(root, "mesh/a.ply", "mesh file") == root / "mesh" / "a.ply"
+    assert resolve_inside(root, "mesh/../b.ply", "mesh file") == root / "mesh/../b.ply"  # stays inside: kept as written
+    assert resolve_inside(root, "../t.png", "texture", base=root / "mesh") == root / "mesh" / "../t.png"
+    for rel, problem in (("../out.png", "resolves outside"), ("mesh/../../out.png", "resolves outside"),
+                         (str(tmp_path / "out.png"), "is an absolute path"), ("C:\\data\\x.png", "is an absolute path"),
+                         ("\\\\server\\share\\x.png", "is an absolute path")):
+        with pytest.raises(InputError, match=f"^{root / 'dataset.json'}:3: texture .* {problem}"):
+            resolve_inside(root, rel, "texture", source=root / "dataset.json", line=3)
+        assert resolve_inside(root, rel, "texture", allow_outside=True) == root / rel  # the user's explicit consent
+    os.symlink(tmp_path / "out.png", root / "link.png")
+    with pytest.raises(InputError, match=r"resolves outside .*\(through a symlink\)"):
+        resolve_inside(root, "link.png", "image")
+    os.symlink(root / "mesh", root / "inner")  # a link that stays inside is fine
+    assert resolve_inside(root, "inner/a.ply", "mesh file") == root / "inner" / "a.ply"

@@ -183,7 +183,7 @@ def test_clip_planes_enclose_visible_box_points(sa):
 
 
 def test_face_id_colour_code_roundtrip():
-    pyr = pytest.importorskip("renderers.pyrender_backend")
+    import renderers.pyrender_backend as pyr  # in-repo, over a hard dependency: imported, never skipped
     ids = np.array([0, 1, 254, 255, 256, 65535, 65536, 2**24 - 2])
     assert np.array_equal(pyr.decode_ids(pyr.encode_ids(ids)), ids)
     assert pyr.decode_ids(np.zeros((1, 3), np.uint8))[0] == -1

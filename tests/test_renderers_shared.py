@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-cv2 = pytest.importorskip("cv2")
+import cv2  # noqa: E402  a hard dependency
 
 import renderers  # noqa: E402
 from meshloc.geometry.camera import Camera  # noqa: E402

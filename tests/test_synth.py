@@ -71,6 +71,9 @@ def test_reuse_refuse_and_overwrite(tmp_path):
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "wrote" in r.output
+    marker = json.loads((out / ".meshloc-synth.json").read_text())  # what lets --overwrite touch the folder
+    assert marker["params"]["seed"] == 2 and marker["generator_version"]
+    assert marker["digest"] == json.loads((out / "meta" / "params.json").read_text())["digest"]
     stamp = (out / "gt_poses.txt").stat().st_mtime_ns
     r = runner.invoke(app, args)  # same parameters: reused, nothing rewritten
     assert r.exit_code == 0 and "reusing" in r.output
@@ -86,6 +89,7 @@ def test_reuse_refuse_and_overwrite(tmp_path):
                                                 ground_ppm=3.5), overwrite=True)
     assert not res.reused and len((out / "queries.txt").read_text().splitlines()) == 3
     assert (out / "unrelated.txt").read_text() == "keep me"  # overwrite removes only what it writes
+    assert json.loads((out / ".meshloc-synth.json").read_text())["params"]["n_queries"] == 3
     assert json.loads((out / "meta" / "params.json").read_text())["params"]["n_queries"] == 3
     assert p.digest() != CityParams(seed=2, size=1, n_queries=3).digest()
 

@@ -56,27 +56,8 @@ def _embree_caster(scene):
     return RayCaster(scene)
 
 
-def _have_embree() -> bool:
-    try:
-        import embreex  # noqa: F401
-        import renderers.embree_backend  # noqa: F401
-    except Exception:
-        return False
-    return True
-
-
-def _have_rtree() -> bool:
-    try:
-        import rtree  # noqa: F401  trimesh's intersector needs it; a dev dependency, not a runtime one
-    except ImportError:
-        return False
-    return True
-
-
-CASTERS = [pytest.param(TrimeshCaster, id="trimesh",
-                        marks=pytest.mark.skipif(not _have_rtree(), reason="rtree not installed (pip install -e .[dev])")),
-           pytest.param(_embree_caster, id="embree",
-                        marks=pytest.mark.skipif(not _have_embree(), reason="embree backend not available"))]
+CASTERS = [pytest.param(TrimeshCaster, id="trimesh"),  # rtree: a dev dependency `make setup` installs
+           pytest.param(_embree_caster, id="embree")]
 
 
 def _scene(*meshes: trimesh.Trimesh) -> MeshScene:

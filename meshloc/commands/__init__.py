@@ -21,6 +21,16 @@ F = TypeVar("F", bound=Callable)
 
 USER_ERROR_EXIT = 2
 
+# Flags shared by the commands that read datasets / load descriptors (typer reuses Option objects).
+ALLOW_OUTSIDE_PATHS = typer.Option(
+    False, "--allow-outside-paths",
+    help="Let paths the input names (dataset.json mesh/roads, glTF URIs, MTL textures, ZInD image paths, "
+         "symlinked images) lead outside its folder; refused otherwise.")
+ALLOW_NETWORK = typer.Option(
+    None, "--allow-network", metavar="OWNER/NAME@COMMIT",
+    help="Let a learned descriptor load its weights with torch.hub from this repository, pinned to a full "
+         "commit hash (runs that repository's code). Never read from a map or settings file.")
+
 
 def fail(message: str) -> typer.Exit:
     """Print ``error: message`` on stderr; ``raise fail(...)`` ends the command with exit code 2."""

@@ -13,7 +13,7 @@ from typing import Optional
 
 import typer
 
-from meshloc.commands import user_errors
+from meshloc.commands import ALLOW_OUTSIDE_PATHS, user_errors
 
 DEFAULT_STRATEGIES = "gfr,gfr-lfr,snn-lfr,gfr-snnr-lfr"  # == meshloc.evaluation.ablation.DEFAULT_STRATEGIES (tested)
 
@@ -68,6 +68,7 @@ def register(app: typer.Typer) -> None:
                                                                "for checking)."),
         no_report: bool = typer.Option(False, "--no-report", help="Skip report.html."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+        allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
     ) -> None:
         """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table."""
         from meshloc.commands.localize import preset_config
@@ -83,7 +84,7 @@ def register(app: typer.Typer) -> None:
                             thresholds=tuple(parse_thresholds(thresholds)), base=base, cache=not no_cache)
         command = "meshloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
         res = run_ablation(map_dir, dataset, out, spec, progress=not quiet, report=not no_report,
-                           log=typer.echo, command=command)
+                           log=typer.echo, command=command, allow_outside_paths=allow_outside_paths)
         typer.echo("")
         typer.echo(res.table.to_markdown())
         files = ", ".join(str(out / f) for f in ("table.md", "table.csv", "table.json"))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from meshloc.commands import USER_ERROR_EXIT, user_errors
+from meshloc.commands import ALLOW_OUTSIDE_PATHS, USER_ERROR_EXIT, user_errors
 
 dataset_app = typer.Typer(help="Inspect dataset folders (DATASET.md layout).", no_args_is_help=True)
 
@@ -26,7 +26,8 @@ def mesh_stats(ds) -> list[MeshStats]:
 
     out = []
     for p in ds.mesh_paths:
-        scene = mesh_io.load_scene([p], origin=ds.info.origin_array, crs=ds.info.crs)
+        scene = mesh_io.load_scene([p], origin=ds.info.origin_array, crs=ds.info.crs, root=ds.root,
+                                   allow_outside_paths=ds.allow_outside_paths)
         out.append(MeshStats(p, scene.n_faces, scene.bounds))
     return out
 
@@ -82,13 +83,39 @@ def summary_lines(ds, meshes: list[MeshStats]) -> list[str]:
     return lines
 
 
+def roads_problem(ds) -> str | None:
+    """roads.osm parsed as a build would parse it (projected into the map's frame when it has a CRS)."""
+    from meshloc.errors import MeshlocError
+    from meshloc.mapping.roads import load_roads, read_osm
+
+    p = ds.roads_path
+    if p is None or not p.is_file():
+        return None  # a missing file is one of validate()'s problems
+    try:
+        if ds.info.georeferenced:
+            load_roads(p, ds.info.crs, ds.info.origin_array)
+        else:
+            read_osm(p)
+    except MeshlocError as e:
+        return str(e)
+    return None
+
+
 @user_errors
-def check(directory: Path = typer.Argument(..., help="The dataset folder.", show_default=False)) -> None:
-    """Validate a dataset folder and print a summary (exit code 2 with one-line errors if invalid)."""
+def check(directory: Path = typer.Argument(..., help="The dataset folder.", show_default=False),
+          allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS) -> None:
+    """Validate a dataset folder and print a summary (exit code 2 with one-line errors if invalid).
+
+    Every query image is decoded in full (a truncated one is an error), roads.osm is parsed,
+    and every path the folder names must stay inside it unless --allow-outside-paths.
+    """
     from meshloc.datasets import Dataset
 
-    ds = Dataset.load(directory)
+    ds = Dataset.load(directory, allow_outside_paths=allow_outside_paths)
     problems = ds.validate()
+    roads = roads_problem(ds)
+    if roads:
+        problems.append(roads)
     if problems:
         for p in problems:
             typer.echo(f"error: {p}", err=True)

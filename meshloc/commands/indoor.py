@@ -10,7 +10,7 @@ from typing import Literal, Optional
 
 import typer
 
-from meshloc.commands import user_errors
+from meshloc.commands import ALLOW_OUTSIDE_PATHS, user_errors
 
 indoor_app = typer.Typer(help="Indoor maps: floor plans to labelled meshes and panorama datasets.",
                          no_args_is_help=True)
@@ -26,13 +26,16 @@ def zind(
     floor: Optional[list[str]] = typer.Option(None, "--floor", help="Only this floor, e.g. floor_01 (repeatable)."),
     layout: Layout = typer.Option("layout_complete", "--layout",
                                help="Room geometry: layout_complete (partial rooms merged) or layout_raw."),
-    symlink: bool = typer.Option(False, "--symlink", help="Symlink the panoramas into queries/ instead of copying."),
+    symlink: bool = typer.Option(False, "--symlink", help="Symlink the panoramas into queries/ instead of copying "
+                                                          "(the links lead outside the dataset, so it then loads "
+                                                          "only with --allow-outside-paths)."),
     closed: bool = typer.Option(False, "--closed",
                                 help="Keep interior doors/openings closed labelled rectangles (watertight rooms) "
                                      "instead of holes one can see through."),
     camera_height: Optional[float] = typer.Option(
         None, "--assume-camera-height", min=0.1,
         help="Camera height in metres, for floors whose scale_meters_per_coordinate is null."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Extrude a ZInD floor plan into a labelled room mesh and write a DATASET.md folder per floor.
 
@@ -40,7 +43,8 @@ def zind(
     """
     from meshloc.datasets.zind import load_zind_tour, write_zind_dataset
 
-    floors = load_zind_tour(tour_dir, floors=floor or None, layout=layout, assume_camera_height_m=camera_height)
+    floors = load_zind_tour(tour_dir, floors=floor or None, layout=layout, assume_camera_height_m=camera_height,
+                            allow_outside_paths=allow_outside_paths)
     for f in floors:
         dst = out if len(floors) == 1 else out / f.floor_id
         scene = write_zind_dataset(f, dst, symlink=symlink, passages=not closed)
@@ -74,6 +78,7 @@ def build(
                                 help="labels: label colours; colorize: texture from the tour's panoramas."),
     exclude: Optional[list[str]] = typer.Option(None, "--exclude", help="Panorama names not used for texturing."),
     keep_panoramas: bool = typer.Option(False, "--keep-panoramas", help="Also write the rendered panoramas."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Render the indoor panorama database of a ZInD floor (grid inside the rooms) and write it."""
     from meshloc.datasets.zind import load_zind_tour, main_floor
@@ -82,7 +87,8 @@ def build(
     from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses
     from meshloc.util.images import read_rgb
 
-    f = main_floor(load_zind_tour(tour_dir, floors=[floor] if floor else None), floor)
+    f = main_floor(load_zind_tour(tour_dir, floors=[floor] if floor else None,
+                                  allow_outside_paths=allow_outside_paths), floor)
     cfg = DatabaseConfig(spacing=spacing, margin=margin, ring=_ring_spec(width, None, bands, features),
                          height=camera_height_from_poses([p.pose for p in f.panos]), keep_panoramas=keep_panoramas)
     scene = f.scene
@@ -128,6 +134,7 @@ def eval_cmd(
                                                                   "[preset: colorize]"),
     floor: Optional[str] = typer.Option(None, "--floor", help="Floor id (default: the floor with most panoramas)."),
     max_queries: Optional[int] = typer.Option(None, "--max-queries", min=1, help="At most this many queries per fold (smoke runs)."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Fold protocol on a ZInD tour: texture from the other folds, build the database, localize crops.
 
@@ -155,9 +162,11 @@ def eval_cmd(
     if cfg.queries == "panoramas":  # the tour's real panoramas as queries: the panoramic pipeline
         from meshloc.evaluation.panoramas import run_panorama_eval
 
-        report = run_panorama_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
+        report = run_panorama_eval(zind, out, cfg, floor_id=floor, log=typer.echo,
+                                   allow_outside_paths=allow_outside_paths)
     else:
-        report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo)
+        report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo,
+                                 allow_outside_paths=allow_outside_paths)
     typer.echo((out / REPORT_MD).read_text())
     typer.echo(f"{report['n_queries']} queries in {report['wall_s']:.0f} s -> {out}")
 

@@ -14,7 +14,7 @@ from typing import Literal, Optional, get_args
 
 import typer
 
-from meshloc.commands import user_errors
+from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, user_errors
 
 # Spelled out so that `meshloc --help` imports nothing heavy; tests/test_localize.py checks
 # that they equal meshloc.localization.strategies.STRATEGIES and meshloc.geometry.pnp.SOLVERS.
@@ -34,17 +34,19 @@ def parse_names(text: str | None) -> list[str] | None:
 
 
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
-                 progress: bool = True) -> str:
+                 progress: bool = True, allow_outside_paths: bool = False, allow_network: str | None = None) -> str:
     """Localize, write the results folder, return the summary text."""
     from meshloc.evaluation.viz import match_image_writer
     from meshloc.localization.localizer import Localizer
     from meshloc.localization.run import localize_dataset
 
     t0 = time.perf_counter()
-    with Localizer.from_map(map_dir, config) as loc:
+    with Localizer.from_map(map_dir, config, allow_network=allow_network,
+                            allow_outside_paths=allow_outside_paths) as loc:
         t_load = time.perf_counter() - t0
         results = localize_dataset(loc, dataset, out, progress=progress, names=names,
-                                   on_query=match_image_writer(out) if viz else None)
+                                   on_query=match_image_writer(out) if viz else None,
+                                   allow_outside_paths=allow_outside_paths)
     n_ok = sum(r.status == "ok" for r in results)
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
     lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}); "
@@ -121,6 +123,8 @@ def register(app: typer.Typer) -> None:
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                               help="Torch threads (1 is fastest when the cores are shared)."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+        allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
+        allow_network: Optional[str] = ALLOW_NETWORK,
     ) -> None:
         """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
         config = preset_config(preset, {
@@ -130,4 +134,5 @@ def register(app: typer.Typer) -> None:
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
             "refine.gravity_tol_deg": gravity_tol,
         })
-        typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet))
+        typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
+                                allow_outside_paths=allow_outside_paths, allow_network=allow_network))

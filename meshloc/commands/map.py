@@ -11,7 +11,7 @@ from typing import Literal, Optional
 
 import typer
 
-from meshloc.commands import user_errors
+from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, user_errors
 from meshloc.commands.render import Backend
 
 map_app = typer.Typer(help="Build localization maps: viewpoints, renders, global descriptors, index.",
@@ -76,6 +76,7 @@ def plan_cmd(
     yaws: Optional[int] = _YAWS, height: Optional[float] = _HEIGHT, pitch: Optional[float] = _PITCH,
     sampler: Optional[Sampler] = _SAMPLER, grid_spacing: Optional[float] = _GRID,
     road_preset: Optional[RoadPreset] = _PRESET, max_views: Optional[int] = _MAXV,
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Print how many views a build would render (and the dropped points) and plot them."""
     from meshloc.mapping import plan_map
@@ -83,7 +84,7 @@ def plan_cmd(
     cfg = _config(preset, spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler,
                   grid_spacing=grid_spacing, roads=None if roads is None else str(roads), road_preset=road_preset,
                   max_views=max_views)
-    plan = plan_map(dataset, cfg)
+    plan = plan_map(dataset, cfg, allow_outside_paths=allow_outside_paths)
     typer.echo(f"sampler  {plan.sampler}")
     if plan.network is not None:
         typer.echo(f"roads    {len(plan.network)} segments, {plan.network.total_length_m:.0f} m (preset {road_preset})")
@@ -134,6 +135,8 @@ def build_cmd(
     resume: bool = typer.Option(False, "--resume", help="Continue an unfinished build with the same settings."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the map (or unfinished build) in --out."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
+    allow_network: Optional[str] = ALLOW_NETWORK,
 ) -> None:
     """Build a map folder: viewpoints, renders, global descriptors, FAISS index, manifest."""
     from meshloc.mapping import build_map
@@ -160,17 +163,24 @@ def build_cmd(
     if panorama:
         cfg = cfg.panoramic(width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,
-                  log=lambda msg: typer.echo(msg, err=True))
+                  log=lambda msg: typer.echo(msg, err=True), allow_outside_paths=allow_outside_paths,
+                  allow_network=allow_network)
     typer.echo(m.summary())
 
 
 @map_app.command("info")
 @user_errors
 def info_cmd(map_dir: Path = typer.Argument(..., help="Map folder.")) -> None:
-    """Print the manifest summary of a map: counts, dropped points, descriptor, index, build time, bbox."""
-    from meshloc.mapping import manifest_summary, read_manifest
+    """Print the manifest summary of a map: counts, dropped points, descriptor, index, build time, bbox.
 
-    typer.echo(manifest_summary(read_manifest(map_dir), map_dir))
+    A map whose files are missing or not the sizes its manifest records is reported as damaged
+    (exit code 2, naming the file); hashes are not checked.
+    """
+    from meshloc.mapping import check_map_files, manifest_summary, read_manifest
+
+    m = read_manifest(map_dir)
+    check_map_files(map_dir, m)
+    typer.echo(manifest_summary(m, map_dir))
 
 
 def register(app: typer.Typer) -> None:

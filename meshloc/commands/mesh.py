@@ -10,7 +10,7 @@ from typing import Literal, Optional
 
 import typer
 
-from meshloc.commands import fail, user_errors
+from meshloc.commands import ALLOW_OUTSIDE_PATHS, fail, user_errors
 
 mesh_app = typer.Typer(help="Mesh operations: colour a mesh from posed images.", no_args_is_help=True)
 
@@ -68,6 +68,7 @@ def colorize_cmd(
     uncovered: Uncovered = typer.Option("original", "--uncovered",
                                         help="Surface no image sees: keep the mesh's colour, or paint it grey."),
     stats_json: Optional[Path] = typer.Option(None, "--stats", help="Also write the statistics as JSON."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Colour a mesh from the posed images of a dataset folder (visibility by ray-cast depth test).
 
@@ -91,7 +92,7 @@ def colorize_cmd(
     from meshloc.datasets import Dataset
     from meshloc.util.images import read_rgb
 
-    ds = Dataset.load(images)
+    ds = Dataset.load(images, allow_outside_paths=allow_outside_paths)
     names = set()
     for item in exclude or []:
         names.update(_split_names(item))
@@ -111,9 +112,10 @@ def colorize_cmd(
         raise fail(f"{images}: no query has a ground-truth pose in gt_poses.txt")
 
     if mesh:
-        scene = mesh_io.load_scene(list(mesh), origin=ds.info.origin_array, crs=ds.info.crs)
+        scene = mesh_io.load_scene(list(mesh), origin=ds.info.origin_array, crs=ds.info.crs,
+                                   allow_outside_paths=allow_outside_paths)
     else:
-        scene = mesh_io.load_dataset_scene(images)
+        scene = mesh_io.load_dataset_scene(images, allow_outside_paths=allow_outside_paths)
 
     def source(q):
         if image_width is None or image_width == q.camera.width:

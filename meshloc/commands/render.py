@@ -12,7 +12,7 @@ from typing import Literal, Optional, get_args
 
 import typer
 
-from meshloc.commands import fail, user_errors
+from meshloc.commands import ALLOW_OUTSIDE_PATHS, fail, user_errors
 
 # Kept in step with renderers.BACKENDS / renderers.LIGHTING_MODES (checked by tests/test_cli.py);
 # spelled out here so that `meshloc --help` does not import the renderers.
@@ -23,13 +23,13 @@ LIGHTING_NAMES = get_args(Lighting)
 
 
 def parse_camera(text: str):
-    """``"MODEL width height params..."`` -> Camera, or a usage error."""
+    """``"MODEL width height params..."`` -> Camera, or one ``error: --camera: ...`` line (exit 2)."""
     from meshloc.geometry.camera import Camera, CameraError
 
     try:
         return Camera.from_colmap(text)
     except CameraError as e:
-        raise typer.BadParameter(str(e), param_hint="--camera") from None
+        raise fail(f"--camera: {e}") from None
 
 
 def parse_pose_option(text: str):
@@ -91,6 +91,7 @@ def render(
                                '--pose (default 0; files in CRS coordinates get their rounded centre).'),
     width: Optional[int] = typer.Option(None, "--width", min=1,
                                         help="Render at this width (same field of view)."),
+    allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Render RGB, metric z-depth and the hit mask of one view and print the render time.
 
@@ -112,7 +113,7 @@ def render(
     if dataset is not None:
         from meshloc.datasets import Dataset
 
-        ds = Dataset.load(dataset)
+        ds = Dataset.load(dataset, allow_outside_paths=allow_outside_paths)
         if query is not None:
             try:
                 q = ds.query(query)
@@ -131,15 +132,21 @@ def render(
     from meshloc.meshes import io as mesh_io
 
     if dataset is not None:
-        scene = mesh_io.load_dataset_scene(dataset)
+        scene = mesh_io.load_dataset_scene(dataset, allow_outside_paths=allow_outside_paths)
     else:
         # an explicit origin means "the file is in those coordinates": always subtract it
-        scene = mesh_io.load_scene([Path(m) for m in mesh], origin=org, shift_from_crs=org is not None)
+        scene = mesh_io.load_scene([Path(m) for m in mesh], origin=org, shift_from_crs=org is not None,
+                                   allow_outside_paths=allow_outside_paths)
         if org is None and scene.origin.any():  # auto-shifted CRS coordinates: say what --pose refers to
             typer.echo("local frame origin " + " ".join(f"{v:.3f}" for v in scene.origin)
                        + " (--pose is relative to it)")
     if width is not None:
-        cam = cam.scaled(width)
+        from meshloc.geometry.camera import CameraError
+
+        try:
+            cam = cam.scaled(width)
+        except CameraError as e:
+            raise fail(f"--width {width}: {e}") from None
     t_load = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -6,7 +6,13 @@
 
 Parsing is strict: a file that does not say exactly what DATASET.md allows is refused with
 the file and line of the first problem, never silently repaired. :meth:`Dataset.validate`
-adds the checks that need more than the text files (mesh files present, image sizes).
+adds the checks that need more than the text files (mesh files present, every image decoded
+in full and of the size queries.txt says).
+
+Every path the folder names (dataset.json ``mesh`` and ``roads``, the query images) must
+resolve inside it, symlinks followed (:func:`meshloc.util.paths.resolve_inside`), unless
+``allow_outside_paths`` (``--allow-outside-paths``) is given.
+
 priors.csv has its own module, :mod:`meshloc.datasets.priors`; pose files and the parsing
 helpers every reader shares are in :mod:`meshloc.datasets.poses`.
 """
@@ -29,6 +35,7 @@ from meshloc.geometry.camera import MODELS, Camera, CameraError
 from meshloc.errors import InputError
 from meshloc.geometry.geo import GeoError, GeoFrame
 from meshloc.util.files import atomic_path, write_json_atomic, write_text_atomic
+from meshloc.util.paths import resolve_inside
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.poses import check_name, data_lines, parse_int, parse_number, read_poses, write_poses
 from meshloc.datasets.priors import Prior, priors_csv, read_priors_csv
@@ -151,6 +158,7 @@ class Dataset:
     queries: list[Query]
     gt: dict[str, Pose] = field(default_factory=dict)
     priors: dict[str, Prior] = field(default_factory=dict)
+    allow_outside_paths: bool = False
 
     @property
     def names(self) -> list[str]:
@@ -164,11 +172,15 @@ class Dataset:
 
     @property
     def mesh_paths(self) -> list[Path]:
-        return [self.root / m for m in self.info.mesh]
+        return [resolve_inside(self.root, m, "mesh file", self.allow_outside_paths, self.root / DATASET_JSON)
+                for m in self.info.mesh]
 
     @property
     def roads_path(self) -> Path | None:
-        return None if self.info.roads is None else self.root / self.info.roads
+        if self.info.roads is None:
+            return None
+        return resolve_inside(self.root, self.info.roads, "roads file", self.allow_outside_paths,
+                              self.root / DATASET_JSON)
 
     @cached_property
     def frame(self) -> GeoFrame:
@@ -177,25 +189,33 @@ class Dataset:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, root: str | Path, require_images: bool = True) -> "Dataset":
+    def load(cls, root: str | Path, require_images: bool = True, allow_outside_paths: bool = False) -> "Dataset":
         """``require_images=False`` accepts queries whose image is missing (the localizer then
-        reports that query as a no_fix and goes on with the others)."""
+        reports that query as a no_fix and goes on with the others). ``allow_outside_paths``
+        lets mesh, roads and image paths lead outside ``root`` (refused otherwise)."""
         root = Path(root)
         if not root.is_dir():
             raise InputError(root, "dataset folder not found")
         info = read_info(root / DATASET_JSON)
-        queries = read_queries(root / QUERIES_TXT, root / QUERIES_DIR, require_images=require_images)
+        queries = read_queries(root / QUERIES_TXT, root / QUERIES_DIR, require_images=require_images,
+                               allow_outside_paths=allow_outside_paths)
         names = {q.name for q in queries}
         gt_path = root / GT_POSES_TXT
         gt = read_poses(gt_path, names) if gt_path.exists() else {}
         pr_path = root / PRIORS_CSV
         priors = read_priors(pr_path, info, names) if pr_path.exists() else {}
-        return cls(root, info, queries, gt, priors)
+        ds = cls(root, info, queries, gt, priors, allow_outside_paths)
+        _ = ds.mesh_paths, ds.roads_path  # refuse an escaping mesh or roads path now, not at first use
+        return ds
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> list[str]:
-        """Problems that the text files alone do not show, one line each (empty when valid)."""
-        from meshloc.util.images import image_size
+        """Problems that the text files alone do not show, one line each (empty when valid).
+
+        Every query image is decoded in full (:func:`~meshloc.util.images.read_rgb` refuses a
+        truncated one), not only its header read: a half-written JPEG has a valid header.
+        """
+        from meshloc.util.images import read_rgb
         from meshloc.meshes.io import MESH_EXTENSIONS, mesh_files
 
         problems: list[str] = []
@@ -215,10 +235,11 @@ class Dataset:
             problems.append(f"{self.root / DATASET_JSON}: roads file {self.roads_path} not found")
         for q in self.queries:
             try:
-                size = image_size(q.image_path)  # header only; the stored layout, as read_rgb reads it
+                h, w = read_rgb(q.image_path).shape[:2]  # the stored layout, as the localizer reads it
             except InputError as e:
                 problems.append(str(e))
                 continue
+            size = (w, h)
             if size != q.camera.size:
                 problems.append(f"{q.image_path}: image is {size[0]}x{size[1]} but queries.txt says "
                                 f"{q.camera.width}x{q.camera.height}")
@@ -241,8 +262,10 @@ def read_info(path: str | Path) -> DatasetInfo:
     return DatasetInfo.from_json(obj, path, text)
 
 
-def read_queries(path: str | Path, image_dir: str | Path | None = None, require_images: bool = True) -> list[Query]:
-    """Parse queries.txt; every image must exist in ``image_dir`` unless ``require_images`` is False."""
+def read_queries(path: str | Path, image_dir: str | Path | None = None, require_images: bool = True,
+                 allow_outside_paths: bool = False) -> list[Query]:
+    """Parse queries.txt; every image must exist in ``image_dir`` unless ``require_images`` is False,
+    and resolve inside the dataset folder (``path``'s) unless ``allow_outside_paths``."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "not found (every dataset folder needs a queries.txt)")
@@ -268,7 +291,13 @@ def read_queries(path: str | Path, image_dir: str | Path | None = None, require_
             camera = Camera(model, w, h, params)
         except CameraError as e:
             raise InputError(path, str(e), lineno) from None
+        if camera.is_panorama and w != 2 * h:
+            raise InputError(path, f"EQUIRECTANGULAR covers 360x180 degrees, so width must be twice the height; "
+                                   f"got {w}x{h}", lineno)
         image = image_dir / name
+        if not allow_outside_paths:  # the name has no '..' (check_name); a symlink may still lead out
+            rel = image.relative_to(path.parent) if image.is_relative_to(path.parent) else image
+            resolve_inside(path.parent, rel, "query image", source=path, line=lineno)
         if require_images and not image.is_file():
             raise InputError(path, f"query image {name!r} not found in {image_dir}", lineno)
         seen[name] = lineno

@@ -46,6 +46,7 @@ from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import SEMANTIC_LABELS, MeshScene
+from meshloc.util.paths import resolve_inside
 from meshloc.meshes.floorplan import (
     DOOR, LABEL_COLORS, OPENING, WALL_OBJECT_KINDS, WINDOW, Room, WallObject, ccw_polygon, floorplan_scene,
 )
@@ -136,13 +137,15 @@ def main_floor(floors: list[ZindFloor], floor_id: str | None = None) -> ZindFloo
 
 def load_zind_tour(tour_dir: str | Path, floors: list[str] | None = None,
                    layout: str = "layout_complete",
-                   assume_camera_height_m: float | None = None) -> list[ZindFloor]:
+                   assume_camera_height_m: float | None = None,
+                   allow_outside_paths: bool = False) -> list[ZindFloor]:
     """Parse ``zind_data.json`` of a tour folder into one :class:`ZindFloor` per floor.
 
     ``layout`` picks the room geometry (``layout_complete``: partial rooms merged, the same
     polygon for every pano of a room; ``layout_raw``: as annotated per partial room). A floor
     whose ``scale_meters_per_coordinate`` is null is refused unless
-    ``assume_camera_height_m`` gives the metric scale (camera height in metres).
+    ``assume_camera_height_m`` gives the metric scale (camera height in metres). Every
+    ``image_path`` must resolve inside ``tour_dir`` unless ``allow_outside_paths``.
     """
     tour_dir = Path(tour_dir)
     path = tour_dir / ZIND_JSON
@@ -162,7 +165,7 @@ def load_zind_tour(tour_dir: str | Path, floors: list[str] | None = None,
         if floor_id not in merger:
             raise InputError(path, f"no floor {floor_id!r} in merger (floors: {', '.join(merger)})")
         out.append(_load_floor(tour_dir, path, floor_id, merger[floor_id], scales.get(floor_id),
-                               layout, assume_camera_height_m))
+                               layout, assume_camera_height_m, allow_outside_paths))
     return out
 
 
@@ -178,7 +181,7 @@ def _panos(floor_data: dict) -> list[tuple[str, str, str, dict]]:
 
 
 def _load_floor(tour_dir: Path, path: Path, floor_id: str, floor_data: dict, mpc: float | None,
-                layout: str, assume_camera_height_m: float | None) -> ZindFloor:
+                layout: str, assume_camera_height_m: float | None, allow_outside_paths: bool = False) -> ZindFloor:
     panos = _panos(floor_data)
     if not panos:
         raise InputError(path, f"merger.{floor_id}: no panoramas")
@@ -217,7 +220,11 @@ def _load_floor(tour_dir: Path, path: Path, floor_id: str, floor_data: dict, mpc
         tr = p["floor_plan_transformation"]
         xy = global_to_world(local_to_global([[0.0, 0.0]], tr), mpc)[0]
         h = float(p["camera_height"]) * float(tr["scale"]) * mpc
-        img = tour_dir / p["image_path"]
+        if not isinstance(p["image_path"], str) or not p["image_path"].strip():
+            raise InputError(path, f"merger.{floor_id}.{cr}.{pr}.{pn}.image_path: expected a file path, "
+                                   f"got {p['image_path']!r}")
+        img = resolve_inside(tour_dir, p["image_path"], f"merger.{floor_id}.{cr}.{pr}.{pn}.image_path",
+                             allow_outside_paths, source=path)
         out_panos.append(ZindPano(
             name=Path(p["image_path"]).name, image_path=img, room_id=cr, partial_room_id=pr,
             pano_id=pn, label=str(p.get("label", "")), is_primary=bool(p.get("is_primary", False)),
@@ -303,7 +310,9 @@ def write_zind_dataset(floor: ZindFloor, out: Path, symlink: bool = False, passa
 
     Writes mesh/<floor>.ply (per-face ``label`` and colours; the one listed in dataset.json),
     mesh/<floor>.glb (one node per label), queries/ (the panoramas, copied or symlinked),
-    queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png.
+    queries.txt (EQUIRECTANGULAR), gt_poses.txt and topdown.png. Symlinked panoramas point
+    outside the dataset folder, so that dataset loads only with ``--allow-outside-paths``
+    (:mod:`meshloc.util.paths`: a link is followed before the check).
     """
     from meshloc.datasets.dataset import DatasetInfo, Query, write_dataset
     from meshloc.meshes.io import save_scene

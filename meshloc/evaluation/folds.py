@@ -92,12 +92,14 @@ def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str]
     return tex, f"colorize(texture, {config.texel_size_m} m texels, other folds' panoramas)", stats.summary()
 
 
-def load_floor(tour_dir: str | Path, floor_id: str | None = None):
-    """(floor, images by panorama name) of a ZInD tour: ``floor_id`` or the floor with most panoramas."""
+def load_floor(tour_dir: str | Path, floor_id: str | None = None, allow_outside_paths: bool = False):
+    """(floor, images by panorama name) of a ZInD tour: ``floor_id`` or the floor with most panoramas;
+    image paths confined to the tour folder unless ``allow_outside_paths``."""
     from meshloc.datasets.zind import load_zind_tour, main_floor
     from meshloc.util.images import read_rgb
 
-    floor = main_floor(load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None), floor_id)
+    floor = main_floor(load_zind_tour(tour_dir, floors=[floor_id] if floor_id else None,
+                                      allow_outside_paths=allow_outside_paths), floor_id)
     return floor, {p.name: read_rgb(p.image_path) for p in floor.panos}
 
 

@@ -331,12 +331,13 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
 
 
 def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: IndoorEvalConfig = IndoorEvalConfig(), *,
-                    floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
+                    floor_id: str | None = None, log: Callable[[str], None] = print,
+                    allow_outside_paths: bool = False) -> dict:
     """The crop protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
     import renderers
 
     t_start = time.perf_counter()
-    floor, images = load_floor(tour_dir, floor_id)
+    floor, images = load_floor(tour_dir, floor_id, allow_outside_paths)
     by_name = {p.name: p for p in floor.panos}
     height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
     db_cfg = replace(config.database, height=height)

@@ -165,10 +165,11 @@ def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig) -> di
 
 
 def run_panorama_eval(tour_dir: str | Path, out: str | Path, config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
-                      *, floor_id: str | None = None, log: Callable[[str], None] = print) -> dict:
+                      *, floor_id: str | None = None, log: Callable[[str], None] = print,
+                      allow_outside_paths: bool = False) -> dict:
     """``meshloc indoor eval --queries panoramas``: report.json / report.md / per_query.csv in ``out``."""
     t_start = time.perf_counter()
-    floor, images = load_floor(tour_dir, floor_id)
+    floor, images = load_floor(tour_dir, floor_id, allow_outside_paths)
     records, fold_info, notes = evaluate_folds(floor, images, config, pcfg, log)
     cfg = config.to_json()
     cfg["queries"] = "panoramas"

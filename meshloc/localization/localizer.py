@@ -119,9 +119,12 @@ class Localizer:
         self._owns_renderer = owns_renderer
 
     @classmethod
-    def from_map(cls, map_folder: Any, config: LocalizerConfig = LocalizerConfig()) -> "Localizer":
+    def from_map(cls, map_folder: Any, config: LocalizerConfig = LocalizerConfig(),
+                 allow_network: str | None = None, allow_outside_paths: bool = False) -> "Localizer":
         """Load a map folder (or take a loaded :class:`~meshloc.mapping.MapFolder`) and build every part:
-        its descriptor and index (for retrieval strategies), its mesh and renderer, the matcher."""
+        its descriptor and index (for retrieval strategies), its mesh and renderer, the matcher.
+        ``allow_network`` (``owner/name@COMMIT``) lets a learned descriptor load torch.hub weights;
+        ``allow_outside_paths`` lets the mesh's own files lead outside its folder."""
         import renderers
         from meshloc import features
         from meshloc.mapping import MapFolder
@@ -133,10 +136,10 @@ class Localizer:
                              f"the map was built with descriptor {manifest_desc!r}, but {config.descriptor!r} "
                              f"was requested; rebuild the map with that descriptor or leave the option out")
         retrieval = config.strategy in NEEDS_RETRIEVAL
-        descriptor = m.descriptor() if retrieval else None
+        descriptor = m.descriptor(allow_network) if retrieval else None
         index = m.index() if retrieval else None
         backend = config.backend or m.manifest.get("renderer", "embree")
-        renderer = renderers.create(backend, m.load_scene())
+        renderer = renderers.create(backend, m.load_scene(allow_outside_paths=allow_outside_paths))
         matcher = features.create(config.matcher, max_size=config.max_size, max_keypoints=config.max_keypoints,
                                   weights=config.weights)
         return cls(m, descriptor, index, renderer, matcher, config, owns_renderer=True)

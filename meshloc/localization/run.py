@@ -67,11 +67,12 @@ def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Local
 
 def localize_dataset(loc: Localizer, dataset_dir: str | Path, out_dir: str | Path, *, progress: bool = True,
                      names: Sequence[str] | None = None,
-                     on_query: Callable[[str, Localization], None] | None = None) -> list[QueryResult]:
+                     on_query: Callable[[str, Localization], None] | None = None,
+                     allow_outside_paths: bool = False) -> list[QueryResult]:
     """Localize every query of a DATASET.md folder (or ``names``) and write the results folder."""
     from tqdm import tqdm
 
-    ds = Dataset.load(dataset_dir, require_images=False)
+    ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
     check_same_frame(loc.map, ds)
     queries = select_names(ds, names)
     out_dir = Path(out_dir)

@@ -15,11 +15,12 @@ May import: geometry, meshes, datasets, features, retrieval, util, errors, rende
 
 from meshloc.mapping.build import build_map, fit_subset
 from meshloc.mapping.config import DEFAULT_CAMERA, INDEX_KINDS, SAMPLERS, MapConfig
-from meshloc.mapping.map_folder import FORMAT, FORMAT_VERSION, MapFolder, manifest_summary, read_manifest
+from meshloc.mapping.map_folder import (FORMAT, FORMAT_VERSION, MapFolder, check_map_files, manifest_summary,
+                                       read_manifest)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 
 __all__ = [
     "DEFAULT_CAMERA", "FORMAT", "FORMAT_VERSION", "INDEX_KINDS", "SAMPLERS", "MapConfig", "MapFolder",
-    "MapInputs", "MapPlan", "build_map", "fit_subset", "manifest_summary", "map_inputs", "plan_map",
+    "MapInputs", "MapPlan", "build_map", "check_map_files", "fit_subset", "manifest_summary", "map_inputs", "plan_map",
     "read_manifest",
 ]

@@ -37,7 +37,7 @@ from meshloc.errors import InputError, MeshlocError
 from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
 from meshloc.mapping.config import MapConfig, config_diff
 from meshloc.mapping.map_folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
-                                    MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, render_name)
+                                    MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, file_sizes, render_name)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 from meshloc.mapping.executors import make_executor
 from meshloc.util.manifest import write_manifest
@@ -135,20 +135,32 @@ class _Times:
 # ---------------------------------------------------------------------------- build
 def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | None = None,
               resume: bool = False, progress: bool = True, *, overwrite: bool = False,
-              on_chunk: ChunkCallback | None = None, log: Callable[[str], None] | None = None) -> MapFolder:
+              on_chunk: ChunkCallback | None = None, log: Callable[[str], None] | None = None,
+              allow_outside_paths: bool = False, allow_network: str | None = None) -> MapFolder:
     """Build (or with ``resume``, finish) the map of ``dataset_dir`` in ``out_dir``.
 
     ``out_dir`` must be new or empty, unless ``resume`` (continue an unfinished build made
     with the same settings; a finished one is returned as is) or ``overwrite`` (delete the
     map that is there). ``on_chunk(k, done, total)`` is called after chunk ``k`` is written
     (a progress hook; an exception raised there interrupts the build like a kill would).
+    ``allow_outside_paths``: the dataset's files may lead outside its folder.
+    ``allow_network``: a learned descriptor may fetch its weights from this torch.hub
+    repository, ``owner/name@COMMIT``; a runtime argument only, never stored in the map.
     """
     config = config or MapConfig()
     say = log or (lambda msg: None)
     import_plugins(config.plugins)
     _check_names(config)
     out = Path(out_dir).resolve()
-    inputs = map_inputs(dataset_dir, config)
+    if config.descriptor_options.get("allow_network"):  # the options are stored in the manifest
+        raise InputError(None, "descriptor option allow_network is not accepted in the map settings (they are "
+                               "stored in the map); pass --allow-network OWNER/NAME@COMMIT instead")
+    if allow_network:
+        from meshloc.retrieval.nets.network import pinned_hub_repo
+
+        pinned_hub_repo(allow_network, "--allow-network")  # an unpinned repository fails before any work
+    runtime = {"allow_network": allow_network} if allow_network else {}
+    inputs = map_inputs(dataset_dir, config, allow_outside_paths=allow_outside_paths)
     chash = inputs.config_hash(config)
     state = _prepare_folder(out, chash, resume, overwrite)
     if state == "complete":
@@ -162,13 +174,14 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
     if not (ddir / "descriptor.json").is_file():  # made now: bad options fail before any work
         from meshloc.retrieval import create_descriptor
 
-        fresh_descriptor = create_descriptor(config.descriptor, **config.descriptor_options)
+        fresh_descriptor = create_descriptor(config.descriptor, **config.descriptor_options, **runtime)
 
-    plan = _plan_stage(inputs, config, chash, work, times, say)
+    plan = _plan_stage(inputs, config, chash, work, times, say, allow_outside_paths)
     frame = inputs.frame
     spec = WorkerSpec(key=chash, mesh=tuple(m["path"] for m in plan.mesh), crs=frame.crs,
                       origin=tuple(float(v) for v in frame.origin), camera=config.camera, backend=config.backend,
-                      plugins=config.plugins, keep_renders=config.keep_renders)
+                      plugins=config.plugins, keep_renders=config.keep_renders,
+                      descriptor_runtime=tuple(runtime.items()), allow_outside_paths=allow_outside_paths)
     if config.workers or config.scheduler:
         plan.scene = None  # workers load their own; this process need not hold the mesh meanwhile
     n_chunks = math.ceil(plan.n_views / config.chunk_size)
@@ -183,7 +196,7 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
         fit_n = int(times.get("fit_views"))
         from meshloc.retrieval import load_descriptor
 
-        descriptor = load_descriptor(ddir)
+        descriptor = load_descriptor(ddir, **runtime)
         dinfo = descriptor.info()
         dkey = folder_fingerprint(ddir)
 
@@ -225,7 +238,8 @@ def _check_names(config: MapConfig) -> None:
         raise InputError(None, f"camera {config.camera!r}: {e}") from None
 
 
-def _plan_stage(inputs: MapInputs, config: MapConfig, chash: str, work: Path, times: _Times, say) -> MapPlan:
+def _plan_stage(inputs: MapInputs, config: MapConfig, chash: str, work: Path, times: _Times, say,
+                allow_outside_paths: bool = False) -> MapPlan:
     import pandas as pd
 
     pj = work / PLAN_JSON
@@ -241,7 +255,7 @@ def _plan_stage(inputs: MapInputs, config: MapConfig, chash: str, work: Path, ti
         plan = MapPlan.from_json(d["plan"], pd.read_parquet(work / PLAN_VIEWS))
         say(f"plan (from the unfinished build): {plan.summary()}")
         return plan
-    plan = plan_map(inputs.dataset, config, inputs=inputs)
+    plan = plan_map(inputs.dataset, config, inputs=inputs, allow_outside_paths=allow_outside_paths)
     if plan.n_views == 0:  # before anything is written: a failed plan leaves no unfinished build
         raise InputError(inputs.dataset, f"no views to render: {plan.summary()}")
     with atomic_path(work / PLAN_VIEWS) as tmp:
@@ -412,6 +426,7 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
         "bbox": bbox, "config_hash": chash, "config": config.content_json(),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "meshloc_version": version("meshloc"),
+        "files": file_sizes(out),  # map info / MapFolder.load report a missing or truncated file by name
     }
     write_manifest(out, FORMAT, FORMAT_VERSION, manifest)  # the map exists from this moment on
     shutil.rmtree(work, ignore_errors=True)

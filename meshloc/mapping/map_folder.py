@@ -15,6 +15,11 @@ MAP/
 A folder without a complete manifest is not a map: :meth:`MapFolder.load` refuses it, so an
 interrupted build can never be used by mistake (``meshloc map build --resume`` finishes it).
 The convention is shared with the indoor database (:mod:`meshloc.util.manifest`).
+
+The manifest's ``files`` records the size of every file the map needs (:func:`file_sizes`);
+:func:`check_map_files` compares them, so a missing or truncated file is reported, naming it,
+before anything is read (``meshloc map info`` and every loader). SHA-256 checksums of these
+files (a full ``--verify``) are not recorded yet.
 """
 
 from __future__ import annotations
@@ -52,6 +57,43 @@ def render_name(i: int) -> str:
     return f"{int(i):07d}.jpg"
 
 
+# what a map needs to load; descriptor/ is checked file by file through the manifest's sizes
+REQUIRED_ENTRIES = (VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR)
+
+
+def file_sizes(root: Path) -> dict[str, int]:
+    """{relative path: bytes} of the files a complete map needs (recorded in the manifest)."""
+    root = Path(root)
+    out = {name: (root / name).stat().st_size for name in (VIEWS, DESCRIPTORS, INDEX)}
+    for p in sorted((root / DESCRIPTOR_DIR).rglob("*")):
+        if p.is_file():
+            out[p.relative_to(root).as_posix()] = p.stat().st_size
+    return out
+
+
+def check_map_files(root: Path, m: dict[str, Any]) -> None:
+    """InputError naming the first file that is missing or not the size the manifest records.
+
+    Maps written before sizes were recorded get the presence check only.
+    """
+    root = Path(root)
+    for name in REQUIRED_ENTRIES:
+        if not (root / name).exists():
+            raise InputError(root / name, "missing from the map folder (the map is damaged; rebuild it)")
+    sizes = m.get("files")
+    if not isinstance(sizes, dict):
+        return
+    for name, want in sizes.items():
+        if Path(name).is_absolute() or ".." in Path(name).parts or not isinstance(want, int):
+            raise InputError(root / MANIFEST, f"'files' entry {name!r}: {want!r} is not a file of the map and its size")
+        p = root / name
+        if not p.is_file():
+            raise InputError(p, "missing from the map folder (the map is damaged; rebuild it)")
+        got = p.stat().st_size
+        if got != want:
+            raise InputError(p, f"is {got} bytes, the manifest says {want} (the map is damaged; rebuild it)")
+
+
 def read_manifest(root: Path) -> dict[str, Any]:
     """The manifest of a *complete* map, or InputError saying why the folder is not one."""
     root = Path(root)
@@ -81,9 +123,7 @@ class MapFolder:
         root = Path(root)
         m = read_manifest(root)
         n = int(m["counts"]["n_views"])
-        for name in (VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR):
-            if not (root / name).exists():
-                raise InputError(root / name, "missing from the map folder (the map is damaged; rebuild it)")
+        check_map_files(root, m)
         try:
             views = pd.read_parquet(root / VIEWS)
         except Exception as e:  # pyarrow raises several types for damaged files
@@ -134,12 +174,17 @@ class MapFolder:
                                    float(r["pitch"]))
 
     # ------------------------------------------------------------------ cached heavy objects
-    def descriptor(self):
-        """The map's global descriptor (the model and fitted state the map was described with)."""
+    def descriptor(self, allow_network: str | None = None):
+        """The map's global descriptor (the model and fitted state the map was described with).
+
+        ``allow_network`` (``owner/name@COMMIT``): the caller's permission for a learned
+        descriptor to fetch its weights from torch.hub; the map itself can never grant it.
+        """
         if "descriptor" not in self._cache:
             from meshloc.retrieval import load_descriptor
 
-            d = load_descriptor(self.root / DESCRIPTOR_DIR)
+            runtime = {"allow_network": allow_network} if allow_network else {}
+            d = load_descriptor(self.root / DESCRIPTOR_DIR, **runtime)
             want = self.manifest["descriptor"]
             got = d.info()
             for k in ("name", "version", "dim"):
@@ -166,11 +211,12 @@ class MapFolder:
             self._cache["spatial"] = SpatialIndex(self.xyz)
         return self._cache["spatial"]
 
-    def load_scene(self, verify: bool = True) -> "MeshScene":
+    def load_scene(self, verify: bool = True, allow_outside_paths: bool = False) -> "MeshScene":
         """The mesh the map was rendered from, in the map's local frame.
 
         With ``verify`` every file's SHA-256 must match the manifest's: localizing against a
-        changed mesh would give wrong poses without any error.
+        changed mesh would give wrong poses without any error. The files a mesh names must
+        stay inside its folder unless ``allow_outside_paths``.
         """
         if "scene" not in self._cache:
             from meshloc.mapping.config import sha256_file
@@ -184,7 +230,7 @@ class MapFolder:
                 if verify and sha256_file(p) != rec["sha256"]:
                     raise InputError(p, f"mesh file changed since the map {self.root} was built (SHA-256 differs)")
                 paths.append(p)
-            self._cache["scene"] = load_map_scene(paths, self.frame)[0]
+            self._cache["scene"] = load_map_scene(paths, self.frame, allow_outside_paths=allow_outside_paths)[0]
         return self._cache["scene"]
 
     def cached_render(self, i: int) -> np.ndarray | None:

@@ -21,6 +21,7 @@ from meshloc.errors import InputError
 from meshloc.geometry.geo import GeoFrame
 from meshloc.mapping.config import MapConfig, config_hash, sha256_file
 from meshloc.geometry.scene import MeshScene
+from meshloc.util.paths import resolve_inside
 
 VIEW_COLUMNS = ("id", "x", "y", "z", "yaw", "pitch", "lat", "lon", "alt", "heading")
 
@@ -46,21 +47,25 @@ class MapInputs:
         return config_hash(config, self.dataset, self.fingerprint())
 
 
-def map_inputs(dataset_dir: str | Path, config: MapConfig) -> MapInputs:
-    """Read dataset.json and hash the mesh (and roads) files; no mesh is loaded."""
+def map_inputs(dataset_dir: str | Path, config: MapConfig, allow_outside_paths: bool = False) -> MapInputs:
+    """Read dataset.json and hash the mesh (and roads) files; no mesh is loaded. The dataset's
+    mesh and roads paths must resolve inside its folder unless ``allow_outside_paths``
+    (``--roads`` is the user's own and may be anywhere)."""
     from meshloc.meshes.io import mesh_files
 
     root = Path(dataset_dir).resolve()
     if not root.is_dir():
         raise InputError(root, "dataset folder not found")
     info = read_info(root / DATASET_JSON)  # only dataset.json: a map needs no queries
-    files = mesh_files([root / m for m in info.mesh])
+    files = mesh_files([resolve_inside(root, m, "mesh file", allow_outside_paths, root / DATASET_JSON)
+                        for m in info.mesh])
     for f in files:
         if not f.is_file():
             raise InputError(root / DATASET_JSON, f"mesh file {f} not found")
     mesh = [{"path": str(f.resolve()), "sha256": sha256_file(f)} for f in files]
     roads_path = Path(config.roads).resolve() if config.roads is not None else (
-        root / info.roads if info.roads is not None else None)
+        resolve_inside(root, info.roads, "roads file", allow_outside_paths, root / DATASET_JSON)
+        if info.roads is not None else None)
     if roads_path is not None and not roads_path.is_file():
         where = "--roads" if config.roads is not None else str(root / DATASET_JSON)
         raise InputError(roads_path, f"roads file not found (named by {where})")
@@ -68,18 +73,21 @@ def map_inputs(dataset_dir: str | Path, config: MapConfig) -> MapInputs:
     return MapInputs(root, info, mesh, roads)
 
 
-def load_map_scene(paths: list[str | Path], frame: GeoFrame) -> tuple[MeshScene, list[int]]:
+def load_map_scene(paths: list[str | Path], frame: GeoFrame, root: str | Path | None = None,
+                   allow_outside_paths: bool = False) -> tuple[MeshScene, list[int]]:
     """The map's scene (same as :func:`meshloc.meshes.io.load_dataset_scene`) and the faces per file.
 
     Files are loaded one by one onto the same explicit origin, which gives the same geometry
-    as loading them together, and lets the manifest record each file's face count.
+    as loading them together, and lets the manifest record each file's face count. The files
+    each mesh names stay inside ``root`` (default: the mesh file's folder) unless
+    ``allow_outside_paths``.
     """
     from meshloc.meshes.io import load_scene
 
     parts, faces, sources = [], [], []
     crs = frame.crs
     for p in paths:
-        s = load_scene([p], origin=frame.origin, crs=crs)
+        s = load_scene([p], origin=frame.origin, crs=crs, root=root, allow_outside_paths=allow_outside_paths)
         crs = s.crs if crs is None else crs  # a file-declared CRS must then agree for the others
         parts += s.parts
         faces.append(s.n_faces)
@@ -154,7 +162,8 @@ def resolve_sampler(config: MapConfig, inputs: MapInputs) -> str:
 
 
 def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
-             inputs: MapInputs | None = None, scene: MeshScene | None = None) -> MapPlan:
+             inputs: MapInputs | None = None, scene: MeshScene | None = None,
+             allow_outside_paths: bool = False) -> MapPlan:
     """Sample the viewpoints of a map over ``dataset_dir`` (no rendering).
 
     ``inputs`` / ``scene`` may be passed when the caller already has them (they must come
@@ -166,11 +175,11 @@ def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
 
     config = config or MapConfig()
     t0 = time.perf_counter()
-    inputs = inputs or map_inputs(dataset_dir, config)
+    inputs = inputs or map_inputs(dataset_dir, config, allow_outside_paths)
     sampler = resolve_sampler(config, inputs)
     frame = inputs.frame
     if scene is None:
-        scene, faces = load_map_scene([m["path"] for m in inputs.mesh], frame)
+        scene, faces = load_map_scene([m["path"] for m in inputs.mesh], frame, inputs.dataset, allow_outside_paths)
     else:
         faces = [scene.n_faces] if len(inputs.mesh) == 1 else [None] * len(inputs.mesh)
     if scene.n_faces == 0:

@@ -260,6 +260,13 @@ def _quiet_osmnx() -> Iterator[Any]:
             setattr(ox.settings, n, v)
 
 
+def read_osm(path: str | Path):
+    """Parse an OSM XML file (the networkx graph osmnx gives); InputError naming it when it is not one.
+
+    :func:`load_roads` also needs the map's CRS; this is the check for files alone."""
+    return _read_xml(Path(path))
+
+
 def _read_xml(path: Path):
     if not path.is_file():
         raise InputError(path, "OSM file not found" if not path.exists() else "OSM path is not a file")
@@ -467,4 +474,4 @@ def _polyline_length(p: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 
-__all__ = ["PRESETS", "RoadNetwork", "RoadsError", "load_roads"]
+__all__ = ["PRESETS", "RoadNetwork", "RoadsError", "load_roads", "read_osm"]

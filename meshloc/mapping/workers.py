@@ -48,6 +48,8 @@ class WorkerSpec:
     backend: str
     plugins: tuple[str, ...] = ()
     keep_renders: bool = False
+    descriptor_runtime: tuple[tuple[str, Any], ...] = ()  # load_descriptor runtime options (allow_network)
+    allow_outside_paths: bool = False  # the mesh's own files may lead outside its folder
 
     @property
     def plugin_name(self) -> str:
@@ -111,7 +113,8 @@ class ViewWorker:
         self.camera = Camera.from_colmap(spec.camera)
         # ``scene``: the caller's already loaded scene of the same files (single-process builds)
         self.scene = scene if scene is not None else \
-            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)))[0]
+            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
+                           allow_outside_paths=spec.allow_outside_paths)[0]
         self.renderer = renderers.create(spec.backend, self.scene)
         self._descriptor: tuple[str, Any] | None = None
 
@@ -123,7 +126,7 @@ class ViewWorker:
         if self._descriptor is None or self._descriptor[0] != key:
             from meshloc.retrieval import load_descriptor
 
-            self._descriptor = (key, load_descriptor(Path(folder)))
+            self._descriptor = (key, load_descriptor(Path(folder), **dict(self.spec.descriptor_runtime)))
         return self._descriptor[1]
 
     def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:

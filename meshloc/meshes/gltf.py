@@ -20,6 +20,7 @@ from meshloc.errors import InputError
 from meshloc.geometry.scene import SEMANTIC_LABELS, MeshPart, MeshScene
 from meshloc.meshes.raw import check_image_bytes, one_line, origin_array, unmerge_face_colors
 from meshloc.util.files import atomic_path
+from meshloc.util.paths import resolve_inside
 
 NAME_LABELS = ("floor", "ceiling", "wall", "door", "window", "opening")
 # a label word not inside another word: "Wall_01", "SM_floor", "WallNorth", "roomCeiling", "doors",
@@ -58,9 +59,15 @@ def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
     return js, binary
 
 
-def check_gltf_images(path: Path) -> None:
-    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones)."""
+def check_gltf_images(path: Path, root: Path | None = None, allow_outside: bool = False) -> None:
+    """Check that every image the file holds or names exists and is an image (trimesh drops bad
+    ones), and that every file URI (images and buffers, which trimesh reads next) stays inside
+    ``root`` (default: the file's folder) unless ``allow_outside``."""
     js, binary = _gltf_json(path)
+    root = path.parent if root is None else root
+    for i, buf in enumerate(js.get("buffers") or []):
+        if isinstance(buf, dict) and isinstance(buf.get("uri"), str):
+            _gltf_uri_file(buf["uri"], path, f"buffer {i}", root, allow_outside)
     images = js.get("images") or []
     for i, img in enumerate(images):
         what = f"image {i} ('{img.get('name') or img.get('uri', '')[:40]}')"
@@ -71,7 +78,7 @@ def check_gltf_images(path: Path) -> None:
                 view = js["bufferViews"][img["bufferView"]]
                 buf = js["buffers"][view["buffer"]]
                 if "uri" in buf:
-                    raw = _gltf_uri_bytes(buf["uri"], path, f"buffer {view['buffer']}")
+                    raw = _gltf_uri_bytes(buf["uri"], path, f"buffer {view['buffer']}", root, allow_outside)
                 elif binary is not None:
                     raw = binary
                 else:
@@ -81,22 +88,33 @@ def check_gltf_images(path: Path) -> None:
             except (KeyError, IndexError, TypeError) as e:
                 raise InputError(path, f"{what}: bad bufferView ({one_line(e)})") from None
         elif "uri" in img:
-            blob = _gltf_uri_bytes(img["uri"], path, what)
+            blob = _gltf_uri_bytes(img["uri"], path, what, root, allow_outside)
         else:
             raise InputError(path, f"{what} has neither a uri nor a bufferView")
         check_image_bytes(blob, path, what)
 
 
-def _gltf_uri_bytes(uri: str, path: Path, what: str) -> bytes:
+def _gltf_uri_file(uri: str, path: Path, what: str, root: Path, allow_outside: bool) -> Path | None:
+    """The file a (non-data) URI names, confined to ``root``; None for a data URI."""
+    from urllib.parse import unquote, urlsplit
+
+    if uri.startswith("data:"):
+        return None
+    if urlsplit(uri).scheme:  # http:, file:, C:\ ... are never read
+        raise InputError(path, f"{what}: URI '{uri[:80]}' is not a relative file path")
+    short = what.split(" (")[0]  # "image 0", without the name: the URI follows
+    return resolve_inside(root, unquote(uri), f"{short} URI", allow_outside, source=path, base=path.parent)
+
+
+def _gltf_uri_bytes(uri: str, path: Path, what: str, root: Path, allow_outside: bool) -> bytes:
     import base64
-    from urllib.parse import unquote
 
     if uri.startswith("data:"):
         try:
             return base64.b64decode(uri.split(",", 1)[1])
         except Exception as e:
             raise InputError(path, f"{what}: bad data URI ({one_line(e)})") from None
-    f = path.parent / unquote(uri)
+    f = _gltf_uri_file(uri, path, what, root, allow_outside)
     if not f.is_file():
         raise InputError(path, f"{what}: file '{uri}' not found ({f})")
     return f.read_bytes()

@@ -23,6 +23,10 @@ writers) lives in :mod:`~meshloc.meshes.ply`, :mod:`~meshloc.meshes.obj` and
 :mod:`~meshloc.meshes.gltf`, over the records they share in :mod:`~meshloc.meshes.raw`.
 
 Every problem with an input file raises :class:`~meshloc.errors.InputError` naming it.
+
+Confinement: the files a mesh names (glTF buffers and images, OBJ material libraries and
+textures, a PLY's TextureFile) must resolve inside ``root`` (a dataset's folder; by default
+each mesh file's own folder) unless ``allow_outside_paths``; see :mod:`meshloc.util.paths`.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from meshloc.errors import InputError
 from meshloc.geometry.scene import MeshPart, MeshScene
 from meshloc.meshes import gltf, obj, ply
 from meshloc.meshes.raw import RawFile, RawPart, check_image_file, image_to_rgb, one_line, origin_array
+from meshloc.util.paths import resolve_inside
 
 MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf")
 CRS_COORD_THRESHOLD = 1e5  # |coordinate| above this (metres) means "CRS coordinates, not local"
@@ -64,16 +69,23 @@ def mesh_files(paths: PathLike | Iterable[PathLike]) -> list[Path]:
 
 
 def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | None = None,
-               shift_from_crs: bool = False) -> MeshScene:
+               shift_from_crs: bool = False, root: PathLike | None = None,
+               allow_outside_paths: bool = False) -> MeshScene:
     """Load mesh files / tile folders as one local-frame scene.
 
     ``origin`` (float64, CRS units) is the scene origin: ``crs_xyz = local_xyz + origin``.
     Files in CRS coordinates (``shift_from_crs`` or detected, see module doc) have it
     subtracted in float64; when it is not given, it is the file's declared origin, or for
     CRS-coordinate files the rounded centre of their bounding box (z = 0, so local z stays
-    the height), else zero. ``crs`` defaults to the one a file declares.
+    the height), else zero. ``crs`` defaults to the one a file declares. ``root``: the folder
+    that every mesh file and every file they name must resolve inside (see module doc).
     """
-    files = [_load_file(p) for p in mesh_files(paths)]
+    paths = mesh_files(paths)
+    if root is not None and not allow_outside_paths:  # a tile folder may hold links leading out
+        for p in paths:
+            resolve_inside(root, p.relative_to(root) if p.is_relative_to(root) else p, "mesh file",
+                           source=p)
+    files = [_load_file(p, None if root is None else Path(root), allow_outside_paths) for p in paths]
     req_origin = None if origin is None else origin_array(origin)
     shifted = [f.origin is None and (shift_from_crs or _looks_like_crs(f)) for f in files]
 
@@ -110,8 +122,9 @@ def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | Non
     return MeshScene(parts=parts, origin=scene_origin, crs=scene_crs, source=[str(f.path) for f in files])
 
 
-def load_dataset_scene(dataset_dir: PathLike) -> MeshScene:
-    """The map of a DATASET.md folder: ``mesh`` files (local coordinates), ``crs``, ``origin``."""
+def load_dataset_scene(dataset_dir: PathLike, allow_outside_paths: bool = False) -> MeshScene:
+    """The map of a DATASET.md folder: ``mesh`` files (local coordinates), ``crs``, ``origin``;
+    every file confined to the folder unless ``allow_outside_paths``."""
     from meshloc.geometry.geo import GeoFrame
 
     dataset_dir = Path(dataset_dir)
@@ -128,7 +141,9 @@ def load_dataset_scene(dataset_dir: PathLike) -> MeshScene:
         mesh = [mesh]
     if not mesh or not all(isinstance(m, str) for m in mesh):
         raise InputError(jpath, "'mesh' must name one or more mesh files relative to the folder")
-    return load_scene([dataset_dir / m for m in mesh], origin=frame.origin, crs=frame.crs)
+    files = [resolve_inside(dataset_dir, m, "mesh file", allow_outside_paths, source=jpath) for m in mesh]
+    return load_scene(files, origin=frame.origin, crs=frame.crs, root=dataset_dir,
+                      allow_outside_paths=allow_outside_paths)
 
 
 def save_scene(scene: MeshScene, path: PathLike) -> None:
@@ -162,8 +177,9 @@ def _auto_origin(files: list[RawFile]) -> np.ndarray:
     return origin
 
 
-def _load_file(path: Path) -> RawFile:
-    """One file through trimesh, with the checks and extras of its format module."""
+def _load_file(path: Path, root: Path | None = None, allow_outside: bool = False) -> RawFile:
+    """One file through trimesh, with the checks and extras of its format module; the files it
+    names must resolve inside ``root`` (default: its folder) unless ``allow_outside``."""
     if not path.exists():
         raise InputError(path, "file not found")
     if not path.is_file():
@@ -177,14 +193,16 @@ def _load_file(path: Path) -> RawFile:
         header = ply.read_ply_header(path)
         declared_origin, declared_crs = header.origin, header.crs
         if header.texture_file is not None:
-            check_image_file(path.parent / header.texture_file, path, "TextureFile")
+            tex = resolve_inside(path.parent if root is None else root, header.texture_file, "TextureFile",
+                                 allow_outside, source=path, base=path.parent)
+            check_image_file(tex, path, "TextureFile")
         # per-vertex UVs need no seam splitting; keeping trimesh from re-indexing keeps order
         if header.vertex_uv and not header.face_texcoord:
             load_kwargs["fix_texture"] = False
     elif ext == ".obj":
-        obj_textures = obj.check_obj_materials(path)
+        obj_textures = obj.check_obj_materials(path, root, allow_outside)
     else:
-        gltf.check_gltf_images(path)
+        gltf.check_gltf_images(path, root, allow_outside)
 
     import trimesh
 

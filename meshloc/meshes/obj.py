@@ -12,6 +12,7 @@ from pathlib import Path
 
 from meshloc.errors import InputError
 from meshloc.meshes.raw import RawPart, attach_texture, check_image_file, one_line
+from meshloc.util.paths import resolve_inside
 
 # MTL texture options and how many arguments each takes (the file name follows them)
 _MTL_OPTION_ARGS = {"-blendu": 1, "-blendv": 1, "-cc": 1, "-clamp": 1, "-bm": 1, "-boost": 1, "-mm": 2,
@@ -32,8 +33,12 @@ def _mtl_map_file(args: str) -> str:
     return " ".join(tok[i:]).replace("\\", "/")
 
 
-def check_obj_materials(path: Path) -> dict[str, Path]:
-    """Check every mtllib and map_Kd an OBJ names; return {material name: texture path}."""
+def check_obj_materials(path: Path, root: Path | None = None, allow_outside: bool = False) -> dict[str, Path]:
+    """Check every mtllib and map_Kd an OBJ names; return {material name: texture path}.
+
+    Each must resolve inside ``root`` (default: the OBJ's folder) unless ``allow_outside``.
+    """
+    root = path.parent if root is None else root
     textures: dict[str, Path] = {}
     try:
         text = path.read_text(errors="replace")
@@ -42,7 +47,8 @@ def check_obj_materials(path: Path) -> dict[str, Path]:
     libs = [ln.split(None, 1)[1].strip() for ln in text.splitlines()
             if ln.startswith("mtllib") and len(ln.split(None, 1)) == 2]
     for lib in libs:
-        mtl = path.parent / lib.replace("\\", "/")
+        mtl = resolve_inside(root, lib.replace("\\", "/"), "material library", allow_outside, source=path,
+                             base=path.parent)
         if not mtl.is_file():
             raise InputError(path, f"material library '{lib}' not found ({mtl})")
         current = None
@@ -53,8 +59,11 @@ def check_obj_materials(path: Path) -> dict[str, Path]:
                 current = s.split(None, 1)[1].strip() if len(s.split(None, 1)) == 2 else ""
             elif key == "map_kd":
                 name = _mtl_map_file(s.split(None, 1)[1] if len(s.split(None, 1)) == 2 else "")
-                img = mtl.parent / name
-                if not name or not img.is_file():
+                if not name:
+                    raise InputError(mtl, "map_Kd names no texture file", line=lineno)
+                img = resolve_inside(root, name, "map_Kd texture", allow_outside, source=mtl, line=lineno,
+                                     base=mtl.parent)
+                if not img.is_file():
                     raise InputError(mtl, f"map_Kd texture '{name}' not found ({img})", line=lineno)
                 check_image_file(img, mtl, "map_Kd texture")
                 if current is not None:

@@ -175,6 +175,10 @@ def load(registry: dict[str, type], folder: str | Path, overrides: dict[str, Any
     bad = [k for k in overrides if k not in RUNTIME_OPTIONS]
     if bad:
         raise RetrievalError(f"{path}: only runtime options {sorted(RUNTIME_OPTIONS)} can be overridden, got {bad}")
+    stored_net = info["options"].get("allow_network") if isinstance(info["options"], dict) else None
+    if stored_net:  # a saved folder is data: only the caller (a command-line flag) may use the network
+        raise RetrievalError(f"{path}: stored option allow_network={stored_net!r} is refused: nothing saved can "
+                             "turn the network on; remove it and pass --allow-network OWNER/NAME@COMMIT instead")
     desc = build(registry, name, {**info["options"], **overrides})
     state_path = folder / STATE_FILE
     if state_path.exists():

@@ -8,10 +8,14 @@ Layout of the output::
     meta/hard_queries.txt the queries whose honest answer is probably no_fix, and why
     meta/stats.json      scene statistics and timings
     meta/overview.png    top-down plan: buildings, streets, trees, GT and prior positions
+    .meshloc-synth.json  the marker: generator version, seed and digest (written first)
 
 The text files (queries.txt, gt_poses.txt, priors.csv, roads.osm, meta/queries.csv) are
 byte-identical for the same parameters. An existing folder is reused when its
-``meta/params.json`` has the same digest; anything else needs ``overwrite=True``.
+``meta/params.json`` has the same digest; anything else needs ``overwrite=True``, which only
+ever touches a folder that carries the marker ``.meshloc-synth.json`` (so ``--overwrite`` with a
+mistyped ``--out`` cannot delete someone's ``mesh/`` and ``queries/``), and then removes only
+the names in ``OUTPUTS``.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ MESH_NAME = "mesh/city.glb"
 # What this generator writes: removed (and only these) by overwrite.
 OUTPUTS = ("dataset.json", "mesh", "queries", "queries.txt", "gt_poses.txt", "priors.csv", "roads.osm", "meta")
 REQUIRED = ("dataset.json", MESH_NAME, "queries.txt", "gt_poses.txt", "priors.csv", "roads.osm", "meta/params.json")
+MARKER = ".meshloc-synth.json"  # written first into every folder this generator fills
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,9 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
         raise InputError(root, "exists and is not a folder")
     if root.is_dir() and any(root.iterdir()):
         complete = all((root / r).exists() for r in REQUIRED)
+        if overwrite and not (root / MARKER).is_file():
+            raise InputError(root, f"not made by `meshloc synth city` (no {MARKER}); --overwrite deletes nothing "
+                                   "in it: choose another --out or empty the folder yourself")
         if not overwrite:
             if complete and existing_digest(root) == p.digest():
                 stats = json.loads((root / "meta" / "stats.json").read_text()) if (root / "meta" / "stats.json").is_file() else {}
@@ -86,6 +94,7 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
             elif q.exists():
                 q.unlink()
     root.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(root / MARKER, {"generator": "meshloc synth city", **_params_record(p)})
 
     t0 = time.perf_counter()
     city = build_city(p)

@@ -1,7 +1,7 @@
 """Small helpers shared by every room.
 
 Holds: Foundation helpers every room uses: atomic file writes and hashes, image files and the one
-  image check, torch helpers (threads, checkpoints), presets as dicts, the folder manifest
+  image check, paths confined to their folder (paths), torch helpers (threads, checkpoints), presets as dicts, the folder manifest
   convention.
 May import: meshloc.errors.
 """

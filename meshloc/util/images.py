@@ -18,16 +18,53 @@ JPEG_EXTENSIONS = (".jpg", ".jpeg")
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """An image file as (H, W, 3) RGB uint8, in its stored layout (EXIF orientation ignored)."""
+    """An image file as (H, W, 3) RGB uint8, in its stored layout (EXIF orientation ignored).
+
+    A truncated file is refused (:func:`check_complete`): OpenCV would only print "Premature
+    end of JPEG file" and return the missing part as grey.
+    """
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image not found")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read image ({e.strerror or e})") from None
+    check_complete(data, path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
-        raise InputError(path, "cannot read image (not a format OpenCV decodes)")
+        raise InputError(path, "cannot read image (not a format OpenCV decodes, or damaged)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def check_complete(data: bytes, path: str | Path) -> None:
+    """Refuse a JPEG whose entropy-coded data ends early (a truncated download or copy).
+
+    PIL decodes it at 1/8 scale (``draft``): libjpeg must still read every Huffman-coded
+    block, so truncation is noticed, but skips most of the inverse DCT: 30-45 % of OpenCV's
+    decode (1.5 ms at 640x480, 6 ms at 1920x1080, 40 ms at 12 Mpx on this 2-core machine).
+    Other formats need no extra pass: OpenCV refuses a truncated PNG itself (imdecode: None).
+    """
+    if data[:2] != b"\xff\xd8":  # not a JPEG
+        return
+    import io
+
+    from PIL import Image, ImageFile
+
+    if ImageFile.LOAD_TRUNCATED_IMAGES:  # a process-wide switch someone else may have set
+        raise RuntimeError("PIL.ImageFile.LOAD_TRUNCATED_IMAGES is set; truncated images would pass unnoticed")
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            im.draft("RGB", (1, 1))
+            im.load()
+    except Exception as e:  # PIL raises OSError, SyntaxError, ValueError ... for damaged data
+        if "truncated" in str(e).lower():  # "image file is truncated", "Truncated File Read" (headers)
+            raise InputError(path, "image is truncated: the JPEG data ends before the last pixel") from None
+        first = str(e).splitlines()[0] if str(e) else ""
+        raise InputError(path, f"image is damaged or truncated: it does not decode "
+                               f"({type(e).__name__}: {first})") from None
 
 
 def image_size(path: str | Path, what: str = "image") -> tuple[int, int]:

@@ -89,7 +89,7 @@ def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[li
 
 def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spec: AblationSpec = AblationSpec(),
                  progress: bool = True, report: bool = True, log: Callable[[str], None] = print,
-                 command: str | None = None) -> AblationResult:
+                 command: str | None = None, allow_outside_paths: bool = False) -> AblationResult:
     """Run the grid of ``spec`` and write OUT/runs/*, OUT/table.{md,csv,json} (+ OUT/report.html).
 
     ``map_dir``: a map folder or a loaded :class:`~meshloc.mapping.MapFolder`. Only queries
@@ -102,7 +102,7 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
 
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    ds = Dataset.load(dataset_dir, require_images=False)
+    ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
     if not ds.gt:
         raise InputError(ds.root / "gt_poses.txt", "missing or empty: an ablation table needs ground-truth poses")
     names = select_queries([n for n in ds.names if n in ds.gt], spec.n_queries)

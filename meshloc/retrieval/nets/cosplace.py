@@ -2,7 +2,7 @@
 
 Checkpoints in the key layout of gmberton/CosPlace (``backbone.0..7.``, ``aggregation.1.p``,
 ``aggregation.3.weight``) load, and so do torchvision names (``backbone.conv1.`` ...). With
-``allow_network=True`` the authors' torch.hub model is loaded into this architecture instead.
+``allow_network="owner/name@COMMIT"`` the authors' torch.hub model is loaded into this architecture instead.
 The network is also :class:`~meshloc.retrieval.nets.eigenplaces.EigenPlaces`'.
 """
 
@@ -58,7 +58,7 @@ class CosPlace(NetworkDescriptor):
     paper_input = "(e.g. the authors' ResNet50 2048-d release)"
 
     def __init__(self, checkpoint: str | Path | None = None, backbone: str = BACKBONE,
-                 fc_output_dim: int = FC_OUTPUT_DIM, allow_network: bool = False,
+                 fc_output_dim: int = FC_OUTPUT_DIM, allow_network: str | None = None,
                  input_size: Sequence[int] = INPUT_SIZE, batch_size: int = BATCH_SIZE, device: str = "cpu") -> None:
         super().__init__(checkpoint, allow_network, input_size, batch_size, device,
                          {"backbone": str(backbone).lower(), "fc_output_dim": int(fc_output_dim)})

@@ -2,7 +2,7 @@
 
 The vector is clusters * cluster_dim + token_dim long (8448 by default). This is a definition
 in the spirit of MegaLoc (DINOv2 hub keys under ``backbone.``, SALAD keys under
-``aggregator.``), not a copy of the released model's head; with ``allow_network=True`` the
+``aggregator.``), not a copy of the released model's head; with ``allow_network="owner/name@COMMIT"`` the
 released model from torch.hub is used as-is instead, and only in its fixed architecture.
 """
 
@@ -15,7 +15,7 @@ from meshloc.retrieval.base import RetrievalError
 from meshloc.retrieval.nets.network import NetworkDescriptor, Rewrite
 
 HUB = ("gmberton/MegaLoc", "get_trained_model")
-# the released model's architecture (the only one allow_network=True can give)
+# the released model's architecture (the only one allow_network can give)
 DEFAULT_ARCH = {"backbone": "vitb14", "depth": None, "clusters": 64, "cluster_dim": 128, "token_dim": 256}
 INPUT_SIZE, BATCH_SIZE = (448, 336), 4  # sides: multiples of the 14 px patch
 KEY_REWRITES: list[Rewrite] = [(r"^backbone\.model\.", "backbone."), (r"^aggregation\.", "aggregator."),
@@ -51,7 +51,7 @@ class MegaLoc(NetworkDescriptor):
     paper_input = "(keys: DINOv2 hub names under backbone., SALAD names under aggregator.)"
 
     def __init__(self, checkpoint: str | Path | None = None, backbone: str = "vitb14", depth: int | None = None,
-                 clusters: int = 64, cluster_dim: int = 128, token_dim: int = 256, allow_network: bool = False,
+                 clusters: int = 64, cluster_dim: int = 128, token_dim: int = 256, allow_network: str | None = None,
                  input_size: Sequence[int] = INPUT_SIZE, batch_size: int = BATCH_SIZE, device: str = "cpu") -> None:
         super().__init__(checkpoint, allow_network, input_size, batch_size, device,
                          {"backbone": backbone, "depth": None if depth is None else int(depth),
@@ -73,6 +73,6 @@ class MegaLoc(NetworkDescriptor):
         return self._hub_model()
 
     def _output_dim(self) -> int:
-        if self.checkpoint is None and self.allow_network:
+        if self.checkpoint is None and self.hub_repo is not None:
             return super()._output_dim()
         return self.arch["clusters"] * self.arch["cluster_dim"] + self.arch["token_dim"]

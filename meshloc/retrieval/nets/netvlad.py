@@ -50,7 +50,7 @@ class NetVLAD(NetworkDescriptor):
     paper_input = "(Nanne/pytorch-NetVLAD layout: encoder.N, pool.centroids, pool.conv.weight)"
 
     def __init__(self, checkpoint: str | Path | None = None, clusters: int = CLUSTERS, whiten_dim: int | None = None,
-                 conv_bias: bool = False, allow_network: bool = False, input_size: Sequence[int] = INPUT_SIZE,
+                 conv_bias: bool = False, allow_network: str | None = None, input_size: Sequence[int] = INPUT_SIZE,
                  batch_size: int = BATCH_SIZE, device: str = "cpu") -> None:
         super().__init__(checkpoint, allow_network, input_size, batch_size, device,
                          {"clusters": int(clusters), "whiten_dim": None if not whiten_dim else int(whiten_dim),
