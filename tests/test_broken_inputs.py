@@ -207,6 +207,13 @@ def test_huge_camera_on_the_command_line(dataset, tmp_path):
     assert not list(tmp_path.glob("r_*"))
 
 
+def test_huge_camera_for_a_map(world, tmp_path):
+    res = invoke("map", "build", "--dataset", world[0], "--out", tmp_path / "m", "--sampler", "grid",
+                 "--camera", "PINHOLE 100000 100000 5e4 5e4 5e4 5e4", "--no-progress")
+    one_error(res, "--camera", ": image size 100000x100000 is above the limit")
+    assert not (tmp_path / "m").exists()  # no work/ left behind
+
+
 def test_huge_width_on_the_command_line(dataset, tmp_path):
     res = invoke("render", "--dataset", dataset, "--query", "a.png", "--width", "100000", "--out", tmp_path / "r")
     one_error(res, "--width 100000", ": image size 100000x75000 is above the limit")

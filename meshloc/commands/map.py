@@ -11,7 +11,7 @@ from typing import Literal, Optional
 
 import typer
 
-from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, user_errors
+from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, fail, user_errors
 from meshloc.commands.render import Backend
 
 map_app = typer.Typer(help="Build localization maps: viewpoints, renders, global descriptors, index.",
@@ -150,8 +150,8 @@ def build_cmd(
     try:
         if camera is not None:
             Camera.from_colmap(camera)
-    except CameraError as e:
-        raise typer.BadParameter(str(e), param_hint="--camera") from None
+    except CameraError as e:  # one line, before the output folder exists (a huge one would not allocate)
+        raise fail(f"--camera: {e}") from None
     cfg = _config(preset, spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler, grid_spacing=grid_spacing,
                   roads=None if roads is None else str(roads), road_preset=road_preset, max_views=max_views,
                   camera=camera, backend=backend, descriptor=descriptor,
