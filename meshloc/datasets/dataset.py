@@ -196,21 +196,22 @@ class Dataset:
     def validate(self) -> list[str]:
         """Problems that the text files alone do not show, one line each (empty when valid)."""
         from meshloc.util.images import image_size
-        from meshloc.meshes.io import MESH_EXTENSIONS, mesh_files
+        from meshloc.meshes.io import mesh_files, mesh_format
+        from meshloc.meshes.tiles3d import read_tile_index
 
         problems: list[str] = []
         if not self.queries:
             problems.append(f"{self.root / QUERIES_TXT}: no queries")
         for p in self.mesh_paths:
-            if p.is_dir():  # a folder of tiles
-                try:
-                    mesh_files([p])
-                except InputError as e:
-                    problems.append(str(e))
-            elif not p.is_file():
+            if not p.exists():
                 problems.append(f"{self.root / DATASET_JSON}: mesh file {p} not found")
-            elif p.suffix.lower() not in MESH_EXTENSIONS:
-                problems.append(f"{p}: unsupported mesh format {p.suffix!r}; expected {', '.join(MESH_EXTENSIONS)}")
+                continue
+            try:
+                for f in mesh_files([p]):  # a folder of tiles, or one file
+                    if mesh_format(f) == "3dtiles":  # every tile present, inside the folder
+                        read_tile_index(f, root=self.root)
+            except InputError as e:
+                problems.append(str(e))
         if self.roads_path is not None and not self.roads_path.is_file():
             problems.append(f"{self.root / DATASET_JSON}: roads file {self.roads_path} not found")
         for q in self.queries:

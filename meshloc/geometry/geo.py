@@ -25,6 +25,11 @@ lat/lon on the projection's own datum, so WGS84 points are moved there first; th
 turn between the two datums' meridians is not modelled (none for CRSs on WGS84, ETRS89 or
 RGF93; about 1e-3 deg for OSGB36).
 
+Earth-centred coordinates (ECEF, EPSG:4978: 3D Tiles' frame) go to WGS84 latitude,
+longitude and *ellipsoidal* height (EPSG:4979) through PROJ, and on to the CRS with
+``crs z = h``, all in float64. A map whose vertical reference is not the ellipsoid (NAP,
+DHHN2016, ...) would need a geoid offset there; none is applied.
+
 Transformers are built lazily and cached on each :class:`GeoFrame` (pyproj transformers
 are not free to build and are not shared between threads, so there is no module cache).
 """
@@ -142,6 +147,18 @@ class GeoFrame:
         return pyproj.Transformer.from_crs(self._horizontal_crs, "EPSG:4326", always_xy=True)
 
     @cached_property
+    def _ecef_to_geodetic(self):
+        import pyproj
+
+        return pyproj.Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
+
+    @cached_property
+    def _geodetic_to_ecef(self):
+        import pyproj
+
+        return pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+
+    @cached_property
     def _to_base_geographic(self):
         import pyproj
 
@@ -196,6 +213,36 @@ class GeoFrame:
         alt = xyz[..., 2].copy()
         return LatLonAlt(*(_as_float_or_array(a, scalar) for a in (lat, lon, alt)))
 
+    def ecef_to_wgs84(self, xyz) -> LatLonAlt:
+        """Earth-centred (EPSG:4978) (..., 3) -> WGS84 (lat, lon, ellipsoidal height); needs no CRS."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.shape[-1] != 3:
+            raise GeoError(f"expected points with 3 coordinates, got shape {xyz.shape}")
+        scalar = xyz.ndim == 1
+        if xyz.size == 0:
+            z = np.zeros(xyz.shape[:-1])
+            return LatLonAlt(z, z.copy(), z.copy())
+        lon, lat, h = self._ecef_to_geodetic.transform(xyz[..., 0].copy(), xyz[..., 1].copy(), xyz[..., 2].copy())
+        return LatLonAlt(*(_as_float_or_array(np.asarray(a, np.float64), scalar) for a in (lat, lon, h)))
+
+    def wgs84_to_ecef(self, lat, lon, h=0.0) -> np.ndarray:
+        """WGS84 degrees + ellipsoidal height -> earth-centred (EPSG:4978) (..., 3); needs no CRS."""
+        lat, lon, h = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (lat, lon, h)))
+        if lat.size == 0:
+            return np.zeros(lat.shape + (3,))
+        x, y, z = self._geodetic_to_ecef.transform(lon.copy(), lat.copy(), h.copy())
+        return np.stack([np.asarray(c, np.float64) for c in (x, y, z)], -1)
+
+    def ecef_to_local(self, xyz) -> np.ndarray:
+        """Earth-centred (..., 3) -> local float64 (..., 3), through WGS84 and the CRS (``z = h - origin z``)."""
+        lat, lon, h = self.ecef_to_wgs84(xyz)
+        return self.wgs84_to_local(lat, lon, h)
+
+    def local_to_ecef(self, xyz) -> np.ndarray:
+        """Local (..., 3) -> earth-centred float64 (..., 3); the inverse of :meth:`ecef_to_local`."""
+        lat, lon, alt = self.local_to_wgs84(xyz)
+        return self.wgs84_to_ecef(lat, lon, alt)
+
     def wgs84_to_local(self, lat, lon, alt=0.0) -> np.ndarray:
         """WGS84 degrees (+ height) -> local float64 (..., 3)."""
         return self.crs_to_local(self.wgs84_to_crs(lat, lon, alt))
@@ -247,3 +294,16 @@ class GeoFrame:
         scalar = np.ndim(lat) == 0 and np.ndim(lon) == 0
         lat, lon = np.broadcast_arrays(np.asarray(lat, np.float64), np.asarray(lon, np.float64))
         return _as_float_or_array(self._factors(lat, lon)[1], scalar)
+
+
+def enu_to_ecef(lat: float, lon: float, h: float = 0.0) -> np.ndarray:
+    """The 4x4 float64 transform from the east-north-up frame at a WGS84 point to earth-centred
+    coordinates (columns: east, north, up, the point); 3D Tiles' usual root ``transform``."""
+    la, lo = np.radians(lat), np.radians(lon)
+    east = np.array([-np.sin(lo), np.cos(lo), 0.0])
+    north = np.array([-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)])
+    up = np.array([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)])
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = east, north, up
+    T[:3, 3] = GeoFrame().wgs84_to_ecef(lat, lon, h)
+    return T

@@ -30,6 +30,13 @@ _NAME_LABEL_RE = re.compile(
 
 
 # ---------------------------------------------------------------------------- reading
+# Required glTF extensions that reading handles: trimesh decodes Draco (with DracoPy) and
+# integer positions; the rest change nothing a renderer here draws. CESIUM_RTC is 3D Tiles'
+# (meshloc.meshes.tiles3d applies it).
+SUPPORTED_REQUIRED = ("KHR_draco_mesh_compression", "KHR_mesh_quantization", "KHR_materials_unlit",
+                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness", "CESIUM_RTC")
+
+
 def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
     data = path.read_bytes()
     if path.suffix.lower() == ".gltf":
@@ -37,8 +44,18 @@ def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
             return json.loads(data), None
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise InputError(path, f"cannot read GLTF file: {one_line(e)}") from None
+    return parse_glb(data, path)
+
+
+def parse_glb(data: bytes, path: Path) -> tuple[dict, bytes | None]:
+    """(JSON chunk, BIN chunk or None) of GLB bytes; ``path`` names the file in errors."""
     if len(data) < 20 or data[:4] != b"glTF":
         raise InputError(path, "cannot read GLB file: no 'glTF' magic")
+    version = struct.unpack_from("<I", data, 4)[0]
+    if version == 1:
+        raise InputError(path, "GLB is glTF 1.0; only glTF 2.0 is read (upgrade it, e.g. with 3d-tiles-tools)")
+    if version != 2:
+        raise InputError(path, f"cannot read GLB file: unknown version {version}")
     js, binary, off = None, None, 12
     while off + 8 <= len(data):
         n, kind = struct.unpack_from("<I4s", data, off)
@@ -58,9 +75,26 @@ def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
     return js, binary
 
 
-def check_gltf_images(path: Path) -> None:
-    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones)."""
-    js, binary = _gltf_json(path)
+def check_gltf_extensions(js: dict, path: Path) -> None:
+    """Refuse a required extension that is not read here (trimesh would skip it without a word)."""
+    required = js.get("extensionsRequired") or []
+    for ext in required:
+        if ext not in SUPPORTED_REQUIRED:
+            raise InputError(path, f"glTF requires extension '{ext}', which is not supported "
+                                   f"(supported: {', '.join(SUPPORTED_REQUIRED)})")
+    if "KHR_draco_mesh_compression" in (js.get("extensionsUsed") or []) + list(required):
+        try:
+            import DracoPy  # noqa: F401  (trimesh decodes Draco through it)
+        except ImportError:
+            raise InputError(path, "meshes are Draco-compressed; install DracoPy "
+                                   "(pip install 'meshloc[draco]') to read them") from None
+
+
+def check_gltf_images(path: Path, parsed: tuple[dict, bytes | None] | None = None) -> None:
+    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones);
+    ``parsed`` is the file's (JSON, BIN chunk) when already read (GLB inside a 3D Tiles b3dm)."""
+    js, binary = _gltf_json(path) if parsed is None else parsed
+    check_gltf_extensions(js, path)
     images = js.get("images") or []
     for i, img in enumerate(images):
         what = f"image {i} ('{img.get('name') or img.get('uri', '')[:40]}')"
@@ -122,6 +156,15 @@ def label_from_names(*names: str) -> int | None:
 # ---------------------------------------------------------------------------- writing
 def save_glb(scene: MeshScene, path: Path) -> None:
     """One GLB, a node per part and label (see :func:`meshloc.meshes.io.save_scene`)."""
+    extras = {"origin": [float(x) for x in scene.origin], "crs": scene.crs}
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(glb_bytes(scene.parts, scene.label_names, extras))
+
+
+def glb_bytes(parts: list[MeshPart], label_names: dict[int, str], extras: dict | None = None,
+              draco: bool = False) -> bytes:
+    """GLB of parts as they are (no axis change), a node per part and label; ``extras`` go to
+    the scene extras under ``"meshloc"``; ``draco`` compresses the meshes (needs DracoPy)."""
     import trimesh
     from PIL import Image
     from trimesh.visual import ColorVisuals, TextureVisuals
@@ -129,12 +172,12 @@ def save_glb(scene: MeshScene, path: Path) -> None:
 
     out = trimesh.Scene()
     used: set[str] = set()
-    for part in scene.parts:
+    for part in parts:
         # GLB has no per-face attributes: one node per label, named after it (read back by name)
         labels = part.face_labels if part.face_labels is not None else np.full(part.n_faces, -1, np.int32)
         for lab in np.unique(labels):
             sel = np.flatnonzero(labels == lab)
-            name = scene.label_names.get(int(lab), f"label{int(lab)}") if lab >= 0 else unlabelled_name(part.name)
+            name = label_names.get(int(lab), f"label{int(lab)}") if lab >= 0 else unlabelled_name(part.name)
             node = name
             k = 1
             while node in used:
@@ -155,9 +198,9 @@ def save_glb(scene: MeshScene, path: Path) -> None:
                 c = sub.colors[keep, :3]
                 mesh.visual = ColorVisuals(mesh, vertex_colors=np.column_stack([c, np.full(len(c), 255, np.uint8)]))
             out.add_geometry(mesh, node_name=node, geom_name=node)
-    out.metadata["meshloc"] = {"origin": [float(x) for x in scene.origin], "crs": scene.crs}
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(out.export(file_type="glb"))
+    if extras is not None:
+        out.metadata["meshloc"] = extras
+    return out.export(file_type="glb", extension_draco=draco)
 
 
 def unlabelled_name(name: str) -> str:

@@ -1,4 +1,5 @@
-"""Mesh files <-> :class:`~meshloc.geometry.scene.MeshScene`: PLY, OBJ+MTL, GLB/GLTF, folders of tiles.
+"""Mesh files <-> :class:`~meshloc.geometry.scene.MeshScene`: PLY, OBJ+MTL, GLB/GLTF, folders of tiles,
+3D Tiles tilesets and CityJSON city models.
 
 Loading keeps every coordinate in float64 until the shift to the local frame
 (``local = crs - origin``) and only then converts to float32, so a map stored at 10^6 m CRS
@@ -15,12 +16,23 @@ trimesh gives PLY textures a default diffuse of 0.4 that is not part of the file
 
 Semantic labels: a PLY face property ``label`` or ``semantic``, or, in GLB/GLTF, a node or
 mesh name containing floor / ceiling / wall / door / window / opening ("object" is not
-matched: exporters name nodes "Object_3").
+matched: exporters name nodes "Object_3"); CityJSON semantic surfaces and object types
+(:data:`meshloc.meshes.cityjson.CITYJSON_LABELS`, whose names a scene's ``label_names`` then
+holds, over the default table's).
+
+City formats: a ``tileset.json`` (or any ``.json`` holding ``asset`` and ``root``) is a 3D
+Tiles tileset, read at its finest level of detail unless ``max_error`` is given
+(:mod:`~meshloc.meshes.tiles3d`); earth-centred tiles need the CRS and come in through it.
+A ``.city.json`` / ``.cityjson`` (or a ``.json`` whose ``type`` is CityJSON) is a CityJSON
+model in its own CRS (:mod:`~meshloc.meshes.cityjson`). A folder holding a ``tileset.json``
+is that tileset. Every file a tileset names must lie inside ``root`` (a dataset's folder;
+by default the tileset's own) unless ``allow_outside``.
 
 This module holds the entry points, the dispatch on the extension and the origin
-handling; trimesh reads every format, and what each needs beyond it (checks, extras, the
-writers) lives in :mod:`~meshloc.meshes.ply`, :mod:`~meshloc.meshes.obj` and
-:mod:`~meshloc.meshes.gltf`, over the records they share in :mod:`~meshloc.meshes.raw`.
+handling; trimesh reads every mesh format, and what each needs beyond it (checks, extras, the
+writers) lives in :mod:`~meshloc.meshes.ply`, :mod:`~meshloc.meshes.obj`,
+:mod:`~meshloc.meshes.gltf`, :mod:`~meshloc.meshes.tiles3d` and :mod:`~meshloc.meshes.cityjson`,
+over the records they share in :mod:`~meshloc.meshes.raw`.
 
 Every problem with an input file raises :class:`~meshloc.errors.InputError` naming it.
 """
@@ -34,29 +46,68 @@ from typing import Iterable
 import numpy as np
 
 from meshloc.errors import InputError
-from meshloc.geometry.scene import MeshPart, MeshScene
-from meshloc.meshes import gltf, obj, ply
-from meshloc.meshes.raw import RawFile, RawPart, check_image_file, image_to_rgb, one_line, origin_array
+from meshloc.geometry.scene import SEMANTIC_LABELS, MeshPart, MeshScene
+from meshloc.meshes import cityjson, gltf, obj, ply, tiles3d
+from meshloc.meshes.raw import RawFile, RawPart, check_image_file, one_line, origin_array, raw_part
 
 MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf")
+CITY_EXTENSIONS = (".json", ".city.json", ".cityjson")  # 3D Tiles tilesets and CityJSON (see mesh_format)
+TILESET_NAME = "tileset.json"
 CRS_COORD_THRESHOLD = 1e5  # |coordinate| above this (metres) means "CRS coordinates, not local"
 
 PathLike = str | Path
 
 
 # ---------------------------------------------------------------------------- public API
+def mesh_format(path: PathLike) -> str:
+    """'ply', 'obj', 'glb', 'gltf', '3dtiles' or 'cityjson' (by name, a ``.json`` by its content)."""
+    path = Path(path)
+    name = path.name.lower()
+    if name.endswith((".city.json", ".cityjson")):
+        return "cityjson"
+    ext = path.suffix.lower()
+    if ext in MESH_EXTENSIONS:
+        return ext[1:]
+    if ext == ".json":
+        if name == TILESET_NAME:
+            return "3dtiles"
+        try:
+            with open(path, "rb") as f:
+                head = f.read(1 << 16)
+        except OSError as e:
+            raise InputError(path, f"cannot read: {one_line(e)}") from None
+        if cityjson.looks_like_cityjson(head):
+            return "cityjson"
+        if b'"asset"' in head and b'"root"' in head:
+            return "3dtiles"
+        raise InputError(path, "a .json mesh must be a 3D Tiles tileset or a CityJSON file")
+    raise InputError(path, f"unknown mesh format '{path.suffix or path.name}' (expected "
+                           f"{', '.join(MESH_EXTENSIONS)}, a 3D Tiles tileset.json or a CityJSON .city.json)")
+
+
 def mesh_files(paths: PathLike | Iterable[PathLike]) -> list[Path]:
-    """Expand files and folders (searched recursively, sorted) into the mesh files to load."""
+    """Expand files and folders (searched recursively, sorted) into the mesh files to load.
+
+    A folder holding a ``tileset.json`` is that tileset: the tiles under it are not listed.
+    """
     items = [paths] if isinstance(paths, (str, Path)) else list(paths)
     if not items:
         raise InputError(None, "no mesh files given")
     out: list[Path] = []
     for item in map(Path, items):
         if item.is_dir():
-            found = sorted(p for p in item.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS
-                           and not any(part.startswith(".") for part in p.relative_to(item).parts))
+            def hidden(p: Path) -> bool:
+                return any(part.startswith(".") for part in p.relative_to(item).parts)
+
+            tilesets = sorted(p.parent for p in item.rglob(TILESET_NAME) if p.is_file() and not hidden(p))
+            tops = [d for d in tilesets if not any(d != o and d.is_relative_to(o) for o in tilesets)]
+            found = sorted([d / TILESET_NAME for d in tops] + [
+                p for p in item.rglob("*") if p.is_file() and not hidden(p)
+                and (p.suffix.lower() in MESH_EXTENSIONS or p.name.lower().endswith((".city.json", ".cityjson")))
+                and not any(p.is_relative_to(d) for d in tops)])
             if not found:
-                raise InputError(item, f"folder holds no mesh files ({', '.join(MESH_EXTENSIONS)})")
+                raise InputError(item, f"folder holds no mesh files ({', '.join(MESH_EXTENSIONS)}, tileset.json, "
+                                       ".city.json)")
             out.extend(found)
         else:
             out.append(item)
@@ -64,18 +115,21 @@ def mesh_files(paths: PathLike | Iterable[PathLike]) -> list[Path]:
 
 
 def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | None = None,
-               shift_from_crs: bool = False) -> MeshScene:
-    """Load mesh files / tile folders as one local-frame scene.
+               shift_from_crs: bool = False, max_error: float | None = None, root: PathLike | None = None,
+               allow_outside: bool = False) -> MeshScene:
+    """Load mesh files / tile folders / tilesets / CityJSON files as one local-frame scene.
 
     ``origin`` (float64, CRS units) is the scene origin: ``crs_xyz = local_xyz + origin``.
-    Files in CRS coordinates (``shift_from_crs`` or detected, see module doc) have it
-    subtracted in float64; when it is not given, it is the file's declared origin, or for
-    CRS-coordinate files the rounded centre of their bounding box (z = 0, so local z stays
-    the height), else zero. ``crs`` defaults to the one a file declares.
+    Files in CRS coordinates (``shift_from_crs``, CityJSON, earth-centred tilesets, or
+    detected, see module doc) have it subtracted in float64; when it is not given, it is the
+    file's declared origin, or for CRS-coordinate files the rounded centre of their bounding
+    box (z = 0, so local z stays the height), else zero. ``crs`` defaults to the one a file
+    declares. ``max_error``, ``root`` and ``allow_outside`` are for tilesets (module doc).
     """
-    files = [_load_file(p) for p in mesh_files(paths)]
+    opts = {"crs": crs, "max_error": max_error, "root": root, "allow_outside": allow_outside}
+    files = [_load_file(p, opts) for p in mesh_files(paths)]
     req_origin = None if origin is None else origin_array(origin)
-    shifted = [f.origin is None and (shift_from_crs or _looks_like_crs(f)) for f in files]
+    shifted = [f.origin is None and (f.in_crs or shift_from_crs or _looks_like_crs(f)) for f in files]
 
     if req_origin is not None:
         scene_origin = req_origin
@@ -90,9 +144,12 @@ def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | Non
     if crs is None and len(declared) > 1:
         raise InputError(None, f"mesh files declare different CRSs: {sorted(declared)}")
     for f in files:
-        if crs is not None and f.crs and f.crs.upper() != crs.upper():
+        if crs is not None and f.crs and not same_horizontal_crs(f.crs, crs):
             raise InputError(f.path, f"file declares CRS {f.crs!r} but {crs!r} was requested")
     scene_crs = crs if crs is not None else next(iter(declared), None)
+    label_names: dict[int, str] = {}
+    for f in files:  # a file's own table (CityJSON) or the default one; later files win
+        label_names.update(f.label_names or SEMANTIC_LABELS)
 
     parts: list[MeshPart] = []
     for f, shift in zip(files, shifted):
@@ -107,7 +164,8 @@ def load_scene(paths: PathLike | Iterable[PathLike], origin=None, crs: str | Non
             parts.append(MeshPart(name=rp.name, vertices=v.astype(np.float32), faces=rp.faces, uv=rp.uv,
                                   texture=rp.texture, colors=rp.colors, face_colors=rp.face_colors,
                                   face_labels=rp.face_labels))
-    return MeshScene(parts=parts, origin=scene_origin, crs=scene_crs, source=[str(f.path) for f in files])
+    return MeshScene(parts=parts, origin=scene_origin, crs=scene_crs, label_names=label_names,
+                     source=[str(f.path) for f in files])
 
 
 def load_dataset_scene(dataset_dir: PathLike) -> MeshScene:
@@ -128,7 +186,7 @@ def load_dataset_scene(dataset_dir: PathLike) -> MeshScene:
         mesh = [mesh]
     if not mesh or not all(isinstance(m, str) for m in mesh):
         raise InputError(jpath, "'mesh' must name one or more mesh files relative to the folder")
-    return load_scene([dataset_dir / m for m in mesh], origin=frame.origin, crs=frame.crs)
+    return load_scene([dataset_dir / m for m in mesh], origin=frame.origin, crs=frame.crs, root=dataset_dir)
 
 
 def save_scene(scene: MeshScene, path: PathLike) -> None:
@@ -148,6 +206,24 @@ def save_scene(scene: MeshScene, path: PathLike) -> None:
 
 
 # ---------------------------------------------------------------------------- loading
+def same_horizontal_crs(a: str, b: str) -> bool:
+    """Whether two CRS strings name the same CRS, or a compound CRS and its projected part
+    (heights pass through unchanged, see :mod:`meshloc.geometry.geo`)."""
+    if a.strip().upper() == b.strip().upper():
+        return True
+    import pyproj
+    from pyproj.exceptions import CRSError
+
+    def horizontal(c: str):
+        crs = pyproj.CRS.from_user_input(c)
+        return next((s for s in crs.sub_crs_list if s.is_projected), crs) if crs.is_compound else crs
+
+    try:
+        return horizontal(a).equals(horizontal(b), ignore_axis_order=True)
+    except CRSError:
+        return False
+
+
 def _looks_like_crs(f: RawFile) -> bool:
     return any(len(p.vertices) and np.abs(p.vertices).max() > CRS_COORD_THRESHOLD for p in f.parts)
 
@@ -162,15 +238,19 @@ def _auto_origin(files: list[RawFile]) -> np.ndarray:
     return origin
 
 
-def _load_file(path: Path) -> RawFile:
-    """One file through trimesh, with the checks and extras of its format module."""
+def _load_file(path: Path, opts: dict) -> RawFile:
+    """One file through trimesh (or the tileset / CityJSON reader), with the checks and extras of its format."""
     if not path.exists():
         raise InputError(path, "file not found")
     if not path.is_file():
         raise InputError(path, "not a file")
+    fmt = mesh_format(path)
+    if fmt == "3dtiles":
+        return tiles3d.load_tileset(path, crs=opts["crs"], max_error=opts["max_error"], root=opts["root"],
+                                    allow_outside=opts["allow_outside"])
+    if fmt == "cityjson":
+        return cityjson.read_cityjson(path)
     ext = path.suffix.lower()
-    if ext not in MESH_EXTENSIONS:
-        raise InputError(path, f"unknown mesh format '{path.suffix or path.name}' (expected {', '.join(MESH_EXTENSIONS)})")
     load_kwargs: dict = {}
     declared_origin, declared_crs, header = None, None, None
     if ext == ".ply":
@@ -211,7 +291,7 @@ def _load_file(path: Path) -> RawFile:
             tex_name = tex.name if tex is not None else None
         else:
             tex_name = None
-        part = _raw_part(geom, np.asarray(T, np.float64), name, path, tex_name)
+        part = raw_part(geom, np.asarray(T, np.float64), name, path, tex_name)
         if ext == ".obj":
             obj.fill_obj_texture(part, geom, obj_textures)
         elif ext == ".ply":
@@ -224,36 +304,3 @@ def _load_file(path: Path) -> RawFile:
     if not parts:
         raise InputError(path, "mesh has no faces")
     return RawFile(path, parts, declared_origin, declared_crs)
-
-
-def _raw_part(geom, T: np.ndarray, name: str, path: Path, texture_name: str | None = None) -> RawPart:
-    """A trimesh geometry under node transform ``T``: checked, in float64, with its appearance."""
-    v = np.asarray(geom.vertices, dtype=np.float64)
-    faces = np.asarray(geom.faces, dtype=np.int64)
-    if not np.allclose(T, np.eye(4)):
-        v = v @ T[:3, :3].T + T[:3, 3]
-        if np.linalg.det(T[:3, :3]) < 0:
-            faces = faces[:, ::-1]  # a mirroring node flips the winding (glTF spec)
-    if not np.all(np.isfinite(v)):
-        raise InputError(path, f"'{name}' has NaN or infinite vertex coordinates")
-    if faces.size and (faces.min() < 0 or faces.max() >= len(v)):
-        raise InputError(path, f"'{name}' has face indices outside its {len(v)} vertices")
-    part = RawPart(name=name, vertices=v, faces=faces.astype(np.int32))
-    vis = geom.visual
-    kind = getattr(vis, "kind", None)
-    if kind == "texture":
-        mat = vis.material
-        image = getattr(mat, "baseColorTexture", None) if hasattr(mat, "baseColorTexture") else getattr(mat, "image", None)
-        uv = vis.uv
-        if image is not None and uv is not None and len(uv) == len(v):
-            part.uv = np.asarray(uv, np.float32)
-            part.texture = image_to_rgb(image, path, name, texture_name)
-        else:
-            part.colors = np.tile(np.asarray(mat.main_color, np.uint8)[:3], (len(v), 1))
-    elif kind == "vertex":
-        part.colors = np.asarray(vis.vertex_colors, np.uint8)[:, :3].copy()
-    elif kind == "face":
-        part.face_colors = np.asarray(vis.face_colors, np.uint8)[:, :3].copy()
-    elif kind is None and hasattr(vis, "material"):  # textured visual with neither uv nor image
-        part.colors = np.tile(np.asarray(vis.material.main_color, np.uint8)[:3], (len(v), 1))
-    return part

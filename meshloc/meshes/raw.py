@@ -39,6 +39,8 @@ class RawFile:
     parts: list[RawPart]
     origin: np.ndarray | None = None  # declared by the file (meshloc writer)
     crs: str | None = None
+    in_crs: bool = False  # vertices are CRS coordinates (3D Tiles from ECEF, CityJSON): always shifted
+    label_names: dict[int, str] | None = None  # the file's own label table (CityJSON)
 
 
 def one_line(e: BaseException) -> str:
@@ -54,6 +56,39 @@ def origin_array(origin) -> np.ndarray:
     if o.shape != (3,) or not np.all(np.isfinite(o)):
         raise InputError(None, f"origin must be 3 finite numbers, got {np.asarray(origin).tolist()}")
     return o
+
+
+def raw_part(geom, T: np.ndarray, name: str, path: Path, texture_name: str | None = None) -> RawPart:
+    """A trimesh geometry under node transform ``T``: checked, in float64, with its appearance."""
+    v = np.asarray(geom.vertices, dtype=np.float64)
+    faces = np.asarray(geom.faces, dtype=np.int64)
+    if not np.allclose(T, np.eye(4)):
+        v = v @ T[:3, :3].T + T[:3, 3]
+        if np.linalg.det(T[:3, :3]) < 0:
+            faces = faces[:, ::-1]  # a mirroring node flips the winding (glTF spec)
+    if not np.all(np.isfinite(v)):
+        raise InputError(path, f"'{name}' has NaN or infinite vertex coordinates")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(v)):
+        raise InputError(path, f"'{name}' has face indices outside its {len(v)} vertices")
+    part = RawPart(name=name, vertices=v, faces=faces.astype(np.int32))
+    vis = geom.visual
+    kind = getattr(vis, "kind", None)
+    if kind == "texture":
+        mat = vis.material
+        image = getattr(mat, "baseColorTexture", None) if hasattr(mat, "baseColorTexture") else getattr(mat, "image", None)
+        uv = vis.uv
+        if image is not None and uv is not None and len(uv) == len(v):
+            part.uv = np.asarray(uv, np.float32)
+            part.texture = image_to_rgb(image, path, name, texture_name)
+        else:
+            part.colors = np.tile(np.asarray(mat.main_color, np.uint8)[:3], (len(v), 1))
+    elif kind == "vertex":
+        part.colors = np.asarray(vis.vertex_colors, np.uint8)[:, :3].copy()
+    elif kind == "face":
+        part.face_colors = np.asarray(vis.face_colors, np.uint8)[:, :3].copy()
+    elif kind is None and hasattr(vis, "material"):  # textured visual with neither uv nor image
+        part.colors = np.tile(np.asarray(vis.material.main_color, np.uint8)[:3], (len(v), 1))
+    return part
 
 
 # ---------------------------------------------------------------------------- images
