@@ -250,3 +250,41 @@ def test_bad_cityjson_gets_one_line_each(tmp_path):
     doc = copy.deepcopy(model_json())
     doc["metadata"]["referenceSystem"] = "https://www.opengis.net/def/crs/NOPE/0/1"
     expect(doc, "is not a CRS pyproj knows")
+
+
+# ---------------------------------------------------------------------------- the synthetic city as CityJSON
+def test_synth_city_as_cityjson_renders_like_the_glb_with_the_city_labels(tmp_path):
+    from cjio import cityjson as cj
+
+    from meshloc.datasets import Dataset
+    from meshloc.geometry.scene import MeshPart, MeshScene
+    from meshloc.synth import CITY_LABELS, CityParams, build_city
+    from tests.test_tiles3d import SYNTH_ARGS, compare_depths, synth
+
+    glb_ds, cj_ds = synth(tmp_path, "glb"), synth(tmp_path, "cityjson")
+    ds = Dataset.load(cj_ds)
+    assert ds.info.mesh == ("mesh/city.city.json",) and ds.validate() == []
+    with open(cj_ds / "mesh/city.city.json") as f:
+        cm = cj.CityJSON(file=f)
+    assert cm.get_epsg() == 32633 and "transform" in cm.j  # compressed vertices, the city's CRS
+    types = {o["type"] for o in cm.j["CityObjects"].values()}
+    assert types == {"Building", "TINRelief", "SolitaryVegetationObject", "CityFurniture"}
+    worst = compare_depths(glb_ds, cj_ds)
+    print(f"synth city: CityJSON vs GLB depth, max {worst * 1e3:.4f} mm")
+    assert worst < 0.01
+    # labels: the query scene's labels on the map's geometry, rendered, against the CityJSON's
+    args = dict(zip(SYNTH_ARGS[::2], SYNTH_ARGS[1::2]))
+    city = build_city(CityParams(seed=int(args["--seed"]), size=int(args["--size"]), n_queries=3, image_width=128,
+                                 texture_ppm=4.0, ground_ppm=round(4.0 * 7 / 12, 4), map_texture_scale=0.25))
+    labels = {p.name: p.face_labels for p in city.query_scene.parts}
+    truth = MeshScene([MeshPart(p.name, p.vertices, p.faces, face_labels=labels[p.name]) for p in city.map_scene.parts],
+                      origin=city.map_scene.origin, crs=city.map_scene.crs)
+    r_truth, r_cj = renderers.create("embree", truth), renderers.create("embree", load_dataset_scene(cj_ds))
+    seen = set()
+    for q in ds.queries:
+        a, b = r_truth.render(q.camera, ds.gt[q.name]).label, r_cj.render(q.camera, ds.gt[q.name]).label
+        assert (a == b).mean() > 0.995, q.name
+        seen |= set(np.unique(b[b >= 0]).tolist())
+    assert seen >= {0, 2} and seen <= {0, 1, 2, 3, 4}
+    assert {CITYJSON_LABELS[k] for k in (0, 1, 3, 4)} == {"ground", "roof", "vegetation", "furniture"}
+    assert [CITY_LABELS[k] for k in (0, 1, 2, 3, 4)] == ["ground", "roof", "facade", "tree", "pole"]

@@ -366,3 +366,56 @@ def test_bad_tilesets_get_one_line_each(tmp_path):
     messages["implicit tiling"] = _expect(lambda: load_scene(ts), "implicit tiling, which is not supported")
     for k, m in messages.items():
         print(f"{k}: {m}")
+
+
+# ---------------------------------------------------------------------------- the synthetic city as 3D Tiles
+SYNTH_ARGS = ["--seed", "2", "--size", "1", "--queries", "3", "--width", "128", "--texture-ppm", "4",
+              "--map-texture-scale", "0.25"]
+
+
+def synth(root: Path, fmt: str) -> Path:
+    from typer.testing import CliRunner
+
+    from meshloc.cli import app
+
+    r = CliRunner().invoke(app, ["synth", "city", "--out", str(root / fmt), "--format", fmt, *SYNTH_ARGS])
+    assert r.exit_code == 0, r.output
+    return root / fmt
+
+
+def compare_depths(a: Path, b: Path) -> float:
+    """Max |depth difference| over a dataset's GT poses (embree), the hit masks being equal."""
+    import renderers
+
+    from meshloc.datasets import Dataset
+
+    ds = Dataset.load(a)
+    ra, rb = (renderers.create("embree", load_dataset_scene(p)) for p in (a, b))
+    worst = 0.0
+    for q in ds.queries:
+        da, db = ra.render(q.camera, ds.gt[q.name]).depth, rb.render(q.camera, ds.gt[q.name]).depth
+        hit = da > 0
+        assert hit.mean() > 0.5 and np.array_equal(hit, db > 0), q.name
+        worst = max(worst, float(np.abs(da - db)[hit].max()))
+    return worst
+
+
+def test_synth_city_as_3d_tiles_renders_like_the_glb(tmp_path):
+    from typer.testing import CliRunner
+
+    from meshloc.cli import app
+    from meshloc.datasets import Dataset
+
+    glb_ds, tiles_ds = synth(tmp_path, "glb"), synth(tmp_path, "3dtiles")
+    ds = Dataset.load(tiles_ds)
+    assert ds.info.mesh == ("mesh/tiles/tileset.json",) and ds.validate() == []
+    index = read_tile_index(tiles_ds / "mesh/tiles/tileset.json")
+    assert index.tiles[0].volume.kind == "region" and len(index.tiles) > 2
+    assert abs(np.linalg.norm(index.tiles[0].transform[:3, 3]) - 6.36e6) < 3e4  # an ECEF root, near Berlin
+    assert all(t.volume.kind == "box" and t.contents for t in index.tiles[1:])
+    worst = compare_depths(glb_ds, tiles_ds)
+    print(f"synth city: 3D Tiles vs GLB depth, max {worst * 1e3:.4f} mm")
+    assert worst < 0.01
+    # the same parameters in another format are not "the same folder"
+    r = CliRunner().invoke(app, ["synth", "city", "--out", str(glb_ds), "--format", "3dtiles", *SYNTH_ARGS])
+    assert r.exit_code == 2 and "holds the map as glb, not 3dtiles" in r.output

@@ -28,19 +28,25 @@ def city(
                                     help="Map textures are this fraction of the query resolution."),
     overwrite: bool = typer.Option(False, "--overwrite",
                                    help="Replace an existing output made with other parameters."),
+    mesh_format: str = typer.Option("glb", "--format",
+                                    help="Map mesh format: glb (mesh/city.glb), 3dtiles (mesh/tiles/tileset.json, "
+                                         "GLB tiles under an ECEF root) or cityjson (mesh/city.city.json)."),
 ) -> None:
     """Generate a georeferenced city (map mesh, roads.osm, queries, GT poses, GNSS priors).
 
-    The map mesh (mesh/city.glb) is simpler than the scene the queries are rendered from
+    The map mesh (mesh/city.glb, or the --format's) is simpler than the scene the queries are rendered from
     (lower texture resolution, no cars, pedestrians, balconies or street furniture) and the
     queries add sun and shadows, sky, exposure, white balance, blur, noise and JPEG. An
     existing folder made with the same parameters is reused.
     """
     from meshloc.synth import CityParams, generate_city_dataset
+    from meshloc.synth.export import FORMATS
 
+    if mesh_format not in FORMATS:
+        raise typer.BadParameter(f"must be one of {', '.join(FORMATS)}, got {mesh_format!r}", param_hint="--format")
     p = CityParams(seed=seed, size=size, n_queries=queries, image_width=width, texture_ppm=texture_ppm,
                    ground_ppm=round(texture_ppm * 7 / 12, 4), map_texture_scale=map_scale)
-    res = generate_city_dataset(out, p, overwrite=overwrite, log=typer.echo)
+    res = generate_city_dataset(out, p, overwrite=overwrite, log=typer.echo, mesh_format=mesh_format)
     if not res.reused:
         typer.echo(f"wrote {res.root} ({res.n_queries} queries) in {res.seconds:.1f} s; "
                    f"overview: {res.root / 'meta' / 'overview.png'}")

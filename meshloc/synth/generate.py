@@ -3,6 +3,7 @@
 Layout of the output::
 
     dataset.json  mesh/city.glb  roads.osm  queries/q000.jpg ...  queries.txt  gt_poses.txt  priors.csv
+    (the mesh, by ``mesh_format``: mesh/city.glb, mesh/tiles/tileset.json + tiles, or mesh/city.city.json)
     meta/params.json     the parameters and their digest (written last: marks a complete folder)
     meta/queries.csv     per query: category, hard flag, building share, appearance, prior error
     meta/hard_queries.txt the queries whose honest answer is probably no_fix, and why
@@ -11,7 +12,9 @@ Layout of the output::
 
 The text files (queries.txt, gt_poses.txt, priors.csv, roads.osm, meta/queries.csv) are
 byte-identical for the same parameters. An existing folder is reused when its
-``meta/params.json`` has the same digest; anything else needs ``overwrite=True``.
+``meta/params.json`` has the same digest and mesh format; anything else needs
+``overwrite=True``. The format is recorded beside the digest, not in it, so the digest of
+a parameter set stays what it was.
 """
 
 from __future__ import annotations
@@ -31,14 +34,15 @@ from meshloc.errors import InputError
 from meshloc.util.images import encode_image
 from meshloc.util.files import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic
 from meshloc.synth.city import City, build_city
+from meshloc.synth.export import FORMATS, MESH_NAMES, export_city_mesh
 from meshloc.synth.params import GENERATOR_VERSION, CityParams, stage_rng
 from meshloc.synth.queries import (QueryPlan, QueryRenderer, PriorErrors, appearance_dict, make_priors,
                                    plan_queries, sample_prior_errors)
 
-MESH_NAME = "mesh/city.glb"
+MESH_NAME = MESH_NAMES["glb"]
 # What this generator writes: removed (and only these) by overwrite.
 OUTPUTS = ("dataset.json", "mesh", "queries", "queries.txt", "gt_poses.txt", "priors.csv", "roads.osm", "meta")
-REQUIRED = ("dataset.json", MESH_NAME, "queries.txt", "gt_poses.txt", "priors.csv", "roads.osm", "meta/params.json")
+REQUIRED = ("dataset.json", "queries.txt", "gt_poses.txt", "priors.csv", "roads.osm", "meta/params.json")
 
 
 @dataclass(frozen=True)
@@ -50,34 +54,47 @@ class GenerateResult:
     stats: dict
 
 
-def _params_record(p: CityParams) -> dict:
-    return {"generator_version": GENERATOR_VERSION, "digest": p.digest(), "params": p.to_json()}
+def _params_record(p: CityParams, mesh_format: str) -> dict:
+    return {"generator_version": GENERATOR_VERSION, "digest": p.digest(), "mesh_format": mesh_format,
+            "params": p.to_json()}
 
 
 def existing_digest(root: Path) -> str | None:
+    return _existing_record(root).get("digest")
+
+
+def _existing_record(root: Path) -> dict:
     f = root / "meta" / "params.json"
     try:
-        return json.loads(f.read_text()).get("digest")
-    except (OSError, ValueError, AttributeError):
-        return None
+        rec = json.loads(f.read_text())
+        return rec if isinstance(rec, dict) else {}
+    except (OSError, ValueError):
+        return {}
 
 
 def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = False,
-                          log: Callable[[str], None] = lambda s: None) -> GenerateResult:
-    """Generate (or reuse) the dataset folder ``root`` for parameters ``p``."""
+                          log: Callable[[str], None] = lambda s: None, mesh_format: str = "glb") -> GenerateResult:
+    """Generate (or reuse) the dataset folder ``root`` for parameters ``p``; the map mesh in
+    ``mesh_format`` (``glb``, ``3dtiles`` or ``cityjson``)."""
     root = Path(root)
     t_start = time.perf_counter()
+    if mesh_format not in FORMATS:
+        raise ValueError(f"unknown mesh format {mesh_format!r} (one of {', '.join(FORMATS)})")
     if root.exists() and not root.is_dir():
         raise InputError(root, "exists and is not a folder")
     if root.is_dir() and any(root.iterdir()):
-        complete = all((root / r).exists() for r in REQUIRED)
+        rec = _existing_record(root)
+        fmt = rec.get("mesh_format", "glb")  # folders from before the format was recorded are GLB
+        complete = all((root / r).exists() for r in REQUIRED) and fmt in MESH_NAMES and (root / MESH_NAMES[fmt]).exists()
         if not overwrite:
-            if complete and existing_digest(root) == p.digest():
+            if complete and rec.get("digest") == p.digest() and fmt == mesh_format:
                 stats = json.loads((root / "meta" / "stats.json").read_text()) if (root / "meta" / "stats.json").is_file() else {}
                 n = sum(1 for ln in (root / "queries.txt").read_text().splitlines() if ln.strip() and not ln.startswith("#"))
                 log(f"reusing {root} (same parameters, digest {p.digest()[:12]})")
                 return GenerateResult(root, True, n, 0.0, stats)
-            why = "was made with other parameters" if complete else "is not empty and not a complete synthetic city"
+            why = ("was made with other parameters" if complete and rec.get("digest") != p.digest() else
+                   f"holds the map as {fmt}, not {mesh_format}" if complete
+                   else "is not empty and not a complete synthetic city")
             raise InputError(root, f"output folder {why}; pass --overwrite to replace it")
         for name in OUTPUTS:
             q = root / name
@@ -97,10 +114,7 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
         f"({t_city:.1f} s)")
 
     t0 = time.perf_counter()
-    from meshloc.meshes.io import save_scene
-
-    (root / "mesh").mkdir(exist_ok=True)
-    save_scene(city.map_scene, root / MESH_NAME)
+    mesh_name = export_city_mesh(city, root, mesh_format)
     write_text_atomic(root / "roads.osm", city.osm())
     t_mesh = time.perf_counter() - t0
 
@@ -118,7 +132,7 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
 
     errors = sample_prior_errors(p.prior, stage_rng(p.seed, "priors"), len(plans))
     priors = make_priors(plans, errors, city.frame, p.prior.heading_claimed_deg)
-    _write_dataset(root, city, plans, priors)
+    _write_dataset(root, city, plans, priors, mesh_name)
     _write_meta(root, city, plans, errors)
     stats = dict(city.stats)
     stats["seconds"] = dict(stats["seconds"], city_total=round(t_city, 2), mesh_and_osm=round(t_mesh, 2),
@@ -127,18 +141,18 @@ def generate_city_dataset(root: str | Path, p: CityParams, overwrite: bool = Fal
     stats["queries"] = {c: sum(pl.category == c for pl in plans) for c in ("street", "off_street", "courtyard", "outside")}
     write_json_atomic(root / "meta" / "stats.json", stats)
     _overview(root / "meta" / "overview.png", city, plans, priors)
-    write_json_atomic(root / "meta" / "params.json", _params_record(p))  # last: the folder is complete
+    write_json_atomic(root / "meta" / "params.json", _params_record(p, mesh_format))  # last: the folder is complete
     return GenerateResult(root, False, len(plans), time.perf_counter() - t_start, stats)
 
 
-def _write_dataset(root: Path, city: City, plans: list[QueryPlan], priors) -> None:
+def _write_dataset(root: Path, city: City, plans: list[QueryPlan], priors, mesh_name: str = MESH_NAME) -> None:
     from meshloc.datasets import DatasetInfo, Query, write_dataset
 
     p = city.params
     n_hard = sum(pl.hard for pl in plans)
     info = DatasetInfo(
         name=f"synth-city-seed{p.seed}", kind="outdoor", crs=p.crs, origin=tuple(float(v) for v in p.origin),
-        mesh=(MESH_NAME,), roads="roads.osm", source=f"meshloc synth city seed {p.seed}",
+        mesh=(mesh_name,), roads="roads.osm", source=f"meshloc synth city seed {p.seed}",
         license="CC0-1.0 (procedurally generated)",
         notes=(f"Generated city ({p.size}x{p.size} blocks). Queries are rendered from a more detailed scene than "
                f"the map mesh (x{1 / p.map_texture_scale:.1f} texture resolution, balconies, cars, pedestrians, "
