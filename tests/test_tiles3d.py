@@ -293,6 +293,51 @@ def test_draco_compressed_tiles(tmp_path, monkeypatch):
         load_scene(tmp_path / "tileset.json", origin=ORIGIN, crs=CRS)
 
 
+def test_b3dm_variants_cmpt_and_gltf_content(tmp_path):
+    """RTC_CENTER in the feature table's binary body, Cesium's legacy b3dm header, a cmpt of
+    both, and a .gltf tile with an external buffer (which must stay inside the folder)."""
+    v, f = _box(2.0)
+    rtc = np.array([10.0, 20.0, 30.0], np.float32)
+    binary = b3dm(glb(v, f, "bin"), {"BATCH_LENGTH": 0, "RTC_CENTER": {"byteOffset": 0}}, rtc.tobytes())
+    body = glb(v, f, "legacy")
+    # legacy layout 1: magic, version, byteLength, batchLength, batchTableByteLength (20 bytes)
+    bt = b'{"id":[]}'
+    legacy = struct.pack("<4s4I", b"b3dm", 1, 20 + len(bt) + len(body), 0, len(bt)) + bt + body
+    tiles = [binary + b"\0" * (-len(binary) % 8), legacy + b"\0" * (-len(legacy) % 8)]
+    tiles[1] = tiles[1][:8] + struct.pack("<I", len(tiles[1])) + tiles[1][12:]
+    cmpt = struct.pack("<4s3I", b"cmpt", 1, 16 + sum(map(len, tiles)), 2) + b"".join(tiles)
+    (tmp_path / "c.cmpt").write_bytes(cmpt)
+    # a .gltf whose positions live in an external .bin
+    vb = np.ascontiguousarray(v, np.float32).tobytes()
+    ib = np.ascontiguousarray(f, np.uint32).tobytes()
+    (tmp_path / "g.bin").write_bytes(ib + vb)
+    gl = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+          "nodes": [{"mesh": 0, "name": "g", "translation": [0, 0, -5.0]}],  # glTF -z: north once z-up
+          "meshes": [{"primitives": [{"attributes": {"POSITION": 1}, "indices": 0}]}],
+          "accessors": [{"bufferView": 0, "componentType": 5125, "count": f.size, "type": "SCALAR"},
+                        {"bufferView": 1, "componentType": 5126, "count": len(v), "type": "VEC3",
+                         "min": v.min(0).tolist(), "max": v.max(0).tolist()}],
+          "bufferViews": [{"buffer": 0, "byteLength": len(ib)}, {"buffer": 0, "byteOffset": len(ib), "byteLength": len(vb)}],
+          "buffers": [{"uri": "g.bin", "byteLength": len(ib) + len(vb)}]}
+    write_json(tmp_path / "g.gltf", gl)
+    vol = {"sphere": [0, 0, 0, 100]}
+    write_json(tmp_path / "tileset.json", {"asset": {"version": "1.0"}, "geometricError": 1, "root": {
+        "boundingVolume": vol, "geometricError": 1, "children": [
+            {"boundingVolume": vol, "geometricError": 0, "content": {"uri": "c.cmpt"}},
+            {"boundingVolume": vol, "geometricError": 0, "content": {"uri": "g.gltf"}}]}})
+    scene = load_scene(tmp_path / "tileset.json")
+    assert [p.name for p in scene.parts] == ["c.cmpt/bin", "c.cmpt/legacy", "g.gltf/g"]
+    centres = [p.vertices.astype(np.float64).mean(0) for p in scene.parts]
+    np.testing.assert_allclose(centres, [rtc, [0, 0, 0], [0, 5.0, 0]], atol=1e-5)
+    gl["buffers"][0]["uri"] = "../g.bin"
+    (tmp_path / "sub").mkdir()
+    write_json(tmp_path / "sub/g.gltf", gl)
+    write_json(tmp_path / "sub/tileset.json", {"asset": {"version": "1.1"}, "geometricError": 0, "root": {
+        "boundingVolume": vol, "geometricError": 0, "content": {"uri": "g.gltf"}}})
+    with pytest.raises(InputError, match=r"g.gltf: buffer '../g.bin' lies outside"):
+        load_scene(tmp_path / "sub/tileset.json")
+
+
 # ---------------------------------------------------------------------------- datasets and bad input
 def _one_tile(folder: Path, uri: str = "t.glb", **root) -> Path:
     (folder / "t.glb").parent.mkdir(parents=True, exist_ok=True)

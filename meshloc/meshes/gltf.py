@@ -31,10 +31,10 @@ _NAME_LABEL_RE = re.compile(
 
 # ---------------------------------------------------------------------------- reading
 # Required glTF extensions that reading handles: trimesh decodes Draco (with DracoPy) and
-# integer positions; the rest change nothing a renderer here draws. CESIUM_RTC is 3D Tiles'
-# (meshloc.meshes.tiles3d applies it).
+# integer positions (not normalized ones: refused below); the rest change nothing a renderer
+# here draws. 3D Tiles content may also require CESIUM_RTC, which meshloc.meshes.tiles3d applies.
 SUPPORTED_REQUIRED = ("KHR_draco_mesh_compression", "KHR_mesh_quantization", "KHR_materials_unlit",
-                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness", "CESIUM_RTC")
+                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness")
 
 
 def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
@@ -75,13 +75,22 @@ def parse_glb(data: bytes, path: Path) -> tuple[dict, bytes | None]:
     return js, binary
 
 
-def check_gltf_extensions(js: dict, path: Path) -> None:
-    """Refuse a required extension that is not read here (trimesh would skip it without a word)."""
+def check_gltf_extensions(js: dict, path: Path, also: tuple[str, ...] = ()) -> None:
+    """Refuse what trimesh would read wrongly without a word: a required extension not read
+    here (``also``: more that the caller applies), normalized integer positions, Draco
+    without DracoPy."""
     required = js.get("extensionsRequired") or []
     for ext in required:
-        if ext not in SUPPORTED_REQUIRED:
+        if ext not in SUPPORTED_REQUIRED + also:
             raise InputError(path, f"glTF requires extension '{ext}', which is not supported "
-                                   f"(supported: {', '.join(SUPPORTED_REQUIRED)})")
+                                   f"(supported: {', '.join(SUPPORTED_REQUIRED + also)})")
+    accessors = js.get("accessors") or []
+    for mesh in js.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            k = (prim.get("attributes") or {}).get("POSITION")
+            if isinstance(k, int) and 0 <= k < len(accessors) and accessors[k].get("normalized"):
+                raise InputError(path, "positions are normalized integers (KHR_mesh_quantization), "
+                                       "which are not dequantized here")
     if "KHR_draco_mesh_compression" in (js.get("extensionsUsed") or []) + list(required):
         try:
             import DracoPy  # noqa: F401  (trimesh decodes Draco through it)
@@ -90,11 +99,13 @@ def check_gltf_extensions(js: dict, path: Path) -> None:
                                    "(pip install 'meshloc[draco]') to read them") from None
 
 
-def check_gltf_images(path: Path, parsed: tuple[dict, bytes | None] | None = None) -> None:
-    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones);
-    ``parsed`` is the file's (JSON, BIN chunk) when already read (GLB inside a 3D Tiles b3dm)."""
+def check_gltf_images(path: Path, parsed: tuple[dict, bytes | None] | None = None,
+                      also: tuple[str, ...] = ()) -> None:
+    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones),
+    and its extensions (:func:`check_gltf_extensions`); ``parsed`` is the file's (JSON, BIN chunk)
+    when already read (GLB inside a 3D Tiles b3dm)."""
     js, binary = _gltf_json(path) if parsed is None else parsed
-    check_gltf_extensions(js, path)
+    check_gltf_extensions(js, path, also)
     images = js.get("images") or []
     for i, img in enumerate(images):
         what = f"image {i} ('{img.get('name') or img.get('uri', '')[:40]}')"

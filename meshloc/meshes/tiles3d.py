@@ -393,7 +393,7 @@ def _gltf_parts(f: Path, glb: bytes | None, tile: Tile, rtc: np.ndarray | None, 
     import trimesh
 
     parsed = gltf.parse_glb(glb, f) if glb is not None else (_read_json(f), None)
-    gltf.check_gltf_images(f, parsed if glb is not None else None)
+    gltf.check_gltf_images(f, parsed if glb is not None else None, also=("CESIUM_RTC",))
     cesium_rtc = ((parsed[0].get("extensions") or {}).get("CESIUM_RTC") or {}).get("center")
     if cesium_rtc is not None:  # like RTC_CENTER: in the z-up tile frame
         rtc = (0 if rtc is None else rtc) + np.asarray(cesium_rtc, np.float64).reshape(3)
