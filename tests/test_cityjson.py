@@ -259,7 +259,7 @@ def test_synth_city_as_cityjson_renders_like_the_glb_with_the_city_labels(tmp_pa
     from meshloc.datasets import Dataset
     from meshloc.geometry.scene import MeshPart, MeshScene
     from meshloc.synth import CITY_LABELS, CityParams, build_city
-    from tests.test_tiles3d import SYNTH_ARGS, compare_depths, synth
+    from test_tiles3d import SYNTH_ARGS, compare_depths, synth  # tests/ is on sys.path (rootdir-less test files)
 
     glb_ds, cj_ds = synth(tmp_path, "glb"), synth(tmp_path, "cityjson")
     ds = Dataset.load(cj_ds)

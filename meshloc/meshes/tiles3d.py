@@ -8,7 +8,8 @@ The index (:class:`TileIndex`) is separate from the geometry so that a streaming
 pick tiles by distance (:meth:`BoundingVolume.distance`) and load them one at a time
 (:func:`load_tile`). Every tile carries its composed ``transform`` (tile frame -> tileset
 frame: the root's and every ancestor's transform, external tilesets included), its bounding
-volume in the tileset frame and its ``geometricError``.
+volume in the tileset frame and its ``geometricError``. A camera in a map's local frame
+goes to the tileset frame of an earth-centred tileset by ``GeoFrame.local_to_ecef``.
 
 A glTF vertex reaches the tileset frame as
 ``tile.transform @ translate(RTC_CENTER or CESIUM_RTC) @ Y_UP_TO_Z_UP @ node matrix``
@@ -42,6 +43,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from meshloc.errors import InputError
+from meshloc.geometry.geo import GeoFrame, enu_to_ecef
 from meshloc.meshes import gltf
 from meshloc.meshes.raw import RawFile, RawPart, one_line, raw_part
 
@@ -87,7 +89,7 @@ class BoundingVolume:
 
 @dataclass(frozen=True, eq=False)
 class Tile:
-    key: str  # child indices from the root, "0.2.1" (an external tileset's root adds ".0")
+    key: str  # child indices from the root, "0.2.1" (an external tileset's root adds ".x0")
     volume: BoundingVolume
     geometric_error: float
     refine: str  # "REPLACE" or "ADD" (inherited when the tile does not say)
@@ -133,8 +135,6 @@ def read_tile_index(path: PathLike, root: PathLike | None = None, allow_outside:
     Content files are checked to exist and to lie inside ``root`` (default: the tileset's
     folder) but not read.
     """
-    from meshloc.geometry.geo import GeoFrame
-
     path = Path(path)
     root = (Path(root) if root is not None else path.parent).resolve()
     walker = _Walker(root, allow_outside, GeoFrame())
@@ -274,8 +274,6 @@ def _volume(js, T: np.ndarray, src: Path, where: str, geo) -> BoundingVolume:
             e += 2 * np.pi  # crosses the antimeridian
         lon, lat, h = np.meshgrid(np.linspace(w, e, 5), np.linspace(s, n, 5), [h0, h1])
         pts = geo.wgs84_to_ecef(np.degrees(lat).ravel(), np.degrees(lon).ravel(), h.ravel())
-        from meshloc.geometry.geo import enu_to_ecef
-
         axes = enu_to_ecef(np.degrees((s + n) / 2), np.degrees((w + e) / 2))[:3, :3]
         q = (pts - pts.mean(0)) @ axes
         lo, hi = q.min(0), q.max(0)
@@ -428,8 +426,6 @@ def load_tileset(path: PathLike, crs: str | None = None, max_error: float | None
     Earth-centred tilesets (``ecef``; None: decided from the vertices, see the module doc)
     come back in CRS coordinates of ``crs`` (required for them); others as they are.
     """
-    from meshloc.geometry.geo import GeoFrame
-
     index = read_tile_index(path, root, allow_outside)
     parts = [p for t in index.select(max_error) for p in load_tile(index, t)]
     if not parts:
@@ -448,8 +444,6 @@ def load_tileset(path: PathLike, crs: str | None = None, max_error: float | None
 
 
 def _looks_earth_centred(parts: list[RawPart]) -> bool:
-    from meshloc.geometry.geo import GeoFrame
-
     v = np.concatenate([p.vertices[:: max(1, len(p.vertices) // 64)] for p in parts])
     r = np.linalg.norm(v, axis=1)
     if r.min() < 6.2e6 or r.max() > 6.5e6:
