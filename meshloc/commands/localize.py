@@ -14,7 +14,7 @@ from typing import Literal, Optional, get_args
 
 import typer
 
-from meshloc.commands import user_errors
+from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, user_errors
 
 # Spelled out so that `meshloc --help` imports nothing heavy; tests/test_localize.py checks
 # that they equal meshloc.localization.strategies.STRATEGIES and meshloc.geometry.pnp.SOLVERS.
@@ -34,14 +34,16 @@ def parse_names(text: str | None) -> list[str] | None:
 
 
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
-                 progress: bool = True, workers: int = 0, scheduler: str | None = None) -> str:
+                 progress: bool = True, workers: int = 0, scheduler: str | None = None,
+                 allow_outside_paths: bool = False, allow_network: str | None = None) -> str:
     """Localize, write the results folder, return the summary text."""
     from meshloc.evaluation.viz import MatchImageWriter
     from meshloc.localization.run import localize_queries
 
     t0 = time.perf_counter()
     results = localize_queries(map_dir, config, dataset, out, workers=workers, scheduler=scheduler,
-                               progress=progress, names=names, on_query=MatchImageWriter(out) if viz else None)
+                               progress=progress, names=names, on_query=MatchImageWriter(out) if viz else None,
+                               allow_outside_paths=allow_outside_paths, allow_network=allow_network)
     n_ok = sum(r.status == "ok" for r in results)
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
     lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}) "
@@ -122,6 +124,8 @@ def register(app: typer.Typer) -> None:
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="An existing Dask cluster, e.g. "
                                                                           "tcp://host:8786 (workers see the paths)."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+        allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
+        allow_network: Optional[str] = ALLOW_NETWORK,
     ) -> None:
         """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
         if workers and scheduler:
@@ -134,4 +138,5 @@ def register(app: typer.Typer) -> None:
             "refine.gravity_tol_deg": gravity_tol,
         })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
-                                workers=workers, scheduler=scheduler))
+                                workers=workers, scheduler=scheduler, allow_outside_paths=allow_outside_paths,
+                                allow_network=allow_network))

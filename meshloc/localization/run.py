@@ -74,11 +74,12 @@ def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Local
 
 def localize_dataset(loc: Localizer, dataset_dir: str | Path, out_dir: str | Path, *, progress: bool = True,
                      names: Sequence[str] | None = None,
-                     on_query: Callable[[str, Localization], None] | None = None) -> list[QueryResult]:
+                     on_query: Callable[[str, Localization], None] | None = None,
+                     allow_outside_paths: bool = False) -> list[QueryResult]:
     """Localize every query of a DATASET.md folder (or ``names``) and write the results folder."""
     from tqdm import tqdm
 
-    ds = Dataset.load(dataset_dir, require_images=False)
+    ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
     check_same_frame(loc.map, ds)
     queries = select_names(ds, names)
     out_dir = Path(out_dir)
@@ -116,9 +117,11 @@ def write_run_json(out_dir: Path, map_root, config, backend: str, dataset: Path,
 class DatasetLocalizer:
     """What one process holds to localize a dataset's queries by name: the Localizer, the dataset."""
 
-    def __init__(self, map_dir: str, config, dataset_dir: str, on_query: Callable | None = None) -> None:
-        self.loc = Localizer.from_map(map_dir, config)
-        self.ds = Dataset.load(dataset_dir, require_images=False)
+    def __init__(self, map_dir: str, config, dataset_dir: str, on_query: Callable | None = None,
+                 allow_outside_paths: bool = False, allow_network: str | None = None) -> None:
+        self.loc = Localizer.from_map(map_dir, config, allow_network=allow_network,
+                                      allow_outside_paths=allow_outside_paths)
+        self.ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
         self.queries = {q.name: q for q in self.ds.queries}
         self.on_query = on_query
 
@@ -134,19 +137,20 @@ class DatasetLocalizer:
 
 def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_dir: str | Path, *,
                      workers: int = 0, scheduler: str | None = None, progress: bool = True,
-                     names: Sequence[str] | None = None, on_query: Callable | None = None) -> list[QueryResult]:
+                     names: Sequence[str] | None = None, on_query: Callable | None = None,
+                     allow_outside_paths: bool = False, allow_network: str | None = None) -> list[QueryResult]:
     """Localize the dataset's queries (or ``names``) in ``workers`` processes; write the results folder."""
     from tqdm import tqdm
 
     from meshloc.mapping import MapFolder
     from meshloc.util.dask_pool import Pool
 
-    ds = Dataset.load(dataset_dir, require_images=False)
+    ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
     m = MapFolder.load(map_dir)
     check_same_frame(m, ds)  # here, before any worker starts: one clear error
     queries = select_names(ds, names)
     factory = functools.partial(DatasetLocalizer, str(Path(map_dir).resolve()), config,
-                                str(Path(dataset_dir).resolve()), on_query)
+                                str(Path(dataset_dir).resolve()), on_query, allow_outside_paths, allow_network)
     results: list[QueryResult | None] = [None] * len(queries)
     n_ok = 0
     with Pool(factory, workers=workers, scheduler=scheduler, threads=config.threads or 1,

@@ -51,6 +51,8 @@ class WorkerSpec:
     local_features: str | None = None  # feature-store family, or None
     local_max_keypoints: int = 1024
     max_rel_jump: float = 0.05  # depth-discontinuity rule of the lifting (as the refinement's)
+    descriptor_runtime: tuple[tuple[str, Any], ...] = ()  # load_descriptor runtime options (allow_network)
+    allow_outside_paths: bool = False  # the mesh's own files may lead outside its folder
 
     @property
     def plugin_name(self) -> str:
@@ -115,7 +117,8 @@ class ViewWorker:
         self.camera = Camera.from_colmap(spec.camera)
         # ``scene``: the caller's already loaded scene of the same files (single-process builds)
         self.scene = scene if scene is not None else \
-            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)))[0]
+            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
+                           allow_outside_paths=spec.allow_outside_paths)[0]
         self.renderer = renderers.create(spec.backend, self.scene)
         self._descriptor: tuple[str, Any] | None = None
         self.extractor = None
@@ -132,7 +135,7 @@ class ViewWorker:
         if self._descriptor is None or self._descriptor[0] != key:
             from meshloc.retrieval import load_descriptor
 
-            self._descriptor = (key, load_descriptor(Path(folder)))
+            self._descriptor = (key, load_descriptor(Path(folder), **dict(self.spec.descriptor_runtime)))
         return self._descriptor[1]
 
     def poses(self, batch: ViewBatch) -> list:

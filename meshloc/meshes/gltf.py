@@ -20,6 +20,7 @@ from meshloc.errors import InputError
 from meshloc.geometry.scene import SEMANTIC_LABELS, MeshPart, MeshScene
 from meshloc.meshes.raw import check_image_bytes, one_line, origin_array, unmerge_face_colors
 from meshloc.util.files import atomic_path
+from meshloc.util.paths import resolve_inside
 
 NAME_LABELS = ("floor", "ceiling", "wall", "door", "window", "opening")
 # a label word not inside another word: "Wall_01", "SM_floor", "WallNorth", "roomCeiling", "doors",
@@ -30,6 +31,13 @@ _NAME_LABEL_RE = re.compile(
 
 
 # ---------------------------------------------------------------------------- reading
+# Required glTF extensions that reading handles: trimesh decodes Draco (with DracoPy) and
+# integer positions (not normalized ones: refused below); the rest change nothing a renderer
+# here draws. 3D Tiles content may also require CESIUM_RTC, which meshloc.meshes.tiles3d applies.
+SUPPORTED_REQUIRED = ("KHR_draco_mesh_compression", "KHR_mesh_quantization", "KHR_materials_unlit",
+                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness")
+
+
 def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
     data = path.read_bytes()
     if path.suffix.lower() == ".gltf":
@@ -37,8 +45,18 @@ def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
             return json.loads(data), None
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise InputError(path, f"cannot read GLTF file: {one_line(e)}") from None
+    return parse_glb(data, path)
+
+
+def parse_glb(data: bytes, path: Path) -> tuple[dict, bytes | None]:
+    """(JSON chunk, BIN chunk or None) of GLB bytes; ``path`` names the file in errors."""
     if len(data) < 20 or data[:4] != b"glTF":
         raise InputError(path, "cannot read GLB file: no 'glTF' magic")
+    version = struct.unpack_from("<I", data, 4)[0]
+    if version == 1:
+        raise InputError(path, "GLB is glTF 1.0; only glTF 2.0 is read (upgrade it, e.g. with 3d-tiles-tools)")
+    if version != 2:
+        raise InputError(path, f"cannot read GLB file: unknown version {version}")
     js, binary, off = None, None, 12
     while off + 8 <= len(data):
         n, kind = struct.unpack_from("<I4s", data, off)
@@ -58,9 +76,43 @@ def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
     return js, binary
 
 
-def check_gltf_images(path: Path) -> None:
-    """Check that every image the file holds or names exists and is an image (trimesh drops bad ones)."""
-    js, binary = _gltf_json(path)
+def check_gltf_extensions(js: dict, path: Path, also: tuple[str, ...] = ()) -> None:
+    """Refuse what trimesh would read wrongly without a word: a required extension not read
+    here (``also``: more that the caller applies), normalized integer positions, Draco
+    without DracoPy."""
+    required = js.get("extensionsRequired") or []
+    for ext in required:
+        if ext not in SUPPORTED_REQUIRED + also:
+            raise InputError(path, f"glTF requires extension '{ext}', which is not supported "
+                                   f"(supported: {', '.join(SUPPORTED_REQUIRED + also)})")
+    accessors = js.get("accessors") or []
+    for mesh in js.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            k = (prim.get("attributes") or {}).get("POSITION")
+            if isinstance(k, int) and 0 <= k < len(accessors) and accessors[k].get("normalized"):
+                raise InputError(path, "positions are normalized integers (KHR_mesh_quantization), "
+                                       "which are not dequantized here")
+    if "KHR_draco_mesh_compression" in (js.get("extensionsUsed") or []) + list(required):
+        try:
+            import DracoPy  # noqa: F401  (trimesh decodes Draco through it)
+        except ImportError:
+            raise InputError(path, "meshes are Draco-compressed; install DracoPy "
+                                   "(pip install 'meshloc[draco]') to read them") from None
+
+
+def check_gltf_images(path: Path, root: Path | None = None, allow_outside: bool = False,
+                      parsed: tuple[dict, bytes | None] | None = None, also: tuple[str, ...] = ()) -> None:
+    """Check that every image the file holds or names exists and is an image (trimesh drops bad
+    ones), its extensions (:func:`check_gltf_extensions`), and that every file URI (images and
+    buffers, which trimesh reads next) stays inside ``root`` (default: the file's folder) unless
+    ``allow_outside``. ``parsed`` is the file's (JSON, BIN chunk) when already read (GLB inside a
+    3D Tiles b3dm)."""
+    js, binary = _gltf_json(path) if parsed is None else parsed
+    check_gltf_extensions(js, path, also)
+    root = path.parent if root is None else root
+    for i, buf in enumerate(js.get("buffers") or []):
+        if isinstance(buf, dict) and isinstance(buf.get("uri"), str):
+            _gltf_uri_file(buf["uri"], path, f"buffer {i}", root, allow_outside)
     images = js.get("images") or []
     for i, img in enumerate(images):
         what = f"image {i} ('{img.get('name') or img.get('uri', '')[:40]}')"
@@ -71,7 +123,7 @@ def check_gltf_images(path: Path) -> None:
                 view = js["bufferViews"][img["bufferView"]]
                 buf = js["buffers"][view["buffer"]]
                 if "uri" in buf:
-                    raw = _gltf_uri_bytes(buf["uri"], path, f"buffer {view['buffer']}")
+                    raw = _gltf_uri_bytes(buf["uri"], path, f"buffer {view['buffer']}", root, allow_outside)
                 elif binary is not None:
                     raw = binary
                 else:
@@ -81,22 +133,33 @@ def check_gltf_images(path: Path) -> None:
             except (KeyError, IndexError, TypeError) as e:
                 raise InputError(path, f"{what}: bad bufferView ({one_line(e)})") from None
         elif "uri" in img:
-            blob = _gltf_uri_bytes(img["uri"], path, what)
+            blob = _gltf_uri_bytes(img["uri"], path, what, root, allow_outside)
         else:
             raise InputError(path, f"{what} has neither a uri nor a bufferView")
         check_image_bytes(blob, path, what)
 
 
-def _gltf_uri_bytes(uri: str, path: Path, what: str) -> bytes:
+def _gltf_uri_file(uri: str, path: Path, what: str, root: Path, allow_outside: bool) -> Path | None:
+    """The file a (non-data) URI names, confined to ``root``; None for a data URI."""
+    from urllib.parse import unquote, urlsplit
+
+    if uri.startswith("data:"):
+        return None
+    if urlsplit(uri).scheme:  # http:, file:, C:\ ... are never read
+        raise InputError(path, f"{what}: URI '{uri[:80]}' is not a relative file path")
+    short = what.split(" (")[0]  # "image 0", without the name: the URI follows
+    return resolve_inside(root, unquote(uri), f"{short} URI", allow_outside, source=path, base=path.parent)
+
+
+def _gltf_uri_bytes(uri: str, path: Path, what: str, root: Path, allow_outside: bool) -> bytes:
     import base64
-    from urllib.parse import unquote
 
     if uri.startswith("data:"):
         try:
             return base64.b64decode(uri.split(",", 1)[1])
         except Exception as e:
             raise InputError(path, f"{what}: bad data URI ({one_line(e)})") from None
-    f = path.parent / unquote(uri)
+    f = _gltf_uri_file(uri, path, what, root, allow_outside)
     if not f.is_file():
         raise InputError(path, f"{what}: file '{uri}' not found ({f})")
     return f.read_bytes()
@@ -122,6 +185,15 @@ def label_from_names(*names: str) -> int | None:
 # ---------------------------------------------------------------------------- writing
 def save_glb(scene: MeshScene, path: Path) -> None:
     """One GLB, a node per part and label (see :func:`meshloc.meshes.io.save_scene`)."""
+    extras = {"origin": [float(x) for x in scene.origin], "crs": scene.crs}
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(glb_bytes(scene.parts, scene.label_names, extras))
+
+
+def glb_bytes(parts: list[MeshPart], label_names: dict[int, str], extras: dict | None = None,
+              draco: bool = False) -> bytes:
+    """GLB of parts as they are (no axis change), a node per part and label; ``extras`` go to
+    the scene extras under ``"meshloc"``; ``draco`` compresses the meshes (needs DracoPy)."""
     import trimesh
     from PIL import Image
     from trimesh.visual import ColorVisuals, TextureVisuals
@@ -129,12 +201,12 @@ def save_glb(scene: MeshScene, path: Path) -> None:
 
     out = trimesh.Scene()
     used: set[str] = set()
-    for part in scene.parts:
+    for part in parts:
         # GLB has no per-face attributes: one node per label, named after it (read back by name)
         labels = part.face_labels if part.face_labels is not None else np.full(part.n_faces, -1, np.int32)
         for lab in np.unique(labels):
             sel = np.flatnonzero(labels == lab)
-            name = scene.label_names.get(int(lab), f"label{int(lab)}") if lab >= 0 else unlabelled_name(part.name)
+            name = label_names.get(int(lab), f"label{int(lab)}") if lab >= 0 else unlabelled_name(part.name)
             node = name
             k = 1
             while node in used:
@@ -155,9 +227,9 @@ def save_glb(scene: MeshScene, path: Path) -> None:
                 c = sub.colors[keep, :3]
                 mesh.visual = ColorVisuals(mesh, vertex_colors=np.column_stack([c, np.full(len(c), 255, np.uint8)]))
             out.add_geometry(mesh, node_name=node, geom_name=node)
-    out.metadata["meshloc"] = {"origin": [float(x) for x in scene.origin], "crs": scene.crs}
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(out.export(file_type="glb"))
+    if extras is not None:
+        out.metadata["meshloc"] = extras
+    return out.export(file_type="glb", extension_draco=draco)
 
 
 def unlabelled_name(name: str) -> str:

@@ -156,7 +156,7 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
 
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    ds = Dataset.load(dataset_dir, require_images=False)
+    ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
     if not ds.gt:
         raise InputError(ds.root / "gt_poses.txt", "missing or empty: an ablation table needs ground-truth poses")
     names = select_queries([n for n in ds.names if n in ds.gt], spec.n_queries)
