@@ -131,6 +131,7 @@ class Localizer:
         from meshloc.mapping import MapFolder
 
         m = MapFolder.load(map_folder) if isinstance(map_folder, (str, Path)) else map_folder
+        m.import_plugins()
         manifest_desc = (m.manifest.get("descriptor") or {}).get("name")
         if config.descriptor is not None and config.descriptor != manifest_desc:
             raise InputError(Path(m.root) / "manifest.json",

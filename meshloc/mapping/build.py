@@ -451,6 +451,7 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
                               "index": n / index_s if index_s > 0 else None},
         "chunk_size": config.chunk_size, "keep_renders": config.keep_renders,
         "workers": {"workers": config.workers, "scheduler": config.scheduler},
+        "plugins": list(config.plugins),  # modules a process imports before loading the map
         "bbox": bbox, "config_hash": chash, "config": config.content_json(),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "meshloc_version": version("meshloc"),

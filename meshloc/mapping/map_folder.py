@@ -234,6 +234,13 @@ class MapFolder:
             self._cache["scene"] = load_map_scene(paths, self.frame, allow_outside_paths=allow_outside_paths)[0]
         return self._cache["scene"]
 
+    def import_plugins(self) -> None:
+        """Import the plugin modules the map was built with (custom descriptors register there), so
+        that the map loads in a fresh process too (a Dask worker)."""
+        from meshloc.mapping.workers import import_plugins
+
+        import_plugins(tuple(self.manifest.get("plugins") or ()))
+
     @property
     def feature_families(self) -> list[str]:
         """Families of local features stored with the map (see :mod:`meshloc.mapping.feature_store`)."""

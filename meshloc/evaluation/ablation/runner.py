@@ -102,6 +102,7 @@ class GridWorker:
         from meshloc.mapping import MapFolder
 
         self.map = MapFolder.load(map_dir) if isinstance(map_dir, (str, Path)) else map_dir
+        self.map.import_plugins()
         self.ds = Dataset.load(dataset_dir, require_images=False, allow_outside_paths=allow_outside_paths)
         self.by_name = {q.name: q for q in self.ds.queries}
         self.spec, self.runs, self.match_images = spec, spec.runs(), match_images
