@@ -24,6 +24,7 @@ BACKENDS: dict[str, str] = {
     "pyrender": "renderers.pyrender_backend:PyrenderRenderer",
     "moderngl": "renderers.moderngl_backend:ModernGLRenderer",
     "embree": "renderers.embree_backend:EmbreeRenderer",
+    "open3d": "renderers.embree_backend:Open3DRenderer",  # needs the optional open3d package
 }
 
 

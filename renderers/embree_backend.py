@@ -1,4 +1,5 @@
-"""Embree ray casting: the exact reference backend.
+"""Ray-casting renderers: ``embree`` (the exact reference backend) and ``open3d`` (the same
+renderer on Open3D's ray caster).
 
 One ray per pixel centre, for every camera model (distorted models trace their exact
 rays, EQUIRECTANGULAR its unit rays), so nothing is resampled. Colours come from the hit's
@@ -20,13 +21,14 @@ from renderers.raycast import RayCaster
 
 
 class EmbreeRenderer(Renderer):
-    """Renderer by ray casting every pixel centre with Embree (CPU)."""
+    """Renderer by ray casting every pixel centre (CPU), with Embree."""
 
     name = "embree"
+    engine = "embree"
 
     def __init__(self, scene: Mesh, lighting: str = "albedo") -> None:
         super().__init__(scene, lighting)
-        self.caster = RayCaster(scene)
+        self.caster = RayCaster(scene, engine=self.engine)
         self.table = FaceTable(scene)
         self._rays = LRUCache(8)
         self._offsets = np.array([p.face_offset for p in scene.parts] + [scene.n_faces], np.int64)
@@ -57,3 +59,10 @@ class EmbreeRenderer(Renderer):
         depth = np.where(m, hits.t, 0.0)  # t along z = 1 rays is z-depth; along unit rays, distance
         return finish(self.table, self.lighting, rgb.reshape(H, W, 3), depth.reshape(H, W),
                       fid.reshape(H, W), lambda: dirs)
+
+
+class Open3DRenderer(EmbreeRenderer):
+    """The same renderer with Open3D's ``RaycastingScene`` tracing the rays (packets, every core)."""
+
+    name = "open3d"
+    engine = "open3d"

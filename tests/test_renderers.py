@@ -16,7 +16,7 @@ from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshPart, MeshScene
 from renderers._common import AMBIENT, clip_planes, gl_projection, gl_view
 
-BACKENDS = ["embree", "moderngl", "pyrender"]
+BACKENDS = ["embree", "open3d", "moderngl", "pyrender"]
 PAIRS = [(a, b) for i, a in enumerate(BACKENDS) for b in BACKENDS[i + 1:]]
 
 
@@ -439,7 +439,7 @@ def test_close_twice_is_safe(backend):
     before = r.render(cam, POSE_OBLIQUE)
     r.close()
     r.close()
-    if backend == "embree":
+    if backend in ("embree", "open3d"):
         # no GL context: close releases nothing and the ray caster keeps working
         after = r.render(cam, POSE_OBLIQUE)
         assert before.mask.any() and np.array_equal(after.face_id, before.face_id)
