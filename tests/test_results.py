@@ -93,8 +93,9 @@ def test_files_layout(tmp_path: Path) -> None:
     header = rows[0]
     assert header[:13] == ["name", "status", "reason", "n_inliers", "n_matches", "init_view_id",
                            "init_prior_dist_m", "lat", "lon", "alt", "heading_deg", "t_init_s", "t_refine_s"]
-    assert header[13:20] == ["init_qw", "init_qx", "init_qy", "init_qz", "init_tx", "init_ty", "init_tz"]
-    assert header[20:] == ["t_describe_s", "t_retrieve_s", "t_lfr_s", "t_render_s",
+    assert header[13:18] == ["confidence", "std_x_m", "std_y_m", "std_z_m", "std_rot_deg"]
+    assert header[18:25] == ["init_qw", "init_qx", "init_qy", "init_qz", "init_tx", "init_ty", "init_tz"]
+    assert header[25:] == ["t_describe_s", "t_retrieve_s", "t_lfr_s", "t_render_s",
                            "funnel_gt_in_topk_10m", "funnel_gt_rank", "funnel_gt_dist_m"]
     r0, r1, r2 = (dict(zip(header, r)) for r in rows[1:])
     assert r0["status"] == "ok" and r0["reason"] == "" and r0["n_inliers"] == "143"
@@ -242,3 +243,29 @@ def test_reads_a_csv_with_byte_order_mark(tmp_path: Path) -> None:
     assert [r.name for r in back] == [r.name for r in res]
     for a, b in zip(res, back):
         _assert_same(a, b)
+
+
+def test_journal_round_trips_results_and_survives_a_cut_last_line(tmp_path):
+    from meshloc.datasets.results import ResultJournal, result_from_json, result_to_json
+
+    pose = Pose.from_yaw_pitch([1.0, 2.0, 3.0], 30.0, -5.0)
+    rs = [QueryResult("a.jpg", "ok", pose=pose, n_inliers=40, confidence=0.93, std_x_m=0.02, times={"pnp": 0.01},
+                      funnel={"gt_in_topk_10m": True}),
+          QueryResult("b.jpg", "no_fix", reason="too few inliers: 3 < 30", init_pose=pose, init_view_id=7)]
+    j = ResultJournal(tmp_path, key="k1")
+    j.start(fresh=True)
+    for r in rs:
+        j.append(r.name, result_to_json(r))
+    j.close()
+    with open(j.path, "a") as f:
+        f.write('{"name": "c.jpg", "sta')  # killed while writing the third row
+    back = ResultJournal(tmp_path, key="k1").read()
+    assert list(back) == ["a.jpg", "b.jpg"]
+    for r in rs:
+        b = result_from_json({k: v for k, v in back[r.name].items() if k != "name"} | {"name": r.name})
+        assert (b.status, b.reason, b.n_inliers, b.init_view_id, b.confidence, b.times, b.funnel) == \
+               (r.status, r.reason, r.n_inliers, r.init_view_id, r.confidence, r.times, r.funnel)
+        for p, q in ((b.pose, r.pose), (b.init_pose, r.init_pose)):
+            assert (p is None) == (q is None) and (p is None or np.allclose(p.matrix, q.matrix))
+    with pytest.raises(InputError, match="other settings"):
+        ResultJournal(tmp_path, key="k2").read()

@@ -7,6 +7,7 @@ tools can score it. ``results.csv`` has one row per query, ``ok`` or ``no_fix``:
     name,status,reason,n_inliers,n_matches,init_view_id,init_prior_dist_m,
     lat,lon,alt,heading_deg,t_init_s,t_refine_s,
     init_qw,init_qx,init_qy,init_qz,init_tx,init_ty,init_tz,
+    confidence,std_x_m,std_y_m,std_z_m,std_rot_deg
     t_<stage>_s...      one per stage that any query timed (describe, retrieve, lfr, ...)
     funnel_<key>...     one per instrumentation key (gt_in_topk_10m, ...)
     <extra>...          optional caller columns, ignored by read_results
@@ -17,7 +18,13 @@ Floats are written with ``repr`` (shortest exact round trip); funnel booleans as
 estimate so that a no_fix can never be mistaken for a pose.
 
 The estimate itself lives only in ``poses.txt`` (one source of truth); :func:`read_results`
-joins the two files and refuses them when they disagree.
+joins the two files and refuses them when they disagree. ``confidence`` is the estimated
+probability that an ``ok`` pose is within the middle threshold; ``std_*`` are the pose's
+standard deviations from the PnP covariance (world axes, metres; the largest rotation one, degrees).
+
+While a run is going, :class:`ResultJournal` appends each finished query to
+``.journal.jsonl`` in the folder (flushed and synced per row), so that an interrupted run
+loses nothing and ``--resume`` continues it; the final files are assembled from it.
 """
 
 from __future__ import annotations
@@ -49,7 +56,10 @@ CORE_COLUMNS = (
     "lat", "lon", "alt", "heading_deg", "t_init_s", "t_refine_s",
 )
 INIT_POSE_COLUMNS = ("init_qw", "init_qx", "init_qy", "init_qz", "init_tx", "init_ty", "init_tz")
-_OPTIONAL_FLOATS = ("init_prior_dist_m", "lat", "lon", "alt", "heading_deg", "t_init_s", "t_refine_s")
+QUALITY_COLUMNS = ("confidence", "std_x_m", "std_y_m", "std_z_m", "std_rot_deg")  # optional when reading
+_OPTIONAL_FLOATS = ("init_prior_dist_m", "lat", "lon", "alt", "heading_deg", "t_init_s", "t_refine_s",
+                    *QUALITY_COLUMNS)
+JOURNAL_FILE = ".journal.jsonl"
 
 # Stage and funnel keys become column names: keep them to plain identifiers.
 _KEY_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_]*\Z")
@@ -80,6 +90,11 @@ class QueryResult:
     heading_deg: float | None = None
     t_init_s: float | None = None  # None when not measured (e.g. results read from a pose file)
     t_refine_s: float | None = None
+    confidence: float | None = None  # P(within the middle threshold), for ok rows
+    std_x_m: float | None = None  # pose standard deviations (PnP covariance), world axes
+    std_y_m: float | None = None
+    std_z_m: float | None = None
+    std_rot_deg: float | None = None  # the largest rotation standard deviation
     times: dict[str, float] = field(default_factory=dict)  # per-stage seconds
     funnel: dict[str, FunnelValue] = field(default_factory=dict)  # instrumentation
 
@@ -122,6 +137,8 @@ class QueryResult:
             v = getattr(self, attr)
             if v is not None:
                 setattr(self, attr, _finite_float(v, f"{where}: {attr}"))
+        if self.confidence is not None and not 0.0 <= self.confidence <= 1.0:
+            raise ValueError(f"{where}: confidence must be in [0, 1], got {self.confidence!r}")
         times: dict[str, float] = {}
         for k, v in self.times.items():
             if not isinstance(k, str) or not _KEY_RE.match(k) or k in _RESERVED_STAGES:
@@ -178,7 +195,7 @@ def _ordered_keys(dicts: Sequence[Mapping[str, object]]) -> list[str]:
 def _results_header(results: Sequence[QueryResult], extra: Sequence[str]) -> list[str]:
     stages = _ordered_keys([r.times for r in results])
     funnel = _ordered_keys([r.funnel for r in results])
-    return [*CORE_COLUMNS, *INIT_POSE_COLUMNS, *(f"t_{s}_s" for s in stages),
+    return [*CORE_COLUMNS, *QUALITY_COLUMNS, *INIT_POSE_COLUMNS, *(f"t_{s}_s" for s in stages),
             *(_FUNNEL_PREFIX + k for k in funnel), *extra]
 
 
@@ -189,7 +206,7 @@ def format_results_csv(
     """The text of results.csv (validates everything before anything is written)."""
     extra_columns = extra_columns or {}
     for col in extra_columns:
-        if (col in CORE_COLUMNS or col in INIT_POSE_COLUMNS or _STAGE_COL_RE.match(col)
+        if (col in CORE_COLUMNS or col in QUALITY_COLUMNS or col in INIT_POSE_COLUMNS or _STAGE_COL_RE.match(col)
                 or col.startswith(_FUNNEL_PREFIX) or not _KEY_RE.match(col)):
             raise ValueError(f"extra column {col!r} is not an identifier or clashes with a results column")
     names: set[str] = set()
@@ -203,7 +220,7 @@ def format_results_csv(
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     for r in results:
-        row: dict[str, object] = {c: getattr(r, c) for c in CORE_COLUMNS}
+        row: dict[str, object] = {c: getattr(r, c) for c in (*CORE_COLUMNS, *QUALITY_COLUMNS)}
         if r.init_pose is not None:
             row.update(zip(INIT_POSE_COLUMNS, (*r.init_pose.qvec.tolist(), *r.init_pose.t.tolist())))
         row.update({f"t_{k}_s": v for k, v in r.times.items()})
@@ -349,7 +366,7 @@ def read_results(results_dir: str | Path) -> list[QueryResult]:
                     raise InputError(csv_path, f"init pose: {e.problem}", line) from None
         kw: dict[str, object] = {}
         for col in _OPTIONAL_FLOATS:
-            kw[col] = _parse_float(cell[col], col, csv_path, line) if cell[col] else None
+            kw[col] = _parse_float(cell[col], col, csv_path, line) if cell.get(col) else None
         times = {stage: _parse_float(cell[c], c, csv_path, line) for c, stage in stage_cols.items() if cell[c]}
         funnel: dict[str, FunnelValue] = {}
         for c, key in funnel_cols.items():
@@ -393,3 +410,81 @@ def load_results(path: str | Path) -> list[QueryResult]:
     if path.is_file():
         return results_from_poses(path)
     raise InputError(path, "does not exist (expected a results folder or a pose file)")
+
+
+# ---------------------------------------------------------------------------------- journal
+def result_to_json(r: QueryResult) -> dict:
+    """A plain dict of one result (poses as (qw, qx, qy, qz, tx, ty, tz)), for the journal."""
+    d = {k: getattr(r, k) for k in ("name", "status", "reason", "n_inliers", "n_matches", "init_view_id",
+                                    *_OPTIONAL_FLOATS)}
+    d["pose"] = None if r.pose is None else [*r.pose.qvec.tolist(), *r.pose.t.tolist()]
+    d["init_pose"] = None if r.init_pose is None else [*r.init_pose.qvec.tolist(), *r.init_pose.t.tolist()]
+    d["times"], d["funnel"] = dict(r.times), dict(r.funnel)
+    return d
+
+
+def result_from_json(d: Mapping) -> QueryResult:
+    d = dict(d)
+    for k in ("pose", "init_pose"):
+        if d.get(k) is not None:
+            d[k] = Pose.from_qt(d[k][:4], d[k][4:])
+    return QueryResult(**d)
+
+
+class ResultJournal:
+    """Finished queries of a run, appended one JSON line each (flushed and synced), keyed by the
+    run's settings so that ``--resume`` never mixes two runs."""
+
+    def __init__(self, folder: str | Path, key: str, name: str = JOURNAL_FILE) -> None:
+        self.path = Path(folder) / name
+        self.key = key
+        self._f = None
+
+    def read(self) -> dict[str, dict]:
+        """Finished queries of an earlier run with the same key ({} when none); a journal of other
+        settings is refused. A last line cut short by a kill is dropped (that query is redone)."""
+        import json
+
+        if not self.path.is_file():
+            return {}
+        out: dict[str, dict] = {}
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        for i, line in enumerate(lines):
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                if i == len(lines) - 1:
+                    break  # the row being written when the run was killed
+                raise InputError(self.path, "damaged journal (not JSON)", i + 1) from None
+            if i == 0:
+                if rec.get("key") != self.key:
+                    raise InputError(self.path, "an interrupted run with other settings is here; rerun it with "
+                                                "the same settings, or without --resume to start over")
+                continue
+            out[rec["name"]] = rec
+        return out
+
+    def start(self, fresh: bool) -> None:
+        """Open for appending; ``fresh`` starts a new journal (the previous one is discarded)."""
+        import json
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if fresh or not self.path.is_file():
+            with open(self.path, "w", encoding="utf-8") as f:
+                f.write(json.dumps({"key": self.key}) + "\n")
+        self._f = open(self.path, "a", encoding="utf-8")
+
+    def append(self, name: str, record: dict) -> None:
+        import json
+        import os
+
+        self._f.write(json.dumps({"name": name, **record}) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self, remove: bool = False) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+        if remove:
+            self.path.unlink(missing_ok=True)
