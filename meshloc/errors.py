@@ -18,3 +18,9 @@ class InputError(MeshlocError, ValueError):
         self.line = line
         where = "" if path is None else (f"{path}:{line}: " if line is not None else f"{path}: ")
         super().__init__(f"{where}{problem}")
+
+
+class Interrupted(MeshlocError):
+    """A run stopped by SIGINT/SIGTERM after keeping what it finished (the CLI exits 130)."""
+
+    exit_code = 130

@@ -477,3 +477,52 @@ def test_dask_grid_equals_single_process(tiny, tmp_path):
                                                                              b.init_view_id)
     assert (tmp_path / "one/runs/gfr-snnr-lfr__orb/poses.txt").read_text() == \
            (tmp_path / "two/runs/gfr-snnr-lfr__orb/poses.txt").read_text()
+
+
+def test_an_interrupted_grid_resumes_to_the_same_table_and_a_bug_costs_one_cell(tiny, tmp_path, monkeypatch):
+    from meshloc.errors import Interrupted
+    from meshloc.localization import localizer as localizer_mod
+
+    ds, map_dir = tiny
+    spec = tiny_spec(strategies=("gfr-snnr-lfr", "gfr"), matchers=("orb",), n_queries=4)
+    quiet = dict(progress=False, report=False, log=lambda s: None)
+    whole = run_ablation(map_dir, ds, tmp_path / "whole", spec, **quiet)
+    names = whole.names
+    real_run = localizer_mod.Localizer.run
+    calls = []
+
+    def interrupted_on_the_third_query(self, pkg, times=None):
+        calls.append(pkg.name)
+        if pkg.name == names[2]:
+            raise KeyboardInterrupt
+        return real_run(self, pkg, times)
+
+    monkeypatch.setattr(localizer_mod.Localizer, "run", interrupted_on_the_third_query)
+    out = tmp_path / "cut"
+    with pytest.raises(Interrupted, match="2 of 4 queries finished"):
+        run_ablation(map_dir, ds, out, spec, **quiet)
+    assert not (out / "table.json").exists()  # no table of half the queries
+    assert len((out / ".journal.jsonl").read_text().splitlines()) == 1 + 2
+    monkeypatch.setattr(localizer_mod.Localizer, "run", real_run)
+    resumed = run_ablation(map_dir, ds, out, spec, **quiet, resume=True)
+    assert resumed.table.to_json()["rows"] == whole.table.to_json()["rows"]
+    for key in ("gfr-snnr-lfr__orb", "gfr__orb"):
+        assert (out / "runs" / key / "poses.txt").read_text() == (tmp_path / "whole/runs" / key / "poses.txt").read_text()
+    assert not (out / ".journal.jsonl").exists() and not (out / ".journal-images").exists()
+
+    def broken_in_gfr(self, pkg, times=None):
+        if self.config.strategy == "gfr" and pkg.name == names[1]:
+            raise KeyError("missing thing")
+        return real_run(self, pkg, times)
+
+    monkeypatch.setattr(localizer_mod.Localizer, "run", broken_in_gfr)
+    bug = run_ablation(map_dir, ds, tmp_path / "bug", spec, **quiet)
+    by_run = {o.spec.key: {r.name: r for r in o.results} for o in bug.runs}
+    ref = {o.spec.key: {r.name: r for r in o.results} for o in whole.runs}
+    assert by_run["gfr__orb"][names[1]].reason == "internal error: KeyError: 'missing thing'"
+    for key, rows in by_run.items():  # every other cell is as before
+        for n, r in rows.items():
+            if (key, n) != ("gfr__orb", names[1]):
+                assert (r.status, r.reason, r.n_inliers) == (ref[key][n].status, ref[key][n].reason, ref[key][n].n_inliers)
+    log = (tmp_path / "bug" / "errors.log").read_text()
+    assert f"--- query {names[1]} run gfr__orb" in log and "KeyError" in log

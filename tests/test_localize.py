@@ -352,11 +352,15 @@ def test_every_strategy_runs(world, map_folder, strategy, matcher):
     _, _, data = world
     names = near_names(data)[:2] + ["far_top.png"]
     cfg = LocalizerConfig(strategy=strategy, matcher=matcher, **BASE)
+    n_good = 0
     with Localizer.from_map(map_folder, cfg) as loc:
         for n in names:
             img, gt, prior = data[n]
             r = loc.localize(img, Camera.from_colmap(CAMERA), prior=prior, name=n, gt_pose=gt)
             assert r.status in ("ok", "no_fix") and (r.status == "ok") == (r.reason is None)
+            if r.status == "ok":  # never a wrong fix
+                assert within(r.pose, gt, 0.5, 2.0), (n, r.pose.error(gt))
+                n_good += 1
             if n.startswith("far") and strategy != "oracle":
                 assert r.status == "no_fix"
             if strategy == "oracle":  # refinement from the ground truth: the pose is found
@@ -371,6 +375,9 @@ def test_every_strategy_runs(world, map_folder, strategy, matcher):
             if r.status == "ok":
                 assert r.n_inliers >= cfg.refine.min_inliers
                 assert r.pose.error(r.init_pose)[0] > 1e-4 or r.pose.error(r.init_pose)[1] > 1e-3
+    # gfr trusts the single retrieved view, which is a wrong one for the second query; every
+    # re-ranking strategy (and refinement from the truth) localizes both
+    assert n_good >= (1 if strategy == "gfr" else 2)
 
 
 def test_bad_inputs_are_clear_errors_and_the_dataset_run_goes_on(world, map_folder, tmp_path):
@@ -448,6 +455,8 @@ def test_cli_localize_writes_results_and_match_images(world, tmp_path):
     assert "queries localized" in res.output
     back = {r.name: r for r in read_results(out)}
     assert set(back) == set(names) and back["far_sky.png"].status == "no_fix"
+    for n in names[:2]:  # both near queries are localized, and well
+        assert back[n].status == "ok" and within(back[n].pose, data[n][1], 0.5, 2.0), (n, back[n].reason)
     for n in names:
         png = cv2.imread(str(out / "viz" / viz_file_name(n)))
         refined = back[n].status == "ok" or back[n].n_matches > 0
@@ -491,3 +500,136 @@ def test_match_image_draws_inliers_between_corresponding_pixels():
     assert img[TITLE_H + 40:TITLE_H + 60, 70:150].max() == 0
     alone = match_image(q, None, title="no render")
     assert alone.shape == (80 + TITLE_H, 100, 3)
+
+
+# ------------------------------------------------------------------------------ nothing lost
+def _comparable(out: Path) -> tuple[str, list[dict]]:
+    """poses.txt, and results.csv rows without the timing columns (they differ run to run)."""
+    import csv
+
+    with open(out / "results.csv", newline="") as f:
+        rows = [{k: v for k, v in row.items() if not (k.startswith("t_") and k.endswith("_s"))}
+                for row in csv.DictReader(f)]
+    return (out / "poses.txt").read_text(), rows
+
+
+SIGTERM_ARGS = ["--strategy", "snn-lfr", "--matcher", "sift", "--quiet", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(world, tmp_path_factory):
+    """The reference: the whole dataset localized in one go, as `meshloc localize` does."""
+    from meshloc.cli import app
+
+    ds, map_dir, _ = world
+    out = tmp_path_factory.mktemp("whole") / "res"
+    res = runner.invoke(app, ["localize", "--map", str(map_dir), "--dataset", str(ds), "--out", str(out),
+                              *SIGTERM_ARGS])
+    assert res.exit_code == 0, res.output
+    assert not (out / ".journal.jsonl").exists()  # a finished run leaves no journal behind
+    return out
+
+
+def test_sigterm_mid_run_keeps_the_finished_rows_and_resume_gives_the_same_files(world, uninterrupted, tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ds, map_dir, data = world
+    out = tmp_path / "res"
+    cmd = [sys.executable, "-c", "from meshloc.cli import app; app()", "localize", "--map", str(map_dir),
+           "--dataset", str(ds), "--out", str(out), *SIGTERM_ARGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
+    journal = out / ".journal.jsonl"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if journal.is_file() and len(journal.read_text().splitlines()) >= 3:  # key + two finished queries
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[0]
+    proc.send_signal(signal.SIGTERM)
+    output = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 130, output
+    assert "interrupted:" in output and "--resume" in output
+    run = json.loads((out / "run.json").read_text())
+    kept = read_results(out)
+    assert run["complete"] is False and run["n_planned"] == len(data)
+    assert 2 <= len(kept) == run["n_queries"] < len(data)
+    assert journal.is_file()
+    # the kept rows are the reference's rows
+    ref_poses, ref_rows = _comparable(uninterrupted)
+    _, rows = _comparable(out)
+    assert all(row in ref_rows for row in rows)
+
+    from meshloc.cli import app
+
+    res = runner.invoke(app, ["localize", "--map", str(map_dir), "--dataset", str(ds), "--out", str(out),
+                              *SIGTERM_ARGS, "--resume"])
+    assert res.exit_code == 0, res.output
+    assert _comparable(out) == (ref_poses, ref_rows)
+    assert json.loads((out / "run.json").read_text())["complete"] is True and not journal.exists()
+
+
+def test_an_interrupted_run_resumes_only_with_the_same_settings(world, uninterrupted, tmp_path, monkeypatch):
+    from meshloc.errors import Interrupted
+    from meshloc.localization import localizer as localizer_mod
+    from meshloc.localization.run import localize_queries
+
+    ds, map_dir, data = world
+    cfg = config_from_preset("city", strategy="snn-lfr", matcher="sift", threads=1)
+    real_run = localizer_mod.Localizer.run
+    calls = []
+
+    def stop_at_the_fourth(self, pkg, times=None):
+        calls.append(pkg.name)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real_run(self, pkg, times)
+
+    monkeypatch.setattr(localizer_mod.Localizer, "run", stop_at_the_fourth)
+    out = tmp_path / "res"
+    with pytest.raises(Interrupted, match="3 of 11 queries finished"):
+        localize_queries(map_dir, cfg, ds, out, progress=False)
+    assert len(read_results(out)) == 3
+    with pytest.raises(InputError, match="other settings"):  # another matcher cannot continue this run
+        localize_queries(map_dir, config_from_preset("city", strategy="snn-lfr", matcher="xfeat", threads=1),
+                         ds, out, progress=False, resume=True)
+    monkeypatch.setattr(localizer_mod.Localizer, "run", real_run)
+    calls.clear()
+    results = localize_queries(map_dir, cfg, ds, out, progress=False, resume=True)
+    assert len(results) == len(data) and len(calls) == 0  # the patched run is gone: nothing counted twice
+    assert [r.name for r in results] == [r.name for r in read_results(uninterrupted)]
+    assert _comparable(out) == _comparable(uninterrupted)
+
+
+def test_an_internal_error_costs_one_query_and_its_traceback_goes_to_errors_log(world, uninterrupted, tmp_path,
+                                                                                 monkeypatch):
+    from meshloc.localization import localizer as localizer_mod
+    from meshloc.localization.run import localize_queries
+
+    ds, map_dir, data = world
+    names = near_names(data)[:3]
+    real_run = localizer_mod.Localizer.run
+
+    def broken_on_the_second(self, pkg, times=None):
+        if pkg.name == names[1]:
+            raise ZeroDivisionError("a bug\nover two lines")
+        return real_run(self, pkg, times)
+
+    monkeypatch.setattr(localizer_mod.Localizer, "run", broken_on_the_second)
+    out = tmp_path / "res"
+    cfg = config_from_preset("city", strategy="snn-lfr", matcher="sift", threads=1)
+    by = {r.name: r for r in localize_queries(map_dir, cfg, ds, out, progress=False, names=names)}
+    assert by[names[1]].status == "no_fix"
+    assert by[names[1]].reason == "internal error: ZeroDivisionError: a bug over two lines"
+    ref = {r.name: r for r in read_results(uninterrupted)}
+    for n in (names[0], names[2]):  # the others are as in a run without the bug
+        assert (by[n].status, by[n].reason, by[n].n_inliers) == (ref[n].status, ref[n].reason, ref[n].n_inliers)
+    log = (out / "errors.log").read_text()
+    assert f"--- query {names[1]}" in log and "Traceback" in log and "ZeroDivisionError" in log
+    assert names[0] not in log
+    assert read_results(out)[1].reason == by[names[1]].reason

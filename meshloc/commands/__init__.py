@@ -15,7 +15,7 @@ from typing import TypeVar
 
 import typer
 
-from meshloc.errors import MeshlocError
+from meshloc.errors import Interrupted, MeshlocError
 
 F = TypeVar("F", bound=Callable)
 
@@ -39,12 +39,16 @@ def fail(message: str) -> typer.Exit:
 
 
 def user_errors(func: F) -> F:
-    """Decorator: MeshlocError -> one ``error:`` line and exit code 2 (signature kept for typer)."""
+    """Decorator: MeshlocError -> one ``error:`` line and exit code 2; Interrupted -> one
+    ``interrupted:`` line and exit code 130 (signature kept for typer)."""
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)
+        except Interrupted as e:  # finished work was kept; say where, exit like a shell does on SIGINT
+            typer.echo(f"interrupted: {e}", err=True)
+            raise typer.Exit(Interrupted.exit_code) from None
         except MeshlocError as e:
             raise fail(str(e)) from None
 

@@ -71,9 +71,13 @@ def register(app: typer.Typer) -> None:
                                                                  "processes, each loading the map once."),
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="An existing Dask cluster."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted ablation into OUT (same grid, "
+                                                            "map and dataset)."),
         allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
     ) -> None:
-        """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table."""
+        """Run every initialization x matcher on DATASET against MAP; write the Table-2-shaped table.
+
+        Each finished query is journaled: Ctrl-C or SIGTERM keeps it (exit 130), --resume continues."""
         from meshloc.commands.localize import preset_config
         from meshloc.evaluation.ablation import AblationSpec, run_ablation
 
@@ -88,7 +92,7 @@ def register(app: typer.Typer) -> None:
         command = "meshloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
         res = run_ablation(map_dir, dataset, out, spec, progress=not quiet, report=not no_report,
                            log=typer.echo, command=command, workers=workers, scheduler=scheduler,
-                           allow_outside_paths=allow_outside_paths)
+                           allow_outside_paths=allow_outside_paths, resume=resume)
         typer.echo("")
         typer.echo(res.table.to_markdown())
         files = ", ".join(str(out / f) for f in ("table.md", "table.csv", "table.json"))

@@ -64,6 +64,14 @@ def run_evaluate(dataset: Path, results: Path, json_out: Path | None,
     extra = metrics.extra_results
     if extra:
         lines += ["", f"note: {len(extra)} result(s) without ground truth ignored (e.g. {extra[0]!r})"]
+    run_file = results / "run.json" if results.is_dir() else None
+    if run_file is not None and run_file.is_file():
+        import json
+
+        run = json.loads(run_file.read_text(encoding="utf-8"))
+        if run.get("complete") is False:  # interrupted: the missing queries count as no_fix above
+            lines += ["", f"warning: {results} holds an interrupted run ({run.get('n_queries')} of "
+                          f"{run.get('n_planned')} queries); finish it with `meshloc localize ... --resume`"]
     lines += ["", f"wrote {json_out}"]
     return "\n".join(lines)
 

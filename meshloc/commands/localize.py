@@ -35,7 +35,7 @@ def parse_names(text: str | None) -> list[str] | None:
 
 def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, names: list[str] | None,
                  progress: bool = True, workers: int = 0, scheduler: str | None = None,
-                 allow_outside_paths: bool = False, allow_network: str | None = None) -> str:
+                 allow_outside_paths: bool = False, allow_network: str | None = None, resume: bool = False) -> str:
     """Localize, write the results folder, return the summary text."""
     from meshloc.evaluation.viz import MatchImageWriter
     from meshloc.localization.run import localize_queries
@@ -43,7 +43,8 @@ def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, nam
     t0 = time.perf_counter()
     results = localize_queries(map_dir, config, dataset, out, workers=workers, scheduler=scheduler,
                                progress=progress, names=names, on_query=MatchImageWriter(out) if viz else None,
-                               allow_outside_paths=allow_outside_paths, allow_network=allow_network)
+                               allow_outside_paths=allow_outside_paths, allow_network=allow_network,
+                               resume=resume)
     n_ok = sum(r.status == "ok" for r in results)
     reasons = Counter(r.reason.split(":")[0] for r in results if r.reason)
     lines = [f"{n_ok}/{len(results)} queries localized ({config.strategy}, {config.matcher}) "
@@ -51,6 +52,9 @@ def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, nam
     if reasons:
         lines.append("no_fix: " + ", ".join(f"{k} {v}" for k, v in reasons.most_common()))
     lines.append(f"wrote {out}/poses.txt, {out}/results.csv" + (f", {out}/viz/" if viz else ""))
+    n_internal = sum(1 for r in results if r.reason and r.reason.startswith("internal error"))
+    if n_internal:
+        lines.append(f"{n_internal} queries hit an internal error; tracebacks in {out}/errors.log")
     if (dataset / "gt_poses.txt").is_file():
         lines.append(f"score it with: meshloc evaluate --dataset {dataset} --results {out}")
     return "\n".join(lines)
@@ -124,10 +128,15 @@ def register(app: typer.Typer) -> None:
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="An existing Dask cluster, e.g. "
                                                                           "tcp://host:8786 (workers see the paths)."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run into OUT (same settings): "
+                                                            "finished queries are kept, the rest are run."),
         allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
         allow_network: Optional[str] = ALLOW_NETWORK,
     ) -> None:
-        """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT."""
+        """Localize the queries of DATASET against MAP; write poses.txt and results.csv to OUT.
+
+        Each finished query is journaled at once: Ctrl-C or SIGTERM writes what finished (exit
+        130) and --resume continues."""
         if workers and scheduler:
             raise typer.BadParameter("give --workers or --scheduler, not both", param_hint="--workers/--scheduler")
         config = preset_config(preset, {
@@ -139,4 +148,4 @@ def register(app: typer.Typer) -> None:
         })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
                                 workers=workers, scheduler=scheduler, allow_outside_paths=allow_outside_paths,
-                                allow_network=allow_network))
+                                allow_network=allow_network, resume=resume))

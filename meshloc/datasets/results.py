@@ -414,11 +414,13 @@ def load_results(path: str | Path) -> list[QueryResult]:
 
 # ---------------------------------------------------------------------------------- journal
 def result_to_json(r: QueryResult) -> dict:
-    """A plain dict of one result (poses as (qw, qx, qy, qz, tx, ty, tz)), for the journal."""
+    """A plain dict of one result, for the journal. Poses go as R (9, row-major) + t: exact, where
+    a quaternion round trip would change the last bits of what a resumed run writes."""
     d = {k: getattr(r, k) for k in ("name", "status", "reason", "n_inliers", "n_matches", "init_view_id",
                                     *_OPTIONAL_FLOATS)}
-    d["pose"] = None if r.pose is None else [*r.pose.qvec.tolist(), *r.pose.t.tolist()]
-    d["init_pose"] = None if r.init_pose is None else [*r.init_pose.qvec.tolist(), *r.init_pose.t.tolist()]
+    for k in ("pose", "init_pose"):
+        p = getattr(r, k)
+        d[k] = None if p is None else [*p.R.ravel().tolist(), *p.t.tolist()]
     d["times"], d["funnel"] = dict(r.times), dict(r.funnel)
     return d
 
@@ -427,7 +429,7 @@ def result_from_json(d: Mapping) -> QueryResult:
     d = dict(d)
     for k in ("pose", "init_pose"):
         if d.get(k) is not None:
-            d[k] = Pose.from_qt(d[k][:4], d[k][4:])
+            d[k] = Pose(np.reshape(d[k][:9], (3, 3)), d[k][9:])
     return QueryResult(**d)
 
 

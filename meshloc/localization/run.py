@@ -10,14 +10,25 @@ one); each process loads the map once (:class:`DatasetLocalizer`) and results st
 query's result does not depend on where it ran, so the folder is the same either way.
 
 Bad input of one query (unreadable image, wrong image size, missing prior) gives that query
-a ``no_fix`` with the reason; the others go on. ``on_query(name, localization)`` is called
-after each query that was attempted (the CLI writes match images with it); with workers it
-runs in the worker, so it must be picklable.
+a ``no_fix`` with the reason; the others go on. So does an unexpected exception: reason
+``internal error: <type>: <message>``, its traceback appended to ``OUT/errors.log``.
+``on_query(name, localization)`` is called after each query that was attempted (the CLI writes
+match images with it); with workers it runs in the worker, so it must be picklable.
+
+Nothing finished is lost: each result is appended to ``OUT/.journal.jsonl`` (synced) as it
+arrives. SIGINT/SIGTERM stop the run, write the finished rows (run.json says
+``"complete": false``) and raise :class:`~meshloc.errors.Interrupted`; ``resume=True`` skips the
+journal's queries and gives the same files as a run that was never stopped. The journal is
+keyed by the map's manifest, the dataset's index files, the settings and the query names, so a
+resume with anything changed is refused; it is removed once the run completes.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
+import traceback
 from collections import Counter
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -25,14 +36,17 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from meshloc.datasets import Dataset
-from meshloc.datasets.results import QueryResult, write_results
-from meshloc.errors import InputError, MeshlocError
+from meshloc.datasets.results import QueryResult, ResultJournal, result_from_json, result_to_json, write_results
+from meshloc.errors import InputError, Interrupted, MeshlocError
 from meshloc.localization.localizer import Localization, Localizer, StageTimer
 from meshloc.localization.query import LocalizationError, QueryPackage, check_query_image, read_query_image
 from meshloc.localization.refine import BAD_INPUT
 from meshloc.util.files import write_json_atomic
+from meshloc.util.interrupt import terminate_as_interrupt
 
 RUN_FILE = "run.json"
+ERRORS_FILE = "errors.log"
+INTERNAL_ERROR = "internal error"
 
 
 def check_same_frame(map_folder: Any, ds: Dataset) -> None:
@@ -56,8 +70,9 @@ def select_names(ds: Dataset, names: Sequence[str] | None) -> list:
     return [q for q in ds.queries if q.name in wanted]
 
 
-def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Localization | None]:
-    """One dataset query: its result (a no_fix with the reason when it cannot be attempted)."""
+def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Localization | None, str | None]:
+    """One dataset query: its result (a no_fix with the reason when it cannot be attempted), the
+    Localization, and the traceback of an unexpected exception (which becomes a no_fix too)."""
     times: dict[str, float] = {}
     try:
         with StageTimer(times, "read"):
@@ -65,11 +80,26 @@ def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Local
             check_query_image(image, query.camera, query.image_path)
             pkg = QueryPackage(query.name, image, query.camera, ds.priors.get(query.name), None, ds.gt.get(query.name))
         lz = loc.run(pkg, times)
-        return lz.result, lz
+        return lz.result, lz, None
     except LocalizationError as e:
-        return QueryResult(query.name, "no_fix", reason=str(e), times=times), None
+        return QueryResult(query.name, "no_fix", reason=str(e), times=times), None, None
     except MeshlocError as e:  # InputError and the like: this query only
-        return QueryResult(query.name, "no_fix", reason=f"{BAD_INPUT}: {e}", times=times), None
+        return QueryResult(query.name, "no_fix", reason=f"{BAD_INPUT}: {e}", times=times), None, None
+    except Exception as e:  # noqa: BLE001 - a bug must cost one query, not the run
+        return internal_error_result(query.name, e, times), None, traceback.format_exc()
+
+
+def internal_error_result(name: str, e: BaseException, times: dict[str, float]) -> QueryResult:
+    """The no_fix of a query that hit an unexpected exception (one line: the type and message)."""
+    message = " ".join(str(e).split())[:300]
+    return QueryResult(name, "no_fix", reason=f"{INTERNAL_ERROR}: {type(e).__name__}: {message}", times=times)
+
+
+def append_error_log(out_dir: Path, name: str, tb: str) -> None:
+    """One query's traceback into OUT/errors.log (appended: the log of the whole run)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / ERRORS_FILE, "a", encoding="utf-8") as f:
+        f.write(f"--- query {name}\n{tb.rstrip()}\n")
 
 
 def localize_dataset(loc: Localizer, dataset_dir: str | Path, out_dir: str | Path, *, progress: bool = True,
@@ -87,7 +117,9 @@ def localize_dataset(loc: Localizer, dataset_dir: str | Path, out_dir: str | Pat
     n_ok = 0
     bar = tqdm(queries, desc="localize", unit="query", disable=not progress, dynamic_ncols=True)
     for query in bar:
-        res, lz = localize_one(loc, ds, query)
+        res, lz, tb = localize_one(loc, ds, query)
+        if tb is not None:
+            append_error_log(out_dir, query.name, tb)
         results.append(res)
         n_ok += res.status == "ok"
         bar.set_postfix(ok=f"{n_ok}/{len(results)}")
@@ -110,7 +142,7 @@ def write_run_json(out_dir: Path, map_root, config, backend: str, dataset: Path,
         "map": str(Path(map_root).resolve()), "dataset": str(Path(dataset).resolve()),
         "config": config.to_dict(), "backend": backend,
         "n_queries": len(results), "n_ok": sum(r.status == "ok" for r in results), "no_fix_reasons": dict(reasons),
-        **extra,
+        "complete": True, **extra,
     })
 
 
@@ -125,21 +157,36 @@ class DatasetLocalizer:
         self.queries = {q.name: q for q in self.ds.queries}
         self.on_query = on_query
 
-    def run(self, name: str) -> QueryResult:
-        res, lz = localize_one(self.loc, self.ds, self.queries[name])
+    def run(self, name: str) -> tuple[QueryResult, str | None]:
+        """The query's result and the traceback of an internal error (None when there was none)."""
+        res, lz, tb = localize_one(self.loc, self.ds, self.queries[name])
         if self.on_query is not None and lz is not None:
             self.on_query(name, lz)
-        return res
+        return res, tb
 
     def close(self) -> None:
         self.loc.close()
 
 
+def run_key(map_root: Path, settings: Any, ds: Dataset, names: Sequence[str]) -> str:
+    """What makes two runs the same: the map's manifest, the dataset's index files (not its
+    images: hashing them would cost a read of every image), the settings (JSON-able) and the
+    query names."""
+    h = hashlib.sha256()
+    for path in [Path(map_root) / "manifest.json",
+                 *sorted(p for p in ds.root.iterdir() if p.is_file() and p.suffix in (".txt", ".csv", ".json"))]:
+        h.update(path.name.encode() + b"\0" + hashlib.sha256(path.read_bytes()).digest())
+    h.update(json.dumps({"settings": settings, "names": list(names)}, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
 def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_dir: str | Path, *,
                      workers: int = 0, scheduler: str | None = None, progress: bool = True,
                      names: Sequence[str] | None = None, on_query: Callable | None = None,
-                     allow_outside_paths: bool = False, allow_network: str | None = None) -> list[QueryResult]:
-    """Localize the dataset's queries (or ``names``) in ``workers`` processes; write the results folder."""
+                     allow_outside_paths: bool = False, allow_network: str | None = None,
+                     resume: bool = False) -> list[QueryResult]:
+    """Localize the dataset's queries (or ``names``) in ``workers`` processes; write the results
+    folder. ``resume`` continues an interrupted run of the same settings (see the module notes)."""
     from tqdm import tqdm
 
     from meshloc.mapping import MapFolder
@@ -149,20 +196,47 @@ def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_d
     m = MapFolder.load(map_dir)
     check_same_frame(m, ds)  # here, before any worker starts: one clear error
     queries = select_names(ds, names)
+    out_dir = Path(out_dir)
+    journal = ResultJournal(out_dir, run_key(m.root, config.to_dict(), ds, [q.name for q in queries]))
+    done = journal.read() if resume else {}
+    journal.start(fresh=not resume)
+    if not resume:
+        (out_dir / ERRORS_FILE).unlink(missing_ok=True)
+    finished = {name: result_from_json(rec) for name, rec in done.items()}
+    todo = [q for q in queries if q.name not in finished]
     factory = functools.partial(DatasetLocalizer, str(Path(map_dir).resolve()), config,
                                 str(Path(dataset_dir).resolve()), on_query, allow_outside_paths, allow_network)
-    results: list[QueryResult | None] = [None] * len(queries)
-    n_ok = 0
-    with Pool(factory, workers=workers, scheduler=scheduler, threads=config.threads or 1,
-              name="meshloc-localize") as pool, \
-            tqdm(total=len(queries), desc="localize", unit="query", disable=not progress, dynamic_ncols=True) as bar:
-        for i, res in pool.map("run", [(q.name,) for q in queries]):
-            results[i] = res
-            n_ok += res.status == "ok"
-            bar.update(1)
-            bar.set_postfix(ok=f"{n_ok}/{bar.n}")
-        description = pool.description
-    write_results(out_dir, results)
+    n_ok = sum(r.status == "ok" for r in finished.values())
     backend = config.backend or m.manifest.get("renderer", "embree")
+    description = "single process"
+    try:
+        with terminate_as_interrupt(), \
+                Pool(factory, workers=workers, scheduler=scheduler, threads=config.threads or 1,
+                     name="meshloc-localize") as pool, \
+                tqdm(total=len(queries), initial=len(finished), desc="localize", unit="query",
+                     disable=not progress, dynamic_ncols=True) as bar:
+            description = pool.description
+            for i, (res, tb) in pool.map("run", [(q.name,) for q in todo]):
+                if tb is not None:
+                    append_error_log(out_dir, res.name, tb)
+                journal.append(res.name, result_to_json(res))
+                finished[res.name] = res
+                n_ok += res.status == "ok"
+                bar.update(1)
+                bar.set_postfix(ok=f"{n_ok}/{bar.n}")
+    except KeyboardInterrupt:
+        journal.close()
+        kept = [finished[q.name] for q in queries if q.name in finished]
+        write_results(out_dir, kept)
+        write_run_json(out_dir, m.root, config, backend, ds.root, kept, workers=description, complete=False,
+                       n_planned=len(queries))
+        raise Interrupted(f"{len(kept)} of {len(queries)} queries finished and written to {out_dir}; "
+                          f"continue with --resume") from None
+    except BaseException:
+        journal.close()  # kept for --resume
+        raise
+    results = [finished[q.name] for q in queries]
+    write_results(out_dir, results)
     write_run_json(out_dir, m.root, config, backend, ds.root, results, workers=description)
+    journal.close(remove=True)
     return results

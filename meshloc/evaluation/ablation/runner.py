@@ -6,20 +6,30 @@ work two runs share is done once and held only as long as it is needed
 (results.csv + poses.txt, which ``meshloc evaluate`` scores, plus run.json and
 metrics.json); the table is computed from those folders, exactly as ``meshloc evaluate``
 computes it.
+
+Each finished query (all rows) is journaled at once (``OUT/.journal.jsonl``, its match images
+under ``OUT/.journal-images/``), so SIGINT/SIGTERM lose nothing finished and ``resume=True``
+continues with the same table; an unexpected exception costs that run that query (``internal
+error: ...``, traceback in ``OUT/errors.log``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import shutil
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from meshloc.datasets import Dataset
-from meshloc.datasets.results import QueryResult, read_results, write_results
-from meshloc.errors import InputError, MeshlocError
+from meshloc.datasets.results import (
+    QueryResult, ResultJournal, read_results, result_from_json, result_to_json, write_results,
+)
+from meshloc.errors import InputError, Interrupted, MeshlocError
 from meshloc.evaluation.ablation.caches import (
     Account, CachedDescriptor, CachedIndex, CachedMatcher, CachedRenderer, SharedViewFeatures, SharedWork,
 )
@@ -31,13 +41,15 @@ from meshloc.evaluation.metrics import evaluate
 from meshloc.localization.localizer import Localization, Localizer
 from meshloc.localization.query import LocalizationError, QueryPackage, read_query_image
 from meshloc.localization.refine import BAD_INPUT
-from meshloc.localization.run import check_same_frame
+from meshloc.localization.run import ERRORS_FILE, check_same_frame, internal_error_result, run_key
 from meshloc.localization.strategies import NEEDS_PRIOR, NEEDS_RETRIEVAL
 from meshloc.localization.view_features import ViewFeatures
 from meshloc.util.dask_pool import Pool
-from meshloc.util.files import write_json_atomic, write_text_atomic
+from meshloc.util.files import write_bytes_atomic, write_json_atomic, write_text_atomic
+from meshloc.util.interrupt import terminate_as_interrupt
 
 RUNS_DIR = "runs"
+JOURNAL_IMAGES = ".journal-images"
 TABLE_FILES = ("table.md", "table.csv", "table.json")
 MATCH_IMAGE_WIDTH = 960  # match images kept for the report are downscaled to this width (JPEG)
 
@@ -108,8 +120,9 @@ class GridWorker:
         self.spec, self.runs, self.match_images = spec, spec.runs(), match_images
         self.locs, self.renderer, self.work = _run_localizers(self.map, self.runs, spec)
 
-    def run_query(self, name: str) -> tuple[list[QueryResult], dict[str, bytes], Counter, Counter]:
-        """(one result per row, match JPEGs by row key, work done, cache hits) for query ``name``."""
+    def run_query(self, name: str) -> tuple[list[QueryResult], dict[str, bytes], Counter, Counter, dict[str, str]]:
+        """(one result per row, match JPEGs by row key, work done, cache hits, tracebacks of
+        internal errors by row key) for query ``name``."""
         work = self.work
         before = (Counter(work.counts), Counter(work.hits)) if work is not None else (Counter(), Counter())
         if work is not None:
@@ -123,17 +136,19 @@ class GridWorker:
         except MeshlocError as e:
             read_error = f"{BAD_INPUT}: {e}"
         read_times = {"read": time.perf_counter() - t0}  # read once, charged to every run
-        row, jpegs = [], {}
+        row, jpegs, tracebacks = [], {}, {}
         for r, loc in zip(self.runs, self.locs):
-            res, lz = _run_one(loc, r, name, pkg, read_error, dict(read_times), work)
+            res, lz, tb = _run_one(loc, r, name, pkg, read_error, dict(read_times), work)
             row.append(res)
+            if tb is not None:
+                tracebacks[r.key] = tb
             if self.match_images and lz is not None:
                 jpg = match_jpeg(lz)
                 if jpg is not None:
                     jpegs[r.key] = jpg
         if work is None:
-            return row, jpegs, Counter(), Counter()
-        return row, jpegs, Counter(work.counts) - before[0], Counter(work.hits) - before[1]
+            return row, jpegs, Counter(), Counter(), tracebacks
+        return row, jpegs, Counter(work.counts) - before[0], Counter(work.hits) - before[1], tracebacks
 
     def close(self) -> None:
         self.renderer.close()
@@ -142,14 +157,15 @@ class GridWorker:
 def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spec: AblationSpec = AblationSpec(),
                  progress: bool = True, report: bool = True, log: Callable[[str], None] = print,
                  command: str | None = None, workers: int = 0, scheduler: str | None = None,
-                 allow_outside_paths: bool = False) -> AblationResult:
+                 allow_outside_paths: bool = False, resume: bool = False) -> AblationResult:
     """Run the grid of ``spec`` and write OUT/runs/*, OUT/table.{md,csv,json} (+ OUT/report.html).
 
     ``map_dir``: a map folder or a loaded :class:`~meshloc.mapping.MapFolder`. Only queries
     with ground truth take part (the table needs it); a query the localizer cannot attempt
     (bad image, no prior for a prior-based strategy) is a ``no_fix`` of that run.
     ``workers`` / ``scheduler``: split the queries over processes (:class:`GridWorker`); the
-    table is the same, only the times differ.
+    table is the same, only the times differ. ``resume``: continue an interrupted run of the
+    same grid, map and dataset (see the module notes).
     """
     from tqdm import tqdm
 
@@ -174,21 +190,55 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
     images: dict[tuple[str, str], bytes] = {}
     counts: Counter[str] = Counter()
     hits: Counter[str] = Counter()
+    journal = ResultJournal(out_dir, run_key(m.root, dataclasses.asdict(spec), ds, names))
+    image_dir = out_dir / JOURNAL_IMAGES
+    done = journal.read() if resume else {}
+    journal.start(fresh=not resume)
+    if not resume:
+        shutil.rmtree(image_dir, ignore_errors=True)
+        (out_dir / ERRORS_FILE).unlink(missing_ok=True)
+    index = {n: i for i, n in enumerate(names)}
+    for name, rec in done.items():
+        for r in runs:
+            results[r.key][index[name]] = result_from_json(rec["rows"][r.key])
+        for key in rec["images"]:
+            images[(key, name)] = (image_dir / f"{index[name]}" / f"{key}.jpg").read_bytes()
+        counts.update(rec["counts"])
+        hits.update(rec["hits"])
+    todo = [n for n in names if n not in done]
     grid = m if workers == 0 and scheduler is None else str(Path(m.root).resolve())  # workers load it by path
     factory = functools.partial(GridWorker, grid, str(ds.root), spec, spec.match_images and report,
                                 allow_outside_paths)
-    with Pool(factory, workers=workers, scheduler=scheduler, threads=spec.base.threads or 1,
-              name="meshloc-ablate") as pool, \
-            tqdm(total=len(runs) * len(names), desc="ablate", unit="run-query", disable=not progress,
-                 dynamic_ncols=True) as bar:
-        for i, (row, jpegs, c, h) in pool.map("run_query", [(n,) for n in names]):
-            for r, res in zip(runs, row):
-                results[r.key][i] = res
-            images.update({(key, names[i]): jpg for key, jpg in jpegs.items()})
-            counts.update(c)
-            hits.update(h)
-            bar.update(len(runs))
-            bar.set_postfix_str(names[i], refresh=False)
+    try:
+        with terminate_as_interrupt(), \
+                Pool(factory, workers=workers, scheduler=scheduler, threads=spec.base.threads or 1,
+                     name="meshloc-ablate") as pool, \
+                tqdm(total=len(runs) * len(names), initial=len(runs) * len(done), desc="ablate",
+                     unit="run-query", disable=not progress, dynamic_ncols=True) as bar:
+            for j, (row, jpegs, c, h, tracebacks) in pool.map("run_query", [(n,) for n in todo]):
+                name = todo[j]
+                i = index[name]
+                for r, res in zip(runs, row):
+                    results[r.key][i] = res
+                for key, tb in tracebacks.items():
+                    with open(out_dir / ERRORS_FILE, "a", encoding="utf-8") as f:
+                        f.write(f"--- query {name} run {key}\n{tb.rstrip()}\n")
+                for key, jpg in jpegs.items():  # the images first: a journal line promises them
+                    write_bytes_atomic(image_dir / f"{i}" / f"{key}.jpg", jpg)
+                    images[(key, name)] = jpg
+                journal.append(name, {"rows": {r.key: result_to_json(res) for r, res in zip(runs, row)},
+                                      "images": sorted(jpegs), "counts": dict(c), "hits": dict(h)})
+                counts.update(c)
+                hits.update(h)
+                bar.update(len(runs))
+                bar.set_postfix_str(name, refresh=False)
+    except KeyboardInterrupt:
+        journal.close()
+        n_done = sum(results[runs[0].key][i] is not None for i in range(len(names))) if runs else 0
+        raise Interrupted(f"{n_done} of {len(names)} queries finished (all runs), kept in {journal.path}; "
+                          f"continue with --resume") from None
+    finally:
+        journal.close()
 
     # Write every run's folder, then score it by reading it back: the table is exactly what
     # `meshloc evaluate` gives on that folder.
@@ -219,23 +269,29 @@ def run_ablation(map_dir: Any, dataset_dir: str | Path, out_dir: str | Path, spe
         from meshloc.evaluation.report import write_report
 
         write_report(res, out_dir / "report.html")
+    journal.close(remove=True)
+    shutil.rmtree(image_dir, ignore_errors=True)
     return res
 
 
 def _run_one(loc: Localizer, r: RunSpec, name: str, pkg: QueryPackage | None, read_error: str | None,
-             times: dict[str, float], work: SharedWork | None) -> tuple[QueryResult, Localization | None]:
-    """One run on one query; a query it cannot attempt is a no_fix with the reason."""
+             times: dict[str, float], work: SharedWork | None
+             ) -> tuple[QueryResult, Localization | None, str | None]:
+    """One run on one query; a query it cannot attempt is a no_fix with the reason, and so is an
+    unexpected exception (its traceback is the third value)."""
     if read_error is not None:
-        return QueryResult(name, "no_fix", reason=read_error, times=times), None
+        return QueryResult(name, "no_fix", reason=read_error, times=times), None, None
     if work is not None:
         work.account = Account(r.config.strategy)
     try:
         lz = loc.run(pkg, times)
-        return (lz.result if work is None else work.account.apply(lz.result)), lz
+        return (lz.result if work is None else work.account.apply(lz.result)), lz, None
     except LocalizationError as e:
-        return QueryResult(name, "no_fix", reason=str(e), times=times), None
+        return QueryResult(name, "no_fix", reason=str(e), times=times), None, None
     except MeshlocError as e:
-        return QueryResult(name, "no_fix", reason=f"{BAD_INPUT}: {e}", times=times), None
+        return QueryResult(name, "no_fix", reason=f"{BAD_INPUT}: {e}", times=times), None, None
+    except Exception as e:  # noqa: BLE001 - a bug must cost one cell of the grid, not the grid
+        return internal_error_result(name, e, times), None, traceback.format_exc()
     finally:
         if work is not None:
             work.account = None
