@@ -7,6 +7,7 @@ import os
 import stat
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,3 +107,85 @@ def test_resolve_inside(tmp_path):
         resolve_inside(root, "link.png", "image")
     os.symlink(root / "mesh", root / "inner")  # a link that stays inside is fine
     assert resolve_inside(root, "inner/a.ply", "mesh file") == root / "inner" / "a.ply"
+
+
+def test_durable_writes_sync_the_file_before_the_rename_and_the_folder_after(tmp_path, monkeypatch):
+    target = tmp_path / "m.json"
+    target.write_text("old")
+    seen = []
+    monkeypatch.setattr(io_utils, "fsync_file", lambda p: seen.append(("file", Path(p).name, target.read_text())))
+    monkeypatch.setattr(io_utils, "fsync_dir", lambda p: seen.append(("dir", Path(p), target.read_text())))
+    io_utils.write_json_atomic(target, {"a": 1})
+    assert [(k, v) for k, _, v in seen] == [("file", "old"), ("dir", '{\n  "a": 1\n}\n')]
+    assert seen[0][1].startswith(".m.json.") and seen[1][1] == tmp_path  # the temporary file, then its folder
+    seen.clear()
+    write_text_atomic(target, "x")  # plain atomic writes (renders, chunks) are not synced
+    assert seen == []
+
+
+def test_fsync_tree_syncs_every_file_and_folder_but_the_skipped(tmp_path, monkeypatch):
+    for rel in ("a.npy", "d/b.json", "d/e/c.bin", "work/x.npz", ".lock"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"1")
+    files, dirs = [], []
+    monkeypatch.setattr(io_utils, "fsync_file", lambda p: files.append(Path(p).relative_to(tmp_path).as_posix()))
+    monkeypatch.setattr(io_utils, "fsync_dir", lambda p: dirs.append(Path(p).relative_to(tmp_path).as_posix()))
+    io_utils.fsync_tree(tmp_path, skip=("work", ".lock"))
+    assert sorted(files) == ["a.npy", "d/b.json", "d/e/c.bin"] and sorted(dirs) == [".", "d", "d/e"]
+
+
+def test_fsync_helpers_run(tmp_path):
+    (tmp_path / "f").write_bytes(b"x")
+    io_utils.fsync_file(tmp_path / "f")
+    io_utils.fsync_dir(tmp_path)
+
+
+def test_tree_fingerprint_covers_names_and_contents(tmp_path):
+    (tmp_path / "a" / "s").mkdir(parents=True)
+    (tmp_path / "a" / "x").write_bytes(b"1")
+    (tmp_path / "a" / "s" / "y").write_bytes(b"2")
+    fp = io_utils.tree_fingerprint(tmp_path / "a")
+    (tmp_path / "a" / "s" / "y").write_bytes(b"3")
+    assert io_utils.tree_fingerprint(tmp_path / "a") != fp
+    (tmp_path / "a" / "s" / "y").write_bytes(b"2")
+    assert io_utils.tree_fingerprint(tmp_path / "a") == fp
+    (tmp_path / "a" / "s" / "y").rename(tmp_path / "a" / "s" / "z")
+    assert io_utils.tree_fingerprint(tmp_path / "a") != fp
+
+
+# ---------------------------------------------------------------------------- the folder lock
+def test_folder_lock_is_exclusive_and_released(tmp_path):
+    import json
+
+    from meshloc.errors import InputError
+    from meshloc.util.lock import LOCK_FILE, folder_lock
+
+    with folder_lock(tmp_path, "map build") as path:
+        held = json.loads(path.read_text())
+        assert path == tmp_path / LOCK_FILE and held["pid"] == os.getpid() and set(held) >= {"host", "started"}
+        with pytest.raises(InputError, match=f"^{tmp_path}: another map build is writing into this folder: pid "):
+            with folder_lock(tmp_path):
+                pass
+        assert json.loads(path.read_text()) == held  # the refused one left the holder's lock alone
+    assert not path.exists()
+    with pytest.raises(KeyboardInterrupt):
+        with folder_lock(tmp_path):
+            raise KeyboardInterrupt
+    assert not path.exists()
+
+
+def test_taking_over_a_stale_lock_never_removes_a_fresh_one(tmp_path):
+    """Two processes found the same stale lock; the first took it over: the second's take-over must
+    put the first one's fresh lock back."""
+    import json
+
+    from meshloc.util.lock import LOCK_FILE, _break
+
+    path = tmp_path / LOCK_FILE
+    fresh = {"pid": os.getpid(), "host": "h", "token": "new"}
+    path.write_text(json.dumps(fresh))
+    _break(path, {"pid": 1, "host": "h", "token": "old"})
+    assert json.loads(path.read_text()) == fresh and sorted(p.name for p in tmp_path.iterdir()) == [LOCK_FILE]
+    path.write_text(json.dumps({"pid": 1, "host": "h", "token": "old"}))
+    _break(path, {"pid": 1, "host": "h", "token": "old"})
+    assert not path.exists()
