@@ -197,17 +197,24 @@ def add_features_cmd(
 
 @map_app.command("info")
 @user_errors
-def info_cmd(map_dir: Path = typer.Argument(..., help="Map folder.")) -> None:
+def info_cmd(map_dir: Path = typer.Argument(..., help="Map folder."),
+             verify: bool = typer.Option(False, "--verify", help="Also check every file's SHA-256 against the "
+                                                                 "manifest (reads the whole map).")) -> None:
     """Print the manifest summary of a map: counts, dropped points, descriptor, index, build time, bbox.
 
     A map whose files are missing or not the sizes its manifest records is reported as damaged
-    (exit code 2, naming the file); hashes are not checked.
+    (exit code 2, naming the file); with --verify, so is one whose content differs.
     """
     from meshloc.mapping import check_map_files, manifest_summary, read_manifest
 
     m = read_manifest(map_dir)
-    check_map_files(map_dir, m)
+    n = check_map_files(map_dir, m, verify=verify)
     typer.echo(manifest_summary(m, map_dir))
+    if verify:
+        checked = sum(isinstance(r, dict) and "sha256" in r for r in (m.get("files") or {}).values())
+        typer.echo(f"verified   {checked} of {n} files match their SHA-256"
+                   + ("" if checked == n else " (the others: sizes only, recorded by an older meshloc)")
+                   if n else "verified   nothing: the manifest records no files (built by an older meshloc)")
 
 
 def register(app: typer.Typer) -> None:

@@ -12,7 +12,17 @@ atomically, so a build killed at any moment resumes (``resume=True``) where it s
    described in the main process (``workers=0``) or as Dask tasks; results stream back to
    this process, which writes ``work/chunks/chunk_00012.npz`` (and the JPEG renders);
 4. finalize: concatenate, build the FAISS index, write the views table, descriptors, index
-   and descriptor folder, then ``manifest.json`` LAST, then delete ``work/``.
+   and descriptor folder, fsync them all, then ``manifest.json`` LAST (with the size and
+   SHA-256 of every file), then delete ``work/``.
+
+The build holds ``OUT/.meshloc-build.lock`` throughout (:mod:`meshloc.util.lock`): a second
+build into the same folder is refused, a stale lock of a killed build on this host is taken
+over. A chunk is reused only when it was described by this build with this descriptor state
+(:mod:`meshloc.mapping.chunks`), and finalize checks that again.
+
+``MESHLOC_FAULT=STAGE:N`` (fault-injection tests only) SIGKILLs the process at the Nth kill
+point of a stage: ``plan:1``, ``fit:1``, ``chunk:N`` (after N chunk files), ``finalize:1``
+(map files written, no manifest), ``finalize:2`` (manifest written, work/ not yet removed).
 
 The chunk layout and the fit subset do not depend on the number of workers, so neither
 does the map (up to the float tolerance of the descriptor's arithmetic).
@@ -25,6 +35,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import time
 from collections.abc import Callable
 from datetime import datetime, timezone
@@ -34,11 +45,14 @@ from typing import Any
 import numpy as np
 
 from meshloc.errors import InputError, MeshlocError
-from meshloc.util.files import atomic_path, save_npy_atomic, write_json_atomic
+from meshloc.util.files import atomic_path, fsync_dir, fsync_tree, save_npy_atomic, tree_fingerprint, write_json_atomic
+from meshloc.util.lock import folder_lock
+from meshloc.mapping.chunks import CHUNKS_DIR, chunk_name, chunk_ok, write_chunk
 from meshloc.mapping.config import MapConfig, config_diff
 from meshloc.mapping.feature_store import FEATURES_DIR
 from meshloc.mapping.map_folder import (DESCRIPTOR_DIR, DESCRIPTORS, FORMAT, FORMAT_VERSION, INDEX, MANIFEST,
-                                    MAP_ENTRIES, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, file_sizes, render_name)
+                                    MAP_ENTRIES, MAP_LOCK, RENDERS_DIR, VIEWS, WORK_DIR, MapFolder, map_files,
+                                    render_name)
 from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 from meshloc.mapping.executors import make_executor
 from meshloc.util.manifest import write_manifest
@@ -47,14 +61,16 @@ from meshloc.mapping.workers import ViewBatch, WorkerSpec, folder_fingerprint, i
 PLAN_JSON = "plan.json"
 PLAN_VIEWS = "views.parquet"
 TIMES_JSON = "times.json"
-CHUNKS_DIR = "chunks"
 WORK_DESCRIPTOR = "descriptor"
+FAULT_ENV = "MESHLOC_FAULT"
 
 ChunkCallback = Callable[[int, int, int], None]  # (chunk index, chunks done, chunks total)
 
 
-def chunk_name(k: int) -> str:
-    return f"chunk_{k:05d}.npz"
+def _fault(stage: str, n: int = 1) -> None:
+    """Fault injection for tests (see the module doc): a kill here, as a crash would."""
+    if os.environ.get(FAULT_ENV) == f"{stage}:{n}":
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
 
 
 # ---------------------------------------------------------------------------- folder state
@@ -69,7 +85,7 @@ def _prepare_folder(out: Path, chash: str, resume: bool, overwrite: bool) -> str
         return "fresh"
     if not out.is_dir():
         raise InputError(out, "exists and is not a folder")
-    names = [p.name for p in out.iterdir()]
+    names = [p.name for p in out.iterdir() if p.name != MAP_LOCK]  # the lock is ours (held by this build)
     unknown = sorted(n for n in names if n not in MAP_ENTRIES and not _is_our_temp(n))
     if unknown:
         raise InputError(out, f"folder is not empty and is not a map folder (holds {', '.join(unknown[:5])}); "
@@ -163,6 +179,23 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
     runtime = {"allow_network": allow_network} if allow_network else {}
     inputs = map_inputs(dataset_dir, config, allow_outside_paths=allow_outside_paths)
     chash = inputs.config_hash(config)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with folder_lock(out, "map build", say):
+            return _build_locked(out, inputs, chash, config, resume, overwrite, progress, on_chunk, say, runtime,
+                                 allow_outside_paths)
+    finally:
+        if created:  # a build that failed before writing anything leaves no folder
+            with contextlib.suppress(OSError):
+                out.rmdir()
+
+
+def _build_locked(out: Path, inputs: MapInputs, chash: str, config: MapConfig, resume: bool, overwrite: bool,
+                  progress: bool, on_chunk: ChunkCallback | None, say: Callable[[str], None], runtime: dict,
+                  allow_outside_paths: bool) -> MapFolder:
     state = _prepare_folder(out, chash, resume, overwrite)
     if state == "complete":
         shutil.rmtree(out / WORK_DIR, ignore_errors=True)  # left when a kill came right after the manifest
@@ -203,8 +236,12 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
         dkey = folder_fingerprint(ddir)
 
         chunk_dir = work / CHUNKS_DIR
-        done = [k for k in range(n_chunks) if _chunk_ok(chunk_dir / chunk_name(k), batches[k], dinfo["dim"])]
+        done = [k for k in range(n_chunks)
+                if chunk_ok(chunk_dir / chunk_name(k), batches[k], dinfo["dim"], chash, dkey)]
         done_set = set(done)
+        stale = sum(1 for k in range(n_chunks) if k not in done_set and (chunk_dir / chunk_name(k)).is_file())
+        if stale:
+            say(f"{stale} chunk file(s) damaged or written by another build or descriptor state: redone")
         pending = [batches[k] for k in range(n_chunks) if k not in done_set]
         if pending:
             if executor is None:
@@ -212,14 +249,14 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
                 say(f"workers: {executor.description}")
             say(f"render + describe: {sum(len(b) for b in pending)} views in {len(pending)} chunks"
                 + (f" ({len(done)} chunks done before)" if done else ""))
-            _chunk_stage(pending, n_chunks, len(done), plan.n_views, config, out, ddir, dkey, descriptor,
+            _chunk_stage(pending, n_chunks, len(done), plan.n_views, config, out, ddir, chash, dkey, descriptor,
                          executor, times, progress, on_chunk)
     finally:
         if executor is not None:
             executor.close()
 
     say("finalize: index, views table, manifest")
-    mf = _finalize(out, inputs, plan, config, chash, dinfo, batches, times, fit_n)
+    mf = _finalize(out, inputs, plan, config, chash, dkey, dinfo, batches, times, fit_n)
     say(f"map written to {out}: {mf.n_views} views")
     return mf
 
@@ -260,8 +297,9 @@ def _plan_stage(inputs: MapInputs, config: MapConfig, chash: str, work: Path, ti
     plan = plan_map(inputs.dataset, config, inputs=inputs, allow_outside_paths=allow_outside_paths)
     if plan.n_views == 0:  # before anything is written: a failed plan leaves no unfinished build
         raise InputError(inputs.dataset, f"no views to render: {plan.summary()}")
-    with atomic_path(work / PLAN_VIEWS) as tmp:
+    with atomic_path(work / PLAN_VIEWS, fsync=True) as tmp:
         plan.views.to_parquet(tmp, index=False)
+    _fault("plan")
     write_json_atomic(pj, {"config_hash": chash, "config": config.content_json(), "inputs": inputs.fingerprint(),
                            "plan": plan.to_json()})
     times.add("plan", plan.seconds)
@@ -308,25 +346,13 @@ def _fit_stage(desc, plan: MapPlan, config: MapConfig, ddir: Path, executor, tim
     times.t["fit_views"] = float(n_fit)  # a count, kept with the times for the manifest
     times.add("fit", time.perf_counter() - t0, save=False)
     times.save()
+    _fault("fit")
     os.replace(tmp, ddir)  # the fit stage is done once work/descriptor exists
-
-
-def _chunk_ok(path: Path, batch: ViewBatch, dim: int, local: bool = False) -> bool:
-    if not path.is_file():
-        return False
-    try:
-        with np.load(path) as z:
-            ok = (np.array_equal(z["ids"], batch.ids) and z["descriptors"].shape == (len(batch), dim)
-                  and z["descriptors"].dtype == np.float32)
-            if local:  # the local features of every view came with it
-                ok = ok and "f_counts" in z.files and len(z["f_counts"]) == len(batch)
-            return ok
-    except (OSError, ValueError, KeyError, EOFError):
-        return False  # an unreadable chunk is redone
+    fsync_dir(ddir.parent)
 
 
 def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: int, config: MapConfig, out: Path,
-                 ddir: Path, dkey: str, descriptor, executor, times: _Times, progress: bool,
+                 ddir: Path, chash: str, dkey: str, descriptor, executor, times: _Times, progress: bool,
                  on_chunk: ChunkCallback | None) -> None:
     from tqdm import tqdm
 
@@ -334,6 +360,7 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
     views_done = n_views - sum(len(b) for b in pending)
     by_chunk = {b.chunk: b for b in pending}
     t_last = time.perf_counter()
+    written = 0
     with tqdm(total=n_views, initial=views_done, unit="view", desc="render+describe", disable=not progress,
               dynamic_ncols=True, smoothing=0.1) as bar:
         # closed (remaining tasks cancelled) even when this loop is interrupted, before the executor shuts down
@@ -346,14 +373,9 @@ def _chunk_stage(pending: list[ViewBatch], n_chunks: int, n_done: int, n_views: 
                     for i, jpg in zip(res.ids.tolist(), res.jpegs):
                         with atomic_path(out / RENDERS_DIR / render_name(i)) as tmp:
                             tmp.write_bytes(jpg)
-                extra = {}
-                if res.features is not None:  # the chunk's local features, prefixed "f_"
-                    extra = {f"f_{k}": v for k, v in res.features.arrays().items()}
-                    extra.update(extract_s=np.float64(res.features.extract_s), lift_s=np.float64(res.features.lift_s))
-                with atomic_path(chunk_dir / chunk_name(res.chunk)) as tmp:
-                    with open(tmp, "wb") as f:  # the chunk file marks the chunk done: written last
-                        np.savez(f, ids=res.ids, descriptors=res.descriptors.astype(np.float32),
-                                 render_s=np.float64(res.render_s), describe_s=np.float64(res.describe_s), **extra)
+                write_chunk(chunk_dir / chunk_name(res.chunk), res, chash, dkey)  # marks the chunk done: last
+                written += 1
+                _fault("chunk", written)
                 now = time.perf_counter()
                 times.add("render_describe_wall", now - t_last)
                 t_last = now
@@ -370,7 +392,7 @@ def write_store_from_chunks(out: Path, family: str, config: MapConfig, chunk_fil
     return write_store(out / FEATURES_DIR / family, chunk_files, store_info(family, config.local_max_keypoints))
 
 
-def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dinfo: dict,
+def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dkey: str, dinfo: dict,
               batches: list[ViewBatch], times: _Times, n_fit: int) -> MapFolder:
     from importlib.metadata import version
 
@@ -383,8 +405,8 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
     family = config.local_family
     for b in batches:
         path = work / CHUNKS_DIR / chunk_name(b.chunk)
-        if not _chunk_ok(path, b, dinfo["dim"], local=family is not None):
-            raise MeshlocError(f"{path}: chunk missing or damaged; rerun with --resume")
+        if not chunk_ok(path, b, dinfo["dim"], chash, dkey, local=family is not None):
+            raise MeshlocError(f"{path}: chunk missing, damaged or of another build; rerun with --resume")
         with np.load(path) as z:
             parts.append(np.asarray(z["descriptors"], np.float32))
             render_s += float(z["render_s"])
@@ -406,6 +428,9 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
     if tmp_dir.exists():
         shutil.rmtree(tmp_dir)
     shutil.copytree(work / WORK_DESCRIPTOR, tmp_dir)  # copy: work/ stays whole until the manifest exists
+    if tree_fingerprint(tmp_dir) != dkey:  # the map's descriptor must be the one its chunks were described with
+        raise MeshlocError(f"{work / WORK_DESCRIPTOR}: the descriptor state changed during the build; "
+                           "rerun with --resume")
     if (out / DESCRIPTOR_DIR).exists():
         shutil.rmtree(out / DESCRIPTOR_DIR)
     os.replace(tmp_dir, out / DESCRIPTOR_DIR)
@@ -415,6 +440,10 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
         local[family] = write_store_from_chunks(out, family, config, [work / CHUNKS_DIR / chunk_name(b.chunk)
                                                                       for b in batches])
         local[family]["store_s"] = round(time.perf_counter() - t_store, 3)
+    _fault("finalize")
+    fsync_tree(out, skip=(WORK_DIR, MAP_LOCK))  # every file durable before the manifest that names them
+    known = {f"{FEATURES_DIR}/{fam}/{name}": rec for fam, e in local.items() for name, rec in e["files"].items()}
+    files = map_files(out, known)  # the feature store hashed its files as it wrote them
 
     frame = inputs.frame
     v = plan.views
@@ -455,8 +484,9 @@ def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, ch
         "bbox": bbox, "config_hash": chash, "config": config.content_json(),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "meshloc_version": version("meshloc"),
-        "files": file_sizes(out),  # map info / MapFolder.load report a missing or truncated file by name
+        "files": files,  # sizes checked on load, SHA-256 by `map info --verify`
     }
-    write_manifest(out, FORMAT, FORMAT_VERSION, manifest)  # the map exists from this moment on
+    write_manifest(out, FORMAT, FORMAT_VERSION, manifest)  # the map exists from this moment on (fsynced)
+    _fault("finalize", 2)
     shutil.rmtree(work, ignore_errors=True)
     return MapFolder.load(out)

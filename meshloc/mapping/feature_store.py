@@ -347,12 +347,22 @@ def add_features(map_folder, family: str, max_keypoints: int = DEFAULT_MAX_KEYPO
 
     RGB comes from the map's kept renders when it has them (no re-render), else from a render at
     each view; depth always from ray casting the map's mesh (nothing to sample). The manifest
-    is rewritten (atomically, last) with the new store's record.
+    is rewritten (atomically, last) with the new store's record and files; the map's build lock
+    is held meanwhile, so a build cannot write into the folder at the same time.
     """
+    from meshloc.util.lock import folder_lock
+
+    with folder_lock(map_folder.root, f"map add-features {family}"):
+        return _add_features(map_folder, family, max_keypoints, chunk_size, progress, overwrite)
+
+
+def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, progress: bool,
+                  overwrite: bool) -> dict[str, Any]:
     import time
 
     from tqdm import tqdm
 
+    from meshloc.util.files import fsync_tree
     from meshloc.util.manifest import write_manifest
 
     if family not in FAMILY_MATCHER:
@@ -396,11 +406,20 @@ def add_features(map_folder, family: str, max_keypoints: int = DEFAULT_MAX_KEYPO
             bar.update(len(ids))
     if renderer is not None:
         renderer.close()
-    entry = write_store(root / FEATURES_DIR / family, chunks, store_info(family, max_keypoints))
+    store = root / FEATURES_DIR / family
+    entry = write_store(store, chunks, store_info(family, max_keypoints))
     entry["store_s"] = round(time.perf_counter() - t0, 3)
+    fsync_tree(store)
     manifest = map_folder.manifest
     fields = {k: v for k, v in manifest.items() if k not in ("format", "format_version", "status")}
     fields["local_features"] = {**(fields.get("local_features") or {}), family: entry}
+    if isinstance(fields.get("files"), dict):  # the store's files replace the family's old ones
+        prefix = f"{FEATURES_DIR}/{family}/"
+        files = {k: v for k, v in fields["files"].items() if not k.startswith(prefix)}
+        for p in sorted(q for q in store.iterdir() if q.is_file()):
+            rec = entry["files"].get(p.name) or {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+            files[prefix + p.name] = {"bytes": rec["bytes"], "sha256": rec["sha256"]}
+        fields["files"] = files
     write_manifest(root, manifest["format"], manifest["format_version"], fields)
     return entry  # MapFolder.load the folder again to use the new store
 

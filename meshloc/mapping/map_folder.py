@@ -8,18 +8,22 @@ MAP/
   descriptors.npy   (N, D) float32, L2-normalised rows
   index.faiss       meshloc.retrieval.FeatureIndex over the descriptors
   descriptor/       GlobalDescriptor.save() output (descriptor.json + fitted state)
+  features/<family>/ stored local features (meshloc.mapping.feature_store)
   renders/          only with keep_renders: {id:07d}.jpg (RGB, JPEG quality 95)
   work/             an unfinished build (plan, fitted descriptor, chunks); removed when done
+  .meshloc-build.lock  while a build writes here (meshloc.util.lock)
 ```
 
 A folder without a complete manifest is not a map: :meth:`MapFolder.load` refuses it, so an
 interrupted build can never be used by mistake (``meshloc map build --resume`` finishes it).
 The convention is shared with the indoor database (:mod:`meshloc.util.manifest`).
 
-The manifest's ``files`` records the size of every file the map needs (:func:`file_sizes`);
-:func:`check_map_files` compares them, so a missing or truncated file is reported, naming it,
-before anything is read (``meshloc map info`` and every loader). SHA-256 checksums of these
-files (a full ``--verify``) are not recorded yet.
+The manifest's ``files`` records the size and SHA-256 of every file the map needs (:func:`map_files`:
+views, descriptors, index, descriptor/ and features/ file by file, renders/ as one entry).
+:func:`check_map_files` compares sizes on every load (a stat per file: a missing or truncated
+file is reported, naming it, before anything is read) and, with ``verify`` (``meshloc map info
+--verify``), the checksums too. While a build writes, ``.meshloc-build.lock`` holds the folder
+(:mod:`meshloc.util.lock`).
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import numpy as np
 
 from meshloc.errors import InputError
 from meshloc.mapping.feature_store import FEATURES_DIR, FeatureStore
+from meshloc.util.files import sha256_file, tree_fingerprint
+from meshloc.util.lock import LOCK_FILE
 from meshloc.util.manifest import MANIFEST
 from meshloc.util.manifest import read_manifest as read_folder_manifest
 
@@ -52,6 +58,7 @@ RENDERS_DIR = "renders"
 WORK_DIR = "work"
 # everything a build may create; --overwrite removes exactly these (manifest first)
 MAP_ENTRIES = (MANIFEST, VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR, FEATURES_DIR, RENDERS_DIR, WORK_DIR)
+MAP_LOCK = LOCK_FILE  # held by a running build (not a map entry: --overwrite leaves it to its holder)
 
 
 def render_name(i: int) -> str:
@@ -62,37 +69,75 @@ def render_name(i: int) -> str:
 REQUIRED_ENTRIES = (VIEWS, DESCRIPTORS, INDEX, DESCRIPTOR_DIR)
 
 
-def file_sizes(root: Path) -> dict[str, int]:
-    """{relative path: bytes} of the files a complete map needs (recorded in the manifest)."""
+def map_files(root: Path, known: dict[str, dict[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
+    """{relative path: {"bytes", "sha256"}} of the files a complete map needs (the manifest's ``files``).
+
+    renders/ (optional, one JPEG per view) is one entry ``"renders/"`` with its file count, total
+    bytes and :func:`~meshloc.util.files.tree_fingerprint`: a per-file list would make the manifest
+    of a large map megabytes long. ``known``: records already computed (the feature store hashes
+    its files as it writes them), taken when the size still matches.
+    """
     root = Path(root)
-    out = {name: (root / name).stat().st_size for name in (VIEWS, DESCRIPTORS, INDEX)}
-    for p in sorted((root / DESCRIPTOR_DIR).rglob("*")):
-        if p.is_file():
-            out[p.relative_to(root).as_posix()] = p.stat().st_size
+    known = known or {}
+    names = [VIEWS, DESCRIPTORS, INDEX]
+    for sub in (DESCRIPTOR_DIR, FEATURES_DIR):
+        names += sorted(p.relative_to(root).as_posix() for p in (root / sub).rglob("*") if p.is_file())
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        size = (root / name).stat().st_size
+        rec = known.get(name)
+        out[name] = dict(rec) if rec and rec.get("bytes") == size else {"bytes": size, "sha256": sha256_file(root / name)}
+    renders = root / RENDERS_DIR
+    if renders.is_dir():
+        files = [p for p in renders.rglob("*") if p.is_file()]
+        out[f"{RENDERS_DIR}/"] = {"files": len(files), "bytes": sum(p.stat().st_size for p in files),
+                                  "sha256": tree_fingerprint(renders)}
     return out
 
 
-def check_map_files(root: Path, m: dict[str, Any]) -> None:
-    """InputError naming the first file that is missing or not the size the manifest records.
+def _damaged(p: Path, problem: str) -> InputError:
+    return InputError(p, f"{problem} (the map is damaged; rebuild it)")
 
-    Maps written before sizes were recorded get the presence check only.
+
+def check_map_files(root: Path, m: dict[str, Any], verify: bool = False) -> int:
+    """InputError naming the first file that is missing or not the size the manifest records (with
+    ``verify``: or whose SHA-256 differs); returns how many files were checked.
+
+    Maps written before sizes were recorded get the presence check only; those with sizes only
+    (an integer per file) get no checksum check.
     """
     root = Path(root)
     for name in REQUIRED_ENTRIES:
         if not (root / name).exists():
-            raise InputError(root / name, "missing from the map folder (the map is damaged; rebuild it)")
-    sizes = m.get("files")
-    if not isinstance(sizes, dict):
-        return
-    for name, want in sizes.items():
+            raise _damaged(root / name, "missing from the map folder")
+    files = m.get("files")
+    if not isinstance(files, dict):
+        return 0
+    for name, rec in files.items():
+        want = rec.get("bytes") if isinstance(rec, dict) else rec
         if Path(name).is_absolute() or ".." in Path(name).parts or not isinstance(want, int):
-            raise InputError(root / MANIFEST, f"'files' entry {name!r}: {want!r} is not a file of the map and its size")
+            raise InputError(root / MANIFEST, f"'files' entry {name!r}: {rec!r} is not a file of the map and its size")
         p = root / name
+        if name.endswith("/"):  # a folder recorded as one entry: checked by --verify only (one stat per file)
+            if not p.is_dir():
+                raise _damaged(p, "missing from the map folder")
+            if verify and isinstance(rec, dict):
+                got = [q for q in p.rglob("*") if q.is_file()]
+                n, size = len(got), sum(q.stat().st_size for q in got)
+                if (n, size) != (rec.get("files"), want):
+                    raise _damaged(p, f"holds {n} files of {size} bytes, the manifest says {rec.get('files')} "
+                                      f"files of {want} bytes")
+                if tree_fingerprint(p) != rec.get("sha256"):
+                    raise _damaged(p, "content differs from the manifest's SHA-256")
+            continue
         if not p.is_file():
-            raise InputError(p, "missing from the map folder (the map is damaged; rebuild it)")
+            raise _damaged(p, "missing from the map folder")
         got = p.stat().st_size
         if got != want:
-            raise InputError(p, f"is {got} bytes, the manifest says {want} (the map is damaged; rebuild it)")
+            raise _damaged(p, f"is {got} bytes, the manifest says {want}")
+        if verify and isinstance(rec, dict) and sha256_file(p) != rec.get("sha256"):
+            raise _damaged(p, "content differs from the manifest's SHA-256")
+    return len(files)
 
 
 def read_manifest(root: Path) -> dict[str, Any]:

@@ -21,7 +21,6 @@ request so that a refit under the same path is noticed.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import threading
 import time
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from meshloc.util.files import tree_fingerprint
 from meshloc.util.images import encode_image
 
 JPEG_QUALITY = 95
@@ -93,13 +93,7 @@ def import_plugins(modules: tuple[str, ...] | list[str]) -> None:
 
 def folder_fingerprint(folder: Path) -> str:
     """SHA-256 over the names and contents of the files in a (small) folder."""
-    h = hashlib.sha256()
-    for p in sorted(q for q in Path(folder).rglob("*") if q.is_file()):
-        h.update(str(p.relative_to(folder)).encode() + b"\0")
-        with open(p, "rb") as f:
-            while block := f.read(1 << 22):
-                h.update(block)
-    return h.hexdigest()
+    return tree_fingerprint(folder)
 
 
 class ViewWorker:
@@ -133,9 +127,14 @@ class ViewWorker:
 
     def descriptor(self, folder: str, key: str):
         if self._descriptor is None or self._descriptor[0] != key:
+            from meshloc.errors import MeshlocError
             from meshloc.retrieval import load_descriptor
 
-            self._descriptor = (key, load_descriptor(Path(folder), **dict(self.spec.descriptor_runtime)))
+            d = load_descriptor(Path(folder), **dict(self.spec.descriptor_runtime))
+            if folder_fingerprint(Path(folder)) != key:  # a chunk described with other state would mix two maps
+                raise MeshlocError(f"{folder}: the descriptor state changed during the build (its fingerprint "
+                                   "differs from the one the build started with)")
+            self._descriptor = (key, d)
         return self._descriptor[1]
 
     def poses(self, batch: ViewBatch) -> list:
