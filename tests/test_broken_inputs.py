@@ -349,8 +349,8 @@ def test_damaged_map(world, map_copy, tmp_path, name, damage, problem, command):
 
 # ---------------------------------------------------------------------------- the network
 def test_stored_allow_network_is_refused(world, map_copy, tmp_path, monkeypatch):
-    """A map whose descriptor.json says allow_network: true (sizes in the manifest made to match, as
-    a tampered map would) is refused when loaded; torch.hub is never reached."""
+    """A map whose descriptor.json says allow_network: true (size and SHA-256 in the manifest made to
+    match, as a tampered map would) is refused when loaded; torch.hub is never reached."""
     import torch
 
     def no_hub(*a, **k):
@@ -362,7 +362,8 @@ def test_stored_allow_network_is_refused(world, map_copy, tmp_path, monkeypatch)
     info["options"]["allow_network"] = True
     dj.write_text(json.dumps(info))
     man = json.loads((map_copy / "manifest.json").read_text())
-    man["files"]["descriptor/descriptor.json"] = dj.stat().st_size
+    man["files"]["descriptor/descriptor.json"] = {"bytes": dj.stat().st_size,
+                                                  "sha256": hashlib.sha256(dj.read_bytes()).hexdigest()}
     (map_copy / "manifest.json").write_text(json.dumps(man))
     res = invoke("localize", "--map", map_copy, "--dataset", world[0], "--out", tmp_path / "res", *LOCALIZE)
     one_error(res, dj, ": stored option allow_network=True is refused", "--allow-network")
