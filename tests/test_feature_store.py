@@ -249,6 +249,13 @@ def test_add_features_stores_another_family_without_rerendering(world, tmp_path)
     assert set(m.feature_families) == {"xfeat", "orb"}
     st = m.feature_store("orb")
     assert st.descriptors.dtype == np.uint8 and st.n_views == m.n_views
+    files = m.manifest["files"]  # the new store's files are recorded with the others, and check out
+    assert {k for k in files if k.startswith("features/orb/")} == {f"features/orb/{p.name}"
+                                                                 for p in (m2 / "features" / "orb").iterdir()}
+    assert {k for k in files if k.startswith("features/xfeat/")}  # the old family's entries kept
+    from meshloc.mapping import check_map_files
+
+    assert check_map_files(m2, m.manifest, verify=True) == len(files)
     again = CliRunner().invoke(app, ["map", "add-features", str(m2), "--family", "orb", "--no-progress"])
     assert again.exit_code == 2 and "already stores" in again.output
 
