@@ -505,7 +505,11 @@ def test_an_interrupted_grid_resumes_to_the_same_table_and_a_bug_costs_one_cell(
     assert len((out / ".journal.jsonl").read_text().splitlines()) == 1 + 2
     monkeypatch.setattr(localizer_mod.Localizer, "run", real_run)
     resumed = run_ablation(map_dir, ds, out, spec, **quiet, resume=True)
-    assert resumed.table.to_json()["rows"] == whole.table.to_json()["rows"]
+    def untimed(res):  # the table without its timing columns (they differ run to run)
+        return [{**row, "metrics": {k: v for k, v in row["metrics"].items() if not k.startswith("t_")}}
+                for row in res.table.to_json()["rows"]]
+
+    assert untimed(resumed) == untimed(whole)
     for key in ("gfr-snnr-lfr__orb", "gfr__orb"):
         assert (out / "runs" / key / "poses.txt").read_text() == (tmp_path / "whole/runs" / key / "poses.txt").read_text()
     assert not (out / ".journal.jsonl").exists() and not (out / ".journal-images").exists()

@@ -16,7 +16,7 @@ from meshloc.commands import ALLOW_OUTSIDE_PATHS, fail, user_errors
 
 # Kept in step with renderers.BACKENDS / renderers.LIGHTING_MODES (checked by tests/test_cli.py);
 # spelled out here so that `meshloc --help` does not import the renderers.
-Backend = Literal["pyrender", "moderngl", "embree"]
+Backend = Literal["pyrender", "moderngl", "embree", "open3d"]
 Lighting = Literal["albedo", "lit"]
 BACKEND_NAMES = get_args(Backend)
 LIGHTING_NAMES = get_args(Lighting)
