@@ -28,6 +28,8 @@ from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshScene
 
+# An ok answer further than this from the truth is a wrong fix (the gate's failure, worse than no_fix).
+WRONG_FIX_M = 1.0
 # (metres, degrees): 10 cm / 50 cm / 1 m, each with 5 deg, 10 deg and no rotation bound (180).
 THRESHOLDS: tuple[tuple[float, float], ...] = tuple((m, d) for m in (0.1, 0.5, 1.0) for d in (5.0, 10.0, 180.0))
 STAGES = ("retrieval", "rerank", "refine")
@@ -149,11 +151,20 @@ def error_summary(t_m: Sequence[float], r_deg: Sequence[float]) -> dict:
     return {"n": int(len(t)), "t_cm": s(t, 1), "r_deg": s(r, 2)}
 
 
+def gate_counts(results: Sequence[QueryResult], gt: dict[str, Pose]) -> dict:
+    """ok / no_fix counts and the wrong fixes: ok answers further than :data:`WRONG_FIX_M` from the truth."""
+    ok = [r for r in results if r.status == "ok" and r.pose is not None]
+    wrong = sum(1 for r in ok if r.pose.error(gt[r.name])[0] > WRONG_FIX_M)
+    return {"n_ok": len(ok), "n_no_fix": len(results) - len(ok), "wrong_fixes": wrong,
+            "wrong_fix_rate": round(wrong / len(results), 4) if results else None}
+
+
 def stage_block(results: Sequence[QueryResult], gt: dict[str, Pose], seconds: float) -> dict:
     """:meth:`Metrics.to_json` at :data:`THRESHOLDS`, plus error statistics and queries per second."""
     m = evaluate(results, gt, THRESHOLDS)
     block = m.to_json()
     block["errors"] = error_summary([e.t_m for e in m.errors], [e.r_deg for e in m.errors])
+    block.update(gate_counts(results, gt))
     block["qps"] = round(len(results) / seconds, 3) if seconds > 0 else None
     return block
 

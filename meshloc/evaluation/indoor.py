@@ -46,6 +46,8 @@ from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses
 from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig, IndoorResult
+from meshloc.indoor.refine import IndoorRefineConfig
+from meshloc.indoor.verify import VerifyConfig
 from meshloc.util.presets import build, merge, to_dict
 
 QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.evaluation.panoramas.run_panorama_eval
@@ -68,7 +70,9 @@ class IndoorEvalConfig:
     texel_size_m: float = 0.04
     source_width: int = 1024  # panoramas are downsampled to this width for texturing
     database: DatabaseConfig = field(default_factory=DatabaseConfig)
-    localize: IndoorLocalizerConfig = field(default_factory=IndoorLocalizerConfig)
+    # refinement = PnP verified at up to 5 distinct places, gated (thresholds: meshloc.indoor.verify.GateConfig)
+    localize: IndoorLocalizerConfig = field(default_factory=lambda: IndoorLocalizerConfig(
+        refine=IndoorRefineConfig(mode="verify", verify=VerifyConfig(places=5))))
     max_queries_per_fold: int | None = None  # smoke runs
 
     def __post_init__(self) -> None:
@@ -252,8 +256,9 @@ def markdown_report(report: dict) -> str:
     def th_name(m: float, d: float) -> str:
         return f"{m * 100:g} cm" + ("" if d >= 180 else f", {d:g}°")
 
-    header = ["stage", "subset", "n"] + [th_name(*t) for t in ths] + ["median t (cm)", "median R (°)",
-                                                                     "mean t (cm)", "max t (cm)", "QPS"]
+    header = ["stage", "subset", "n"] + [th_name(*t) for t in ths] + ["ok", "wrong fixes", "median t (cm)",
+                                                                     "median R (°)", "mean t (cm)", "max t (cm)",
+                                                                     "QPS"]
     lines.append("| " + " | ".join(header) + " |")
     lines.append("|" + "|".join(["---"] * 3 + ["---:"] * (len(header) - 3)) + "|")
     for subset in SUBSETS:
@@ -268,10 +273,13 @@ def markdown_report(report: dict) -> str:
                 return "n/a" if v is None else f"{v:.{nd}f}"
 
             lines.append("| " + " | ".join([stage, subset, str(b["n_queries"])] + rec +
-                                           [f(e["t_cm"]["median"]), f(e["r_deg"]["median"], 2), f(e["t_cm"]["mean"]),
+                                           [str(b.get("n_ok", "")), f"**{b.get('wrong_fixes', 'n/a')}**",
+                                            f(e["t_cm"]["median"]), f(e["r_deg"]["median"], 2), f(e["t_cm"]["mean"]),
                                             f(e["t_cm"]["max"]), f(b["qps"], 2)]) + " |")
     lines.append("")
-    lines.append("Recall in % of the queries (no_fix counts as a failure); errors over the queries with a pose.")
+    lines.append("Recall in % of the queries (no_fix counts as a failure); errors over the queries with a pose; "
+                 "wrong fixes: ok answers more than 1 m from the truth (only the refine stage is gated: the "
+                 "retrieval and re-rank stages answer every query).")
     lines.append("")
     i50, i1 = ths.index((0.5, 10.0)), ths.index((1.0, 10.0))
     for key, title in (("by_ambiguity", "ambiguity A(v) (highest circular-descriptor similarity at a distinct "
@@ -311,7 +319,7 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
     head = ["name", "pano", "room_id", "fold", "textured", "ambiguity", "margin", "gt_rank"]
     for s in STAGES:
         head += [f"{s}_t_m", f"{s}_r_deg", f"{s}_status"]
-    head.append("refine_reason")
+    head += ["refine_reason", "refine_inliers", "second_inliers", "refine_places", "status", "reason"]
     w.writerow(head)
     for r in records:
         row = [r.crop.name, r.crop.pano, r.crop.room_id, r.fold, int(r.textured),
@@ -325,7 +333,11 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
             else:
                 dt, dr = r.crop.pose.error(p)
                 row += [f"{dt:.4f}", f"{dr:.3f}", "ok"]
-        row.append((r.result.refined.reason or "") if r.result.refined is not None else "")
+        ref = r.result.refined
+        row += [(ref.reason or "") if ref is not None else "", ref.n_inliers if ref is not None else "",
+                ref.second_inliers if ref is not None else "", ref.n_evals if ref is not None else ""]
+        q = r.result.query_result("refine")
+        row += [q.status, q.reason or ""]
         w.writerow(row)
     return buf.getvalue()
 

@@ -186,8 +186,8 @@ def markdown(report: dict) -> str:
              f"{report['db_views_mean']:.0f} rendered panoramas per fold ({report['panorama']['spacing']} m grid, "
              f"{report['panorama']['width']} px); texture: {report['texture']}.", "",
              "| stage | subset | n | " + " | ".join(f"{m * 100:g} cm" + ("" if d >= 180 else f", {d:g}°")
-                                                   for m, d in ths) + " | median t (cm) | median R (°) |",
-             "|---|---|---" + "|---:" * (len(ths) + 2) + "|"]
+                                                   for m, d in ths) + " | ok | wrong fixes | median t (cm) | median R (°) |",
+             "|---|---|---" + "|---:" * (len(ths) + 4) + "|"]
     for subset in SUBSETS:
         for stage in STAGES:
             b = report["stages"][stage].get(subset)
@@ -198,14 +198,16 @@ def markdown(report: dict) -> str:
             med_r = "n/a" if e["r_deg"]["median"] is None else f"{e['r_deg']['median']:.2f}"
             lines.append(f"| {stage} | {subset} | {b['n_queries']} | "
                          + " | ".join("n/a" if r is None else f"{100 * r:.1f}" for r in b["recall"])
-                         + f" | {med_t} | {med_r} |")
+                         + f" | {b.get('n_ok', '')} | **{b.get('wrong_fixes', 'n/a')}** | {med_t} | {med_r} |")
     rn = report["recall_at_n"]
     lines += ["", f"Recall@N (a database panorama within {rn.get('tolerance')} m; {rn.get('n_queries')} queries "
                   f"with one, {rn.get('n_no_positive')} without):", "",
               "| ranking | " + " | ".join(f"R@{n}" for n in RECALL_NS) + " |", "|---" + "|---:" * len(RECALL_NS) + "|"]
     for k in ("coarse", "coarse+fine"):
         lines.append(f"| {k} | " + " | ".join(f"{rn[k][str(n)]:.3f}" for n in RECALL_NS) + " |")
-    lines += ["", f"Pose recall at (0.5 m, 5°): {report['pose_recall_0.5m_5deg']:.3f}.", ""]
+    ref = report["stages"]["refine"]["all"]
+    lines += ["", f"Pose recall at (0.5 m, 5°): {report['pose_recall_0.5m_5deg']:.3f}, with "
+                  f"{ref.get('wrong_fixes', 'n/a')} wrong fixes (ok answers more than 1 m off) among {ref.get('n_ok', '?')} ok.", ""]
     return "\n".join(lines)
 
 

@@ -12,6 +12,7 @@ On disk, like the outdoor map folder (:mod:`meshloc.mapping.map_folder`)::
       manifest.json     written LAST ("status": "complete"): format, config, counts, timings
       views.parquet     one row per panorama: id (== row of rings.npy), x, y, z, yaw, pitch, room_id
       rings.npy         (P, columns, bands * channels) float32 raw rings (before normalisation)
+      dense_pca.npz     with XFeat ring channels: the principal axes the database's cells were projected on
       panoramas/        only with keep_panoramas: {id:07d}.jpg RGB, {id:07d}_label.png (label + 1)
 """
 
@@ -28,8 +29,9 @@ import numpy as np
 
 from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
-from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, pixel_features, pool_ring, smooth_circular, \
-    structure_image
+from meshloc.indoor.dense import DenseDescriber, DensePCA, panorama_channels
+from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, channel_validity, pixel_features, pool_ring, \
+    smooth_circular, structure_image
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshScene
 from meshloc.meshes.floorplan import Room
@@ -39,6 +41,8 @@ FORMAT = "meshloc-indoor-db"
 FORMAT_VERSION = 1
 VIEWS = "views.parquet"
 RINGS = "rings.npy"
+DENSE_PCA = "dense_pca.npz"
+PCA_PANORAMAS = 24  # database panoramas (evenly spaced) the XFeat principal axes are fitted on
 PANORAMAS = "panoramas"
 
 
@@ -143,10 +147,27 @@ def render_structure(render, normals: np.ndarray) -> np.ndarray:
     return structure_image(render.label, render.depth, nrm, render.mask)
 
 
-def panorama_ring(spec: RingSpec, render, normals: np.ndarray) -> Ring:
-    """The (full) ring of a database render."""
-    feats, avail = pixel_features(spec, render.rgb, render.label, render_structure(render, normals))
-    return pool_ring(spec, feats, None, avail)
+def downsample_render(render, factor: int):
+    """A render ``factor`` times smaller: RGB area-averaged, depth / labels / ids sampled (one
+    render at XFeat's width gives the ring's working render too)."""
+    import cv2
+    from renderers.base import RenderResult
+
+    if factor == 1:
+        return render
+    H, W = render.depth.shape
+    o = factor // 2
+    rgb = cv2.resize(render.rgb, (W // factor, H // factor), interpolation=cv2.INTER_AREA)
+    pick = (slice(o, None, factor), slice(o, None, factor))
+    return RenderResult(rgb, render.depth[pick], render.mask[pick], render.face_id[pick],
+                        None if render.label is None else render.label[pick])
+
+
+def panorama_ring(spec: RingSpec, render, normals: np.ndarray,
+                  xfeat: tuple[np.ndarray, np.ndarray] | None = None) -> Ring:
+    """The (full) ring of a database render; ``xfeat``: its XFeat channels (:func:`~.dense.panorama_channels`)."""
+    feats, avail = pixel_features(spec, render.rgb, render.label, render_structure(render, normals), xfeat=xfeat)
+    return pool_ring(spec, feats, channel_validity(spec, None, None if xfeat is None else xfeat[1]), avail)
 
 
 # ---------------------------------------------------------------------------- database
@@ -160,6 +181,7 @@ class PanoDatabase:
     rings: np.ndarray  # (P, columns, D) raw ring values
     manifest: dict = field(default_factory=dict)
     panoramas: list | None = None  # RenderResults when kept (build only)
+    pca: DensePCA | None = None  # XFeat principal axes (when the ring spec uses XFeat channels)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -175,10 +197,19 @@ class PanoDatabase:
     @cached_property
     def index(self) -> RingIndex:
         normed = self.stats.apply(self.rings)
-        return RingIndex(smooth_circular(normed, self.spec.smooth_columns, axis=1), centered=self.spec.centered)
+        return RingIndex(smooth_circular(normed, self.spec.smooth_columns, axis=1), centered=self.spec.correlation if self.spec.centered else "cosine")
 
     def pose(self, i: int, yaw_deg: float = 0.0, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> Pose:
         return Pose.from_yaw_pitch(self.positions[i], yaw_deg, pitch_deg, roll_deg)
+
+    @cached_property
+    def describer(self) -> DenseDescriber:
+        return DenseDescriber(self.spec.xfeat_width)
+
+    @property
+    def dense(self) -> tuple[DenseDescriber, DensePCA] | None:
+        """What :func:`~.rings.query_ring` needs for the XFeat channels (None without them)."""
+        return (self.describer, self.pca) if self.spec.uses_xfeat and self.pca is not None else None
 
     @cached_property
     def camera(self) -> Camera:
@@ -200,6 +231,10 @@ class PanoDatabase:
         with atomic_path(out / VIEWS) as tmp:
             views.to_parquet(tmp, index=False)
         save_npy_atomic(out / RINGS, self.rings.astype(np.float32))
+        if self.pca is not None:
+            with atomic_path(out / DENSE_PCA) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **self.pca.to_arrays())
         if self.panoramas is not None:
             import cv2
 
@@ -231,9 +266,15 @@ class PanoDatabase:
             raise InputError(root / RINGS, f"shape {rings.shape} disagrees with {VIEWS} ({len(views)} rows) "
                                            f"and the manifest ({man.get('ring_shape')})")
         pos = views[["x", "y", "z"]].to_numpy(np.float64)
+        pca = None
+        if config.ring.uses_xfeat:
+            if not (root / DENSE_PCA).is_file():
+                raise InputError(root / DENSE_PCA, "missing: the ring spec uses XFeat channels")
+            with np.load(root / DENSE_PCA) as z:
+                pca = DensePCA.from_arrays(z)
         extra = {k: v for k, v in man.items() if k not in ("format", "format_version", "status", "n_views",
                                                              "ring_shape", "config")}
-        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra)
+        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca)
 
 
 def camera_height_from_poses(poses: Sequence[Pose]) -> float:
@@ -262,19 +303,49 @@ def build_database(scene: MeshScene, regions: Sequence[Room], config: DatabaseCo
         raise ValueError("no grid point fits inside the rooms (check the polygons, spacing and margin)")
     pos = np.column_stack([xy, np.full(len(xy), config.height)])
     normals = scene.normals
-    cam = Camera.equirectangular(config.ring.width, config.ring.height)
-    rings, kept = [], []
-    t_render = 0.0
-    for i, c in enumerate(pos):
+    spec = config.ring
+    t_render = t_dense = 0.0
+    pca, describer, cells_of = None, None, {}
+    factor = spec.xfeat_width // spec.width if spec.uses_xfeat else 1
+    if factor * spec.width != (spec.xfeat_width if spec.uses_xfeat else spec.width):
+        raise ValueError(f"xfeat_width ({spec.xfeat_width}) must be a multiple of the ring width ({spec.width})")
+    render_cam = Camera.equirectangular(spec.width * factor, spec.height * factor)
+
+    def render_at(i: int):
+        nonlocal t_render
         t1 = time.perf_counter()
-        r = renderer.render(cam, Pose.from_yaw_pitch(c, 0.0))
+        r = renderer.render(render_cam, Pose.from_yaw_pitch(pos[i], 0.0))
         t_render += time.perf_counter() - t1
-        rings.append(panorama_ring(config.ring, r, normals).values)
+        return r
+
+    def describe(r) -> np.ndarray:
+        nonlocal t_dense
+        t1 = time.perf_counter()
+        out = describer.panorama(r.rgb)
+        t_dense += time.perf_counter() - t1
+        return out
+
+    if spec.uses_xfeat:
+        describer = DenseDescriber(spec.xfeat_width)
+        # the principal axes come from a spaced subset, so the build stays one pass over the rest
+        fit_ids = np.unique(np.linspace(0, len(pos) - 1, min(PCA_PANORAMAS, len(pos))).round().astype(int))
+        cells_of = {int(i): describe(render_at(int(i))) for i in fit_ids}
+        sample = np.concatenate([c[np.isfinite(c[..., 0])] for c in cells_of.values()])
+        pca = DensePCA.fit(sample, spec.xfeat_dim)
+    rings, kept = [], []
+    for i in range(len(pos)):
+        big = render_at(i)
+        r = downsample_render(big, factor)
+        xfeat = None
+        if pca is not None:
+            cells = cells_of.pop(i) if i in cells_of else describe(big)
+            xfeat = panorama_channels(cells, pca, spec.width)
+        rings.append(panorama_ring(spec, r, normals, xfeat).values)
         if config.keep_panoramas:
             kept.append(r)
         if progress is not None:
             progress(i + 1, len(pos))
-    man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render},
+    man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render, "dense": t_dense},
            "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
     return PanoDatabase(config, pos, ids, np.stack(rings).astype(np.float32), man,
-                        kept if config.keep_panoramas else None)
+                        kept if config.keep_panoramas else None, pca)

@@ -23,6 +23,7 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
+from meshloc.indoor.verify import verify
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
 from meshloc.geometry.pose import Pose
@@ -126,10 +127,12 @@ class IndoorLocalizer:
 
     @property
     def matcher(self):
-        if self._matcher is None and self.config.refine.mode in ("pnp", "pnp+search"):
+        mode = self.config.refine.mode
+        if self._matcher is None and mode in ("pnp", "pnp+search", "verify"):
             from meshloc import features
 
-            self._matcher = features.create(self.config.refine.matcher, max_size=640)
+            name = self.config.refine.verify.matcher if mode == "verify" else self.config.refine.matcher
+            self._matcher = features.create(name, max_size=640)
         return self._matcher
 
     def retrieve(self, image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_deg: float = 0.0,
@@ -137,7 +140,7 @@ class IndoorLocalizer:
         """Top-K (position, yaw, score) hypotheses by masked circular correlation of rings."""
         t0 = time.perf_counter()
         spec = self.db.spec
-        ring = query_ring(spec, image, camera, pitch_deg, roll_deg, label)
+        ring = query_ring(spec, image, camera, pitch_deg, roll_deg, label, dense=self.db.dense)
         q = self.db.stats.apply(ring.values, ring.mask)
         t1 = time.perf_counter()
         scores = self.db.index.correlate(q, ring.mask)
@@ -155,7 +158,13 @@ class IndoorLocalizer:
         rr = rerank(image, camera, hyps, self._render_rgb, self.config.rerank, pitch_deg=pitch, roll_deg=roll)
         times.update(rr.times)
         init = rr.best.pose(pitch, roll)
-        ref = refine(image, camera, init, self.renderer, self.normals, self.config.refine,
-                     gravity_known=gravity is not None, matcher=self.matcher)
+        if self.config.refine.mode == "verify":
+            v = verify(image, camera, rr.hypotheses, self.renderer, self.matcher, self.config.refine.verify,
+                       pitch_deg=pitch, roll_deg=roll, gravity_known=gravity is not None)
+            ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
+                                 v.tries)
+        else:
+            ref = refine(image, camera, init, self.renderer, self.normals, self.config.refine,
+                         gravity_known=gravity is not None, matcher=self.matcher)
         times["pose_refine"] = ref.times.get("refine", 0.0)
         return IndoorResult(name, hyps, rr, ref, pitch, roll, times)

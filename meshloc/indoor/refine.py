@@ -13,6 +13,9 @@ query <-> render, lift through depth, PnP with MAGSAC++), as outdoors; it needs 
 ``pnp+search``: PnP when it is accepted and stays within ``max_pnp_shift_m`` of the
 hypothesis, the search otherwise.
 
+``verify``: :func:`meshloc.indoor.verify.verify`: PnP from several distinct places, iterated,
+and the uniqueness gate (:class:`~meshloc.indoor.verify.GateConfig`): the default.
+
 A refinement is ``no_fix`` when the final alignment score stays below ``min_score`` (the
 render does not resemble the query at all) or, in ``pnp`` mode, when PnP is not accepted.
 """
@@ -29,8 +32,9 @@ from meshloc.geometry.camera import Camera
 from meshloc.indoor.rerank import render_camera
 from meshloc.indoor.rings import edge_channels, structure_image
 from meshloc.geometry.pose import Pose
+from meshloc.indoor.verify import VerifyConfig
 
-REFINE_MODES = ("none", "search", "pnp", "pnp+search")
+REFINE_MODES = ("none", "search", "pnp", "pnp+search", "verify")
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,7 @@ class IndoorRefineConfig:
     pnp_render_width: int = 320
     pnp_min_inliers: int = 25
     max_pnp_shift_m: float = 1.0
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in REFINE_MODES:
@@ -78,6 +83,8 @@ class RefineOutcome:
     n_evals: int = 0
     n_inliers: int = 0
     times: dict[str, float] = field(default_factory=dict)
+    second_inliers: int = 0  # verify: the best other distinct place
+    tries: list = field(default_factory=list)  # verify: PlaceTry per place tried
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> float:

@@ -18,6 +18,10 @@ Channel groups (weight 0 switches a group off):
   layout-only path for rooms that have no texture.
 - ``labels``: one-hot floor / ceiling / wall / door / window / opening, when a label image
   is given (always for the database; for a query only if it has one).
+- ``xfeat``: XFeat's dense descriptors projected on ``xfeat_dim`` principal components
+  (:mod:`.dense`): learned features that survive the real-to-rendered gap better than
+  colour and gradient statistics. They have their own validity (described latitudes, the
+  query's image border), so pooling keeps a validity per channel.
 
 Retrieval compares a query ring q (mask m) with every database ring g by the masked,
 zero-mean normalised cross-correlation over all cyclic column shifts s (Padfield, "Masked
@@ -40,11 +44,11 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import yaw_pitch_roll_to_R
 
-GROUPS = ("colour", "edges", "labels")
-GROUP_CHANNELS = {"colour": 3, "edges": 4, "labels": 6}
+GROUPS = ("colour", "edges", "labels", "xfeat")
+GROUP_CHANNELS = {"colour": 3, "edges": 4, "labels": 6}  # xfeat: RingSpec.xfeat_dim
 # Semantic ids of meshloc.geometry.scene.SEMANTIC_LABELS used as label channels (floor..opening).
 LABEL_CHANNEL_IDS = (0, 1, 2, 3, 4, 5)
-FEATURE_KINDS = ("stats", "edges")
+FEATURE_KINDS = ("stats", "edges", "xfeat")
 
 
 @dataclass(frozen=True)
@@ -54,15 +58,21 @@ class RingSpec:
     width: int = 256  # working equirectangular width (height = width / 2)
     columns: int = 128  # ring length: 360 / columns degrees per column
     bands: int = 32  # latitude bands of 180 / bands degrees
-    features: str = "stats"  # "stats": colour + edges (+ labels); "edges": edges (+ labels) only
+    # "stats": colour + edges (+ labels, + xfeat when xfeat_weight > 0); "edges": edges (+ labels)
+    # only; "xfeat": XFeat's dense descriptors (+ labels) only
+    features: str = "stats"
     colour_weight: float = 1.0
     edge_weight: float = 0.3  # real photos vs renders: edges are noisier than colour (tuned on ZInD fold 0)
     label_weight: float = 1.0
+    xfeat_weight: float = 0.0
+    xfeat_dim: int = 16  # principal components of the 64-d descriptors kept per cell
+    xfeat_width: int = 1024  # equirectangular width the panoramas are described at (a 90 deg 320 px query's scale)
     min_coverage: float = 0.6  # a query cell is valid when this share of its pixels is seen
     blur_px: float = 1.5  # Gaussian blur of the lightness before derivatives (working pixels)
     edge_scale: float = 0.03  # lightness derivative per pixel that counts as a strong edge
     smooth_columns: float = 1.0  # circular Gaussian sigma applied to database rings (parallax)
-    centered: bool = True  # zero-mean NCC per cell row (False: masked cosine similarity)
+    centered: bool = True  # zero-mean NCC per cell row (False: masked cosine similarity, whatever correlation says)
+    correlation: str = "ncc"  # "ncc" (exact), "query-ncc" (query centred only: ~20x faster), "cosine"
 
     def __post_init__(self) -> None:
         problems = []
@@ -74,10 +84,16 @@ class RingSpec:
             problems.append(f"columns ({self.columns}) must divide width ({self.width})")
         if self.bands < 1 or (self.width // 2) % self.bands:
             problems.append(f"bands ({self.bands}) must divide the height ({self.width // 2})")
+        if self.correlation not in ("ncc", "query-ncc", "cosine"):
+            problems.append(f"correlation must be ncc, query-ncc or cosine, got {self.correlation!r}")
         if not 0 < self.min_coverage <= 1:
             problems.append(f"min_coverage must be in (0, 1], got {self.min_coverage}")
-        if min(self.colour_weight, self.edge_weight, self.label_weight) < 0:
+        if min(self.colour_weight, self.edge_weight, self.label_weight, self.xfeat_weight) < 0:
             problems.append("group weights must be >= 0")
+        if not 1 <= self.xfeat_dim <= 64:
+            problems.append(f"xfeat_dim must be in [1, 64], got {self.xfeat_dim}")
+        if self.features == "xfeat" and self.xfeat_weight <= 0:
+            problems.append("features='xfeat' needs xfeat_weight > 0")
         if problems:
             raise ValueError("RingSpec: " + "; ".join(problems))
 
@@ -88,17 +104,26 @@ class RingSpec:
     @property
     def groups(self) -> tuple[str, ...]:
         """Active channel groups, in channel order."""
-        w = {"colour": 0.0 if self.features == "edges" else self.colour_weight,
-             "edges": self.edge_weight, "labels": self.label_weight}
+        w = {"colour": 0.0 if self.features != "stats" else self.colour_weight,
+             "edges": 0.0 if self.features == "xfeat" else self.edge_weight, "labels": self.label_weight,
+             "xfeat": 0.0 if self.features == "edges" else self.xfeat_weight}
         return tuple(g for g in GROUPS if w[g] > 0)
 
     def group_weight(self, group: str) -> float:
-        return {"colour": self.colour_weight, "edges": self.edge_weight, "labels": self.label_weight}[group]
+        return {"colour": self.colour_weight, "edges": self.edge_weight, "labels": self.label_weight,
+                "xfeat": self.xfeat_weight}[group]
+
+    def group_channels(self, group: str) -> int:
+        return self.xfeat_dim if group == "xfeat" else GROUP_CHANNELS[group]
+
+    @property
+    def uses_xfeat(self) -> bool:
+        return "xfeat" in self.groups
 
     @property
     def channel_groups(self) -> list[str]:
         """Group name of every channel."""
-        return [g for g in self.groups for _ in range(GROUP_CHANNELS[g])]
+        return [g for g in self.groups for _ in range(self.group_channels(g))]
 
     @property
     def n_channels(self) -> int:
@@ -184,11 +209,14 @@ def structure_image(label: np.ndarray | None, depth: np.ndarray, normals: np.nda
 
 
 def pixel_features(spec: RingSpec, rgb: np.ndarray, label: np.ndarray | None = None,
-                   structure: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   structure: np.ndarray | None = None,
+                   xfeat: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, C) float32 features and a (C,) bool "channel available" vector for ``spec``.
 
     ``structure``: optional structure-boundary image (:func:`structure_image`), whose edges
-    are max-combined with the RGB edges. Label channels are unavailable without ``label``.
+    are max-combined with the RGB edges. Label channels are unavailable without ``label``,
+    XFeat channels without ``xfeat`` ((H, W, xfeat_dim) features, (H, W) validity: see
+    :func:`channel_validity`).
     """
     H, W = rgb.shape[:2]
     out, avail = [], []
@@ -211,23 +239,43 @@ def pixel_features(spec: RingSpec, rgb: np.ndarray, label: np.ndarray | None = N
             else:
                 out.append(np.stack([(label == i) for i in LABEL_CHANNEL_IDS], axis=-1).astype(np.float32))
                 avail += [True] * 6
+        elif g == "xfeat":
+            if xfeat is None:
+                out.append(np.zeros((H, W, spec.xfeat_dim), np.float32))
+                avail += [False] * spec.xfeat_dim
+            else:
+                out.append(np.asarray(xfeat[0], np.float32).reshape(H, W, spec.xfeat_dim))
+                avail += [True] * spec.xfeat_dim
     return np.concatenate(out, axis=-1).astype(np.float32), np.asarray(avail, bool)
+
+
+def channel_validity(spec: RingSpec, valid: np.ndarray | None, xfeat_valid: np.ndarray | None) -> np.ndarray | None:
+    """(H, W) or (H, W, C) pixel validity: the XFeat channels keep their own (``xfeat_valid``)."""
+    if xfeat_valid is None or not spec.uses_xfeat:
+        return valid
+    H, W = xfeat_valid.shape
+    base = np.ones((H, W), bool) if valid is None else np.asarray(valid, bool)
+    is_x = np.array([g == "xfeat" for g in spec.channel_groups])
+    return np.where(is_x[None, None, :], xfeat_valid[..., None], base[..., None])
 
 
 def pool_ring(spec: RingSpec, features: np.ndarray, valid: np.ndarray | None = None,
               available: np.ndarray | None = None) -> Ring:
-    """Average (H, W, C) per-pixel features over ``valid`` pixels into a :class:`Ring`."""
+    """Average (H, W, C) per-pixel features over ``valid`` pixels ((H, W), or (H, W, C) for a
+    validity per channel) into a :class:`Ring`."""
     H, W, C = features.shape
     if (H, W) != (spec.height, spec.width):
         raise ValueError(f"features are {W}x{H}, the ring spec works at {spec.width}x{spec.height}")
     hb, wb = H // spec.bands, W // spec.columns
-    v = np.ones((H, W), np.float32) if valid is None else valid.astype(np.float32)
-    f = features * v[..., None]
+    v = np.ones((H, W, 1), np.float32) if valid is None else valid.astype(np.float32)
+    if v.ndim == 2:
+        v = v[..., None]
+    f = features * v
     s = f.reshape(spec.bands, hb, spec.columns, wb, C).sum(axis=(1, 3))  # (bands, columns, C)
-    n = v.reshape(spec.bands, hb, spec.columns, wb).sum(axis=(1, 3))  # (bands, columns)
-    mean = s / np.maximum(n, 1)[..., None]
+    n = v.reshape(spec.bands, hb, spec.columns, wb, v.shape[-1]).sum(axis=(1, 3))  # (bands, columns, 1 | C)
+    mean = s / np.maximum(n, 1)
     ok = (n / (hb * wb)) >= spec.min_coverage
-    mask = np.broadcast_to(ok[..., None], mean.shape).copy()
+    mask = np.broadcast_to(ok, mean.shape).copy()
     if available is not None:
         mask &= np.asarray(available, bool)[None, None, :]
     # (bands, columns, C) -> (columns, bands * C)
@@ -243,6 +291,23 @@ def relative_rotation(pitch_deg: float, roll_deg: float) -> np.ndarray:
     return yaw_pitch_roll_to_R(0.0, pitch_deg, roll_deg) @ yaw_pitch_roll_to_R(0.0, 0.0, 0.0).T
 
 
+def upright_map(camera: Camera, width: int, pitch_deg: float = 0.0,
+                roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pixel of the upright equirectangular image ``width`` wide centred on the
+    query's yaw: its position in the query image (mx, my: OpenCV pixel coordinates, -10 where
+    unseen) and whether the query sees it (ok), each (width/2, width)."""
+    eq = Camera.equirectangular(width, width // 2)
+    rays_up = eq.rays().reshape(-1, 3)
+    rays_q = rays_up @ relative_rotation(pitch_deg, roll_deg).T
+    uv, ok = camera.project(rays_q)
+    if not camera.is_panorama:
+        ok &= rays_q[:, 2] > 0
+    shape = (width // 2, width)
+    mx = np.where(ok, uv[:, 0] - 0.5, -10).astype(np.float32).reshape(shape)
+    my = np.where(ok, uv[:, 1] - 0.5, -10).astype(np.float32).reshape(shape)
+    return mx, my, ok.reshape(shape)
+
+
 def upright_equirect(image: np.ndarray, camera: Camera, width: int, pitch_deg: float = 0.0,
                      roll_deg: float = 0.0, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Resample a query into the upright equirectangular image centred on its own yaw.
@@ -255,17 +320,10 @@ def upright_equirect(image: np.ndarray, camera: Camera, width: int, pitch_deg: f
     if image.shape[:2] != (camera.height, camera.width):
         raise ValueError(f"image is {image.shape[1]}x{image.shape[0]}, camera is {camera.width}x{camera.height}")
     Wf = width * supersample
-    eq = Camera.equirectangular(Wf, Wf // 2)
-    rays_up = eq.rays().reshape(-1, 3)
-    rays_q = rays_up @ relative_rotation(pitch_deg, roll_deg).T
-    uv, ok = camera.project(rays_q)
-    if not camera.is_panorama:
-        ok &= rays_q[:, 2] > 0
-    mx = np.where(ok, uv[:, 0] - 0.5, -10).astype(np.float32).reshape(Wf // 2, Wf)
-    my = np.where(ok, uv[:, 1] - 0.5, -10).astype(np.float32).reshape(Wf // 2, Wf)
+    mx, my, ok = upright_map(camera, Wf, pitch_deg, roll_deg)
     border = cv2.BORDER_WRAP if camera.is_panorama else cv2.BORDER_CONSTANT
     rgb = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=border)
-    cov = ok.reshape(Wf // 2, Wf).astype(np.float32)
+    cov = ok.astype(np.float32)
     if not camera.is_panorama:
         # pixels whose bilinear footprint leaves the image are not seen
         inside = (mx >= 0) & (mx <= camera.width - 1) & (my >= 0) & (my <= camera.height - 1)
@@ -277,10 +335,12 @@ def upright_equirect(image: np.ndarray, camera: Camera, width: int, pitch_deg: f
 
 
 def query_ring(spec: RingSpec, image: np.ndarray, camera: Camera, pitch_deg: float = 0.0,
-               roll_deg: float = 0.0, label: np.ndarray | None = None) -> Ring:
+               roll_deg: float = 0.0, label: np.ndarray | None = None, dense=None) -> Ring:
     """The ring of a perspective (or panoramic) query, masked where it sees nothing.
 
     ``label``: optional (H, W) semantic label image of the query (same size as ``image``).
+    ``dense``: (DenseDescriber, DensePCA) of the database (:mod:`.dense`), needed when the
+    spec uses XFeat channels.
     """
     rgb, cov = upright_equirect(image, camera, spec.width, pitch_deg, roll_deg)
     lab_eq = None
@@ -296,8 +356,28 @@ def query_ring(spec: RingSpec, image: np.ndarray, camera: Camera, pitch_deg: flo
         k = int(np.ceil(2 * spec.blur_px)) + 2
         valid = cv2.erode(valid.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8),
                           borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
-    feats, avail = pixel_features(spec, rgb, lab_eq)
-    return pool_ring(spec, feats, valid, avail)
+    xfeat = None
+    if spec.uses_xfeat and dense is not None and not camera.is_panorama:
+        from meshloc.indoor.dense import query_channels
+
+        describer, pca = dense
+        cells, factor = describer.query(image, camera)
+        mx, my, _ = upright_map(camera, spec.width, pitch_deg, roll_deg)
+        xfeat = query_channels(cells, factor, pca, mx, my)
+    elif spec.uses_xfeat and dense is not None:
+        from meshloc.indoor.dense import panorama_channels
+
+        describer, pca = dense
+        xfeat = panorama_channels(describer.panorama(rgb_full_panorama(image, camera, pitch_deg, roll_deg,
+                                                                       describer.width)), pca, spec.width)
+    feats, avail = pixel_features(spec, rgb, lab_eq, xfeat=xfeat)
+    return pool_ring(spec, feats, channel_validity(spec, valid, None if xfeat is None else xfeat[1]), avail)
+
+
+def rgb_full_panorama(image: np.ndarray, camera: Camera, pitch_deg: float, roll_deg: float, width: int) -> np.ndarray:
+    """An equirectangular query levelled by gravity at ``width`` (XFeat's description width)."""
+    rgb, _ = upright_equirect(image, camera, width, pitch_deg, roll_deg, supersample=1)
+    return rgb
 
 
 # ---------------------------------------------------------------------------- normalisation
@@ -340,119 +420,5 @@ def smooth_circular(rings: np.ndarray, sigma: float, axis: int = -2) -> np.ndarr
     return np.fft.irfft(F, n=n, axis=axis).astype(rings.dtype)
 
 
-# ---------------------------------------------------------------------------- correlation
-def masked_ncc_direct(q: np.ndarray, m: np.ndarray, g: np.ndarray, centered: bool = True) -> np.ndarray:
-    """Reference O(W^2 D) implementation of :meth:`RingIndex.correlate` for one ring g (W, D)."""
-    W = len(q)
-    out = np.zeros(W)
-    m = m.astype(np.float64)
-    for s in range(W):
-        gs = np.roll(g, -s, axis=0)  # gs[w] = g[w + s]
-        num = vq = vg = 0.0
-        for d in range(q.shape[1]):
-            md = m[:, d]
-            n = md.sum()
-            if n == 0:
-                continue
-            qd, gd = q[:, d], gs[:, d]
-            if centered:
-                qm, gm = (md * qd).sum() / n, (md * gd).sum() / n
-            else:
-                qm = gm = 0.0
-            num += (md * (qd - qm) * (gd - gm)).sum()
-            vq += (md * (qd - qm) ** 2).sum()
-            vg += (md * (gd - gm) ** 2).sum()
-        out[s] = num / np.sqrt(vq * vg) if vq > 0 and vg > 0 else 0.0
-    return out
-
-
-class RingIndex:
-    """Database rings (P, W, D), normalised, with their column FFTs precomputed once."""
-
-    def __init__(self, rings: np.ndarray, centered: bool = True, chunk: int = 64) -> None:
-        rings = np.asarray(rings, np.float32)
-        if rings.ndim != 3:
-            raise ValueError(f"rings must be (P, columns, D), got shape {rings.shape}")
-        self.n, self.columns, self.dim = rings.shape
-        self.centered = centered
-        self.chunk = int(chunk)
-        # float64: varg = sum m g^2 - (sum m g)^2 / N cancels, float32 would not survive it
-        r64 = rings.astype(np.float64)
-        self._G = np.fft.rfft(r64, axis=1)  # (P, F, D)
-        self._G2 = np.fft.rfft(r64 ** 2, axis=1)
-
-    def correlate(self, q: np.ndarray, m: np.ndarray) -> np.ndarray:
-        """(P, W) masked NCC of query values q (W, D) with mask m (W, D), for every shift s.
-
-        score[p, s] compares query column w with database column w + s (cyclic).
-        """
-        q = np.asarray(q, np.float64)
-        m = np.asarray(m, bool)
-        if q.shape != (self.columns, self.dim) or m.shape != q.shape:
-            raise ValueError(f"query ring must be {(self.columns, self.dim)}, got {q.shape} / {m.shape}")
-        mf = m.astype(np.float64)
-        N = mf.sum(axis=0)  # (D,)
-        act = N > 0
-        if not act.any():
-            return np.zeros((self.n, self.columns), np.float32)
-        q, mf, N = q[:, act], mf[:, act], N[act]
-        qm = q * mf
-        A = qm.sum(axis=0)
-        FQ = np.fft.rfft(qm, axis=0)  # (F, d)
-        FM = np.fft.rfft(mf, axis=0)
-        if self.centered:
-            varq = float((qm * q).sum() - (A * A / N).sum())
-            Fnum = np.conj(FQ - (A / N)[None, :] * FM)
-        else:
-            varq = float((qm * q).sum())
-            Fnum = np.conj(FQ)
-        FMc = np.conj(FM)
-        out = np.zeros((self.n, self.columns), np.float32)
-        W = self.columns
-        for s in range(0, self.n, self.chunk):
-            G = self._G[s:s + self.chunk][:, :, act]
-            G2 = self._G2[s:s + self.chunk][:, :, act]
-            num = np.fft.irfft(np.einsum("fd,pfd->pf", Fnum, G), n=W, axis=1)
-            varg = np.fft.irfft(np.einsum("fd,pfd->pf", FMc, G2), n=W, axis=1)
-            if self.centered:
-                Gm = np.fft.irfft(FMc[None] * G, n=W, axis=1)  # (p, W, d): sum_w m g(w + s)
-                varg = varg - np.einsum("pwd,d->pw", Gm * Gm, 1.0 / N)
-            eps = 1e-9 * float(N.sum())
-            den = np.sqrt(max(varq, 0.0) * np.maximum(varg, 0.0))
-            out[s:s + self.chunk] = np.clip(np.where(den > eps, num / np.maximum(den, eps), 0.0), -1.0, 1.0)
-        return out
-
-
-@dataclass(frozen=True)
-class Peak:
-    """A local maximum of one panorama's correlation: shift (sub-column) and score."""
-
-    index: int  # database panorama
-    shift: float  # columns, in [0, W)
-    score: float
-
-
-def find_peaks(scores: np.ndarray, per_row: int = 2, min_sep: int = 8) -> list[Peak]:
-    """Up to ``per_row`` circular local maxima per row of (P, W) scores, refined by a parabola.
-
-    Peaks closer than ``min_sep`` columns to a better one of the same row are dropped.
-    """
-    P, W = scores.shape
-    left, right = np.roll(scores, 1, axis=1), np.roll(scores, -1, axis=1)
-    is_max = (scores >= left) & (scores > right)
-    out: list[Peak] = []
-    for p in range(P):
-        cand = np.flatnonzero(is_max[p])
-        cand = cand[np.argsort(-scores[p, cand])]
-        kept: list[int] = []
-        for c in cand:
-            if all(min(abs(c - k), W - abs(c - k)) >= min_sep for k in kept):
-                kept.append(int(c))
-            if len(kept) == per_row:
-                break
-        for c in kept:
-            a, b, d = scores[p, (c - 1) % W], scores[p, c], scores[p, (c + 1) % W]
-            den = a - 2 * b + d
-            off = 0.5 * (a - d) / den if den < -1e-12 else 0.0
-            out.append(Peak(p, float((c + np.clip(off, -0.5, 0.5)) % W), float(b)))
-    return out
+# the correlation lives in .correlate; re-exported here, where callers have always found it
+from meshloc.indoor.correlate import Peak, RingIndex, find_peaks, masked_ncc_direct  # noqa: E402,F401

@@ -1,6 +1,8 @@
-"""Generated box rooms for tests and benchmarks: labelled, face-coloured, optionally a poster.
+"""Generated box rooms for tests and benchmarks: labelled, face-coloured, optionally a poster,
+doors (label "door", 1 cm in front of a wall) and furniture boxes (label "object").
 
 >>> scene, regions = box_rooms([BoxRoom("a", (0, 0), (4, 3)), BoxRoom("b", (10.25, 0), (4, 3), poster=True)])
+>>> bare, _ = box_rooms([room], furniture=False)   # the layout mesh a layout-only map has
 
 Walls are tiled into ``tile_m`` panels with seeded random colours (or one ``wall_rgb``); the floor is a two-tone
 checker, the ceiling plain. Two rooms with the same ``seed`` are identical up to their
@@ -17,7 +19,28 @@ import numpy as np
 from meshloc.meshes.floorplan import Room
 from meshloc.geometry.scene import MeshPart, MeshScene
 
-FLOOR, CEILING, WALL, OBJECT = 0, 1, 2, 6
+FLOOR, CEILING, WALL, DOOR, OBJECT = 0, 1, 2, 3, 6
+
+
+@dataclass(frozen=True)
+class Door:
+    """A door on wall ``wall`` (0 south, 1 east, 2 north, 3 west, counter-clockwise), its left
+    edge ``offset`` m along the wall from the wall's first corner."""
+
+    wall: int
+    offset: float
+    width: float = 0.9
+    height: float = 2.05
+    rgb: tuple[int, int, int] = (120, 80, 50)
+
+
+@dataclass(frozen=True)
+class Furniture:
+    """An axis-aligned box standing on the floor (clutter a layout mesh does not have)."""
+
+    center: tuple[float, float]  # (x, y), world metres
+    size: tuple[float, float, float]  # (x, y, z) extents
+    rgb: tuple[int, int, int] = (90, 110, 140)
 
 
 @dataclass(frozen=True)
@@ -34,6 +57,8 @@ class BoxRoom:
     # re-colour the north-wall tiles under the poster's rectangle to this Lab chroma (a, b),
     # keeping each tile's lightness: a detail that lightness edges and labels cannot see
     tint: tuple[float, float] | None = None
+    doors: tuple[Door, ...] = ()
+    furniture: tuple[Furniture, ...] = ()
 
 
 class _Soup:
@@ -64,7 +89,22 @@ def _under_poster(room: BoxRoom, xy: np.ndarray, z: float) -> bool:
     return abs(xy[0] - (room.origin[0] + room.size[0] / 2)) < w / 2 and abs(z - 1.5) < h / 2
 
 
-def _room_part(room: BoxRoom, tile_m: float) -> MeshPart:
+def _box(s: _Soup, f: Furniture) -> None:
+    """The five visible faces of a furniture box, each shaded a little differently (as light does)."""
+    (cx, cy), (sx, sy, sz) = f.center, f.size
+    x0, x1, y0, y1 = cx - sx / 2, cx + sx / 2, cy - sy / 2, cy + sy / 2
+
+    def shade(k: float) -> tuple[int, int, int]:
+        return tuple(int(np.clip(c * k, 0, 255)) for c in f.rgb)
+
+    s.quad((x0, y0, sz), (x1, y0, sz), (x1, y1, sz), (x0, y1, sz), OBJECT, shade(1.15))  # top, +z
+    s.quad((x0, y0, 0), (x1, y0, 0), (x1, y0, sz), (x0, y0, sz), OBJECT, shade(0.9))  # south, -y
+    s.quad((x1, y1, 0), (x0, y1, 0), (x0, y1, sz), (x1, y1, sz), OBJECT, shade(0.8))  # north, +y
+    s.quad((x1, y0, 0), (x1, y1, 0), (x1, y1, sz), (x1, y0, sz), OBJECT, shade(1.0))  # east, +x
+    s.quad((x0, y1, 0), (x0, y0, 0), (x0, y0, sz), (x0, y1, sz), OBJECT, shade(0.7))  # west, -x
+
+
+def _room_part(room: BoxRoom, tile_m: float, furniture: bool = True) -> MeshPart:
     rng = np.random.default_rng(room.seed)
     s = _Soup()
     x0, y0 = room.origin
@@ -95,6 +135,13 @@ def _room_part(room: BoxRoom, tile_m: float) -> MeshPart:
             rgb = (150, 118, 84) if (i + j) % 2 else (110, 84, 60)
             s.quad((xa, ya, 0), (xb, ya, 0), (xb, yb, 0), (xa, yb, 0), FLOOR, rgb)  # normal +z
             s.quad((xa, ya, H), (xa, yb, H), (xb, yb, H), (xb, ya, H), CEILING, (236, 234, 228))  # normal -z
+    for d in room.doors:
+        p, q = np.array(corners[d.wall]), np.array(corners[(d.wall + 1) % 4])
+        u = (q - p) / np.linalg.norm(q - p)
+        inward = np.array([-u[1], u[0]])  # the room lies to the left of a ccw edge
+        a = p + u * d.offset + inward * 0.01
+        b = a + u * d.width
+        s.quad((*a, 0.0), (*a, d.height), (*b, d.height), (*b, 0.0), DOOR, d.rgb)
     if room.poster:
         w, h = room.poster_size
         cx = x0 + X / 2
@@ -102,15 +149,18 @@ def _room_part(room: BoxRoom, tile_m: float) -> MeshPart:
         za, zb = 1.5 - h / 2, 1.5 + h / 2
         s.quad((cx - w / 2, yw, za), (cx + w / 2, yw, za), (cx + w / 2, yw, zb), (cx - w / 2, yw, zb), OBJECT,
                room.poster_rgb)
+    for f in room.furniture if furniture else ():
+        _box(s, f)
     v = np.concatenate(s.tris).astype(np.float32)
     f = np.arange(len(v), dtype=np.int32).reshape(-1, 3)
     fc = np.asarray(s.colours, np.uint8)
     return MeshPart(room.room_id, v, f, face_colors=fc, face_labels=np.asarray(s.labels, np.int32))
 
 
-def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5) -> tuple[MeshScene, list[Room]]:
-    """A scene with one closed box per room, and the rooms' regions for the database grid."""
-    parts = [_room_part(r, tile_m) for r in rooms]
+def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5, furniture: bool = True) -> tuple[MeshScene, list[Room]]:
+    """A scene with one closed box per room, and the rooms' regions for the database grid
+    (``furniture=False``: without the furniture boxes, as a floor plan's layout mesh)."""
+    parts = [_room_part(r, tile_m, furniture) for r in rooms]
     regions = []
     for r in rooms:
         x0, y0 = r.origin

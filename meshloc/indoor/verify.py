@@ -1,0 +1,138 @@
+"""Refinement and verification by matching: PnP at several distinct places, and the gate.
+
+For up to ``places`` hypotheses at distinct places (further than ``distinct_m`` apart, in
+re-rank order), the query is matched to a render at the hypothesis (XFeat + LighterGlue),
+the matches are lifted through the render's depth and PnP (MAGSAC++) solves the pose;
+``iterations`` rounds re-render at the pose just found
+(:func:`meshloc.localization.refine.refine_pose`, the outdoor refinement; query features
+are extracted once).
+
+The gate (:class:`GateConfig`) then says whether the answer is *unique*: the best place's
+PnP must have at least ``min_inliers`` inliers, and every other place whose refined pose
+lies further than ``distinct_m`` from it at most ``max_second_ratio`` times as many. A
+query that passes is ``ok``; otherwise ``no_fix`` with the failing reason. The inlier counts
+are what separates right from wrong here: a render at a wrong place shares no texture
+with the query, so its matches do not agree on one pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
+from meshloc.indoor.rerank import Hypothesis, render_camera
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """When a PnP answer counts as unique (chosen on other data, see the README)."""
+
+    min_inliers: int = 40
+    max_second_ratio: float = 0.5
+    distinct_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.min_inliers < 4 or not 0 < self.max_second_ratio <= 1 or self.distinct_m <= 0:
+            raise ValueError(f"GateConfig: need min_inliers >= 4, 0 < max_second_ratio <= 1, distinct_m > 0; got {self}")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    places: int = 3  # distinct places tried, in re-rank order
+    iterations: int = 2  # render -> match -> PnP rounds per place
+    render_width: int = 320
+    matcher: str = "xfeat-lighterglue"
+    pnp_min_inliers: int = 12  # a round below this is not solved at all (the gate decides above it)
+    stop_inliers: int = 150  # a place this strong ends the search early (no other place gets near)
+    gate: GateConfig = field(default_factory=GateConfig)
+
+    def __post_init__(self) -> None:
+        if self.places < 1 or self.iterations < 1 or self.render_width < 16:
+            raise ValueError(f"VerifyConfig: places, iterations >= 1 and render_width >= 16 needed; got {self}")
+
+
+@dataclass(eq=False)
+class PlaceTry:
+    """PnP from one hypothesis."""
+
+    hypothesis: Hypothesis
+    pose: Pose | None  # the accepted PnP pose (None: failed, see reason)
+    n_inliers: int
+    reason: str | None
+
+
+@dataclass(eq=False)
+class Verification:
+    """Every place tried and the gate's verdict: ``pose`` is None exactly when ``reason`` says why."""
+
+    pose: Pose | None
+    reason: str | None
+    tries: list[PlaceTry]
+    n_inliers: int = 0  # of the best place
+    second_inliers: int = 0  # best other place (further than distinct_m)
+    times: dict[str, float] = field(default_factory=dict)
+
+
+def distinct_hypotheses(hypotheses: Sequence[Hypothesis], n: int, distinct_m: float) -> list[Hypothesis]:
+    """The first ``n`` hypotheses whose positions are further than ``distinct_m`` from every earlier pick."""
+    out: list[Hypothesis] = []
+    for h in hypotheses:
+        if all(np.linalg.norm(h.position[:2] - o.position[:2]) > distinct_m for o in out):
+            out.append(h)
+            if len(out) == n:
+                break
+    return out
+
+
+def gate(tries: Sequence[PlaceTry], config: GateConfig) -> tuple[PlaceTry | None, str | None, int]:
+    """(best try or None, no_fix reason or None, inliers of the best distinct other place)."""
+    solved = [t for t in tries if t.pose is not None]
+    if not solved:
+        why = next((t.reason for t in tries if t.reason), "no place tried")
+        return None, f"pnp failed at every place: {why}", 0
+    best = max(solved, key=lambda t: t.n_inliers)
+    others = [t.n_inliers for t in solved if t is not best
+              and np.linalg.norm(t.pose.center[:2] - best.pose.center[:2]) > config.distinct_m]
+    second = max(others, default=0)
+    if best.n_inliers < config.min_inliers:
+        return None, f"too few inliers: {best.n_inliers} < {config.min_inliers}", second
+    if second > config.max_second_ratio * best.n_inliers:
+        return None, (f"ambiguous: a place {config.distinct_m:g} m away has {second} inliers against "
+                      f"{best.n_inliers}"), second
+    return best, None, second
+
+
+def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis], renderer, matcher,
+           config: VerifyConfig = VerifyConfig(), *, pitch_deg: float = 0.0, roll_deg: float = 0.0,
+           gravity_known: bool = True) -> Verification:
+    """PnP from distinct hypotheses (re-rank order), then the gate (see the module notes)."""
+    from meshloc.localization.refine import RefineConfig, refine_pose
+
+    t0 = time.perf_counter()
+    cam = render_camera(query_camera, config.render_width)
+    img = query_image
+    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    feats = matcher.extract(img)
+    pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers)
+    tries: list[PlaceTry] = []
+    t_render = 0.0
+    for h in distinct_hypotheses(hypotheses, config.places, config.gate.distinct_m):
+        init = h.pose(pitch_deg, roll_deg)
+        g = (init.R @ np.array([0.0, 0.0, -1.0])) if gravity_known else None
+        res = refine_pose(img, cam, init, renderer, matcher, pcfg, query_features=feats, gravity=g)
+        t_render += res.times.get("render", 0.0)
+        tries.append(PlaceTry(h, res.pose, res.n_inliers if res.pose is not None else 0, res.reason))
+        if res.pose is not None and res.n_inliers >= config.stop_inliers:
+            break
+    best, reason, second = gate(tries, config.gate)
+    times = {"refine": time.perf_counter() - t0, "refine_render": t_render}
+    if best is None:
+        return Verification(None, reason, tries, max((t.n_inliers for t in tries), default=0), second, times)
+    return Verification(best.pose, None, tries, best.n_inliers, second, times)
