@@ -1,8 +1,13 @@
-"""Speed of the indoor pipeline, stage by stage: database build, retrieve, re-render, re-rank, refine.
+"""Speed of the indoor pipeline, stage by stage: database build, describe, correlate, re-render, re-rank, refine.
 
     python benchmarks/indoor.py                 # ZInD sample tour (fold 0 textured from the others)
     python benchmarks/indoor.py --quick         # fewer queries, coarser database
     python benchmarks/indoor.py --synthetic     # generated box rooms (no shared data needed)
+    python benchmarks/indoor.py --correlation query-ncc --rerank none   # the fast retrieval path
+
+Rows: every stage's seconds per query and queries per second, plus "retrieve + re-rank"
+(describe + correlate + re-render + re-rank: what comes before refinement) and the total;
+the load average at the start and the end is written with them.
 
 On the ZInD tour the mesh is textured from the panoramas of folds 1..3 (meshloc.meshes.colorize)
 and the queries are perspective crops (90 deg, 320x240, gravity known) of fold 0's
@@ -39,8 +44,9 @@ from meshloc.geometry.pose import Pose  # noqa: E402
 OUT = ROOT / "benchmarks" / "results" / "indoor.json"
 ZIND = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 # stage name in the report -> the localizer's time keys it sums
-STAGES = {"retrieve": ("describe", "retrieve"), "re-render": ("rerender",), "re-rank": ("rerank",),
+STAGES = {"describe": ("describe",), "correlate": ("retrieve",), "re-render": ("rerender",), "re-rank": ("rerank",),
           "refine": ("pose_refine",)}
+BEFORE_REFINE = ("describe", "correlate", "re-render", "re-rank")
 
 
 def zind_setup(n_queries: int, spacing: float, seed: int):
@@ -80,14 +86,24 @@ def main() -> None:
     ap.add_argument("--synthetic", action="store_true")
     ap.add_argument("--queries", type=int, default=None)
     ap.add_argument("--spacing", type=float, default=None)
-    ap.add_argument("--refine", default="search", choices=("none", "search", "pnp", "pnp+search"))
+    ap.add_argument("--refine", default="verify", choices=("none", "search", "pnp", "pnp+search", "verify"))
+    ap.add_argument("--correlation", default="ncc", choices=("ncc", "query-ncc", "cosine"))
+    ap.add_argument("--rerank", default="circular", choices=("circular", "none"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
     n_q = args.queries or (6 if args.quick else 16)
     spacing = args.spacing or (1.0 if args.quick else 0.5)
     use_zind = not args.synthetic and (ZIND / "zind_data.json").is_file()
+    import os
+    from dataclasses import replace
+
+    from meshloc.indoor.rerank import RerankConfig
+    from meshloc.util.torch_helpers import torch_threads
+
+    load0 = os.getloadavg()
     scene, regions, db_cfg, queries, info = (zind_setup if use_zind else synthetic_setup)(n_q, spacing, args.seed)
+    db_cfg = replace(db_cfg, ring=replace(db_cfg.ring, correlation=args.correlation))
 
     renderer = renderers.create(db_cfg.backend, scene)
     t0 = time.perf_counter()
@@ -95,11 +111,13 @@ def main() -> None:
     t_build = time.perf_counter() - t0
     _ = db.index  # FFTs of the rings
     t_index = time.perf_counter() - t0 - t_build
-    loc = IndoorLocalizer(db, scene, IndoorLocalizerConfig(refine=IndoorRefineConfig(mode=args.refine)), renderer=renderer)
+    loc = IndoorLocalizer(db, scene, IndoorLocalizerConfig(rerank=RerankConfig(mode=args.rerank),
+                                                           refine=IndoorRefineConfig(mode=args.refine)), renderer=renderer)
     per_stage = {k: [] for k in STAGES}
     errs = {"retrieval": [], "rerank": [], "refine": []}
     for img, cam, gt, grav in queries:
-        res = loc.localize(img, cam, gravity=grav)
+        with torch_threads(1):
+            res = loc.localize(img, cam, gravity=grav)
         for k, keys in STAGES.items():
             per_stage[k].append(sum(res.times.get(t, 0.0) for t in keys))
         for s in errs:
@@ -111,10 +129,14 @@ def main() -> None:
         mean = float(np.mean(v))
         total += mean
         rows.append({"stage": k, "s_per_query": round(mean, 4), "qps": round(1 / mean, 2) if mean > 0 else None})
+    pre = sum(r["s_per_query"] for r in rows if r["stage"] in BEFORE_REFINE)
+    rows.append({"stage": "retrieve + re-rank", "s_per_query": round(pre, 4), "qps": round(1 / pre, 2) if pre > 0 else None})
     rows.append({"stage": "total", "s_per_query": round(total, 4), "qps": round(1 / total, 3) if total > 0 else None})
     report = {
         **info, "machine": platform.platform(), "python": platform.python_version(),
         "n_queries": len(queries), "query_camera": queries[0][1].to_colmap(), "refine": args.refine,
+        "correlation": args.correlation, "rerank": args.rerank,
+        "load_average": {"start": [round(v, 2) for v in load0], "end": [round(v, 2) for v in os.getloadavg()]},
         "database": {"views": len(db), "spacing_m": spacing, "width": db.spec.width, "columns": db.spec.columns,
                      "bands": db.spec.bands, "ring_dim": db.spec.dim, "build_s": round(t_build, 2),
                      "render_s": round(db.manifest["timings_s"]["render"], 2),
@@ -123,13 +145,18 @@ def main() -> None:
         "median_error": {s: {"t_m": round(float(np.median([e[0] for e in v])), 3),
                              "r_deg": round(float(np.median([e[1] for e in v])), 2)} for s, v in errs.items()},
     }
+    ok = [e for e in errs["refine"] if np.isfinite(e[0])]
+    report["refine_ok"], report["refine_beyond_1m"] = len(ok), sum(e[0] > 1.0 for e in ok)
     write_json_atomic(args.out, report)
+    print(f"load average {load0[0]:.2f} -> {os.getloadavg()[0]:.2f}; correlation {args.correlation}, re-rank "
+          f"{args.rerank}, refine {args.refine}")
     print(f"{info['data']}: database {len(db)} views in {t_build:.1f} s ({t_build / len(db) * 1000:.0f} ms/view), "
           f"{len(queries)} queries")
     print("| stage | s / query | queries / s |")
     print("|---|---:|---:|")
     for r in rows:
         print(f"| {r['stage']} | {r['s_per_query']:.4f} | {r['qps']} |")
+    print(f"refine: {len(ok)} of {len(queries)} ok, {sum(e[0] > 1.0 for e in ok)} beyond 1 m")
     print("median errors: " + ", ".join(f"{s} {v['t_m']} m / {v['r_deg']}°" for s, v in report["median_error"].items()))
     print(f"-> {args.out}")
 

@@ -164,3 +164,17 @@ def test_gate_counts_wrong_fixes_beyond_one_metre():
            QueryResult("b", "ok", pose=Pose.from_yaw_pitch([1.5, 0, 1.5], 0.0)),
            QueryResult("c", "no_fix", reason="too few inliers")]
     assert gate_counts(res, gt) == {"n_ok": 2, "n_no_fix": 1, "wrong_fixes": 1, "wrong_fix_rate": 0.3333}
+
+
+def test_rerank_none_keeps_the_retrieval_order_without_rendering():
+    from meshloc.indoor.rerank import RerankConfig, rerank
+
+    hyps = [Hypothesis(i, np.array([i, 0.0, 1.5]), 10.0 * i, s) for i, s in enumerate((0.9, 0.7, 0.8))]
+
+    def no_render(camera, pose):
+        raise AssertionError("the fast re-rank renders nothing")
+
+    out = rerank(np.zeros((120, 160, 3), np.uint8), Camera.from_fov(160, 120, 90), hyps, no_render,
+                 RerankConfig(mode="none"))
+    assert [h.index for h in out.hypotheses] == [0, 1, 2] and out.ambiguity is None
+    assert out.posterior[0] > out.posterior[2] > out.posterior[1]

@@ -125,8 +125,9 @@ def eval_cmd(
     width: Optional[int] = typer.Option(None, "--width", help="Database panorama width (pixels). [preset: 256]"),
     top_k: Optional[int] = typer.Option(None, "--top-k", min=1,
                                         help="Hypotheses kept from retrieval and re-ranked. [preset: 16]"),
-    refine: Optional[str] = typer.Option(None, "--refine", help="none, search (render-and-compare), pnp, pnp+search. "
-                                                                "[preset: search]"),
+    refine: Optional[str] = typer.Option(None, "--refine", help="none, search (render-and-compare), pnp, pnp+search, "
+                                                                "verify (PnP at distinct places + the uniqueness "
+                                                                "gate). [preset: verify]"),
     gravity: Optional[bool] = typer.Option(None, "--gravity/--no-gravity",
                                            help="Give the localizer the crops' pitch and roll (as an IMU would). "
                                                 "[preset: yes]"),

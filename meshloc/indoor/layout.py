@@ -33,7 +33,7 @@ import numpy as np
 
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
-from meshloc.indoor.rings import structure_image, upright_equirect, upright_map
+from meshloc.indoor.rings import structure_image, upright_equirect
 
 
 @dataclass(frozen=True)
@@ -78,21 +78,40 @@ def orientation_classes(edges: np.ndarray, tol_deg: float) -> np.ndarray:
 
 def query_edges(image: np.ndarray, camera: Camera, pitch_deg: float, roll_deg: float,
                 config: LayoutConfig) -> tuple[np.ndarray, np.ndarray]:
-    """((2, H, W) bool edge classes, (H, W) bool seen) of a query in the upright frame."""
+    """((2, H, W) bool edge classes, (H, W) bool seen) of a query in the upright frame.
+
+    Every segment is sampled densely in the query image, its samples turned into upright
+    rays and drawn as a one-pixel polyline in the working frame (a thin line in a 320 px
+    photo is a fifth of a pixel wide there: warping the drawing would lose it)."""
+    from meshloc.indoor.rings import relative_rotation
+
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
     lines = lsd.detect(gray)[0]
-    canvas = np.zeros(gray.shape, np.uint8)
-    if lines is not None:
-        for x0, y0, x1, y1 in np.asarray(lines).reshape(-1, 4):
-            if np.hypot(x1 - x0, y1 - y0) >= config.min_length_px:
-                cv2.line(canvas, (int(round(x0)), int(round(y0))), (int(round(x1)), int(round(y1))), 255, 2)
-    warped, cov = upright_equirect(np.repeat(canvas[..., None], 3, axis=2), camera, config.width, pitch_deg, roll_deg)
-    edges = warped[..., 0] > 40
+    W, H = config.width, config.width // 2
+    canvas = np.zeros((H, W), np.uint8)
+    R_up_from_cam = relative_rotation(pitch_deg, roll_deg).T  # query camera -> upright camera
+    for x0, y0, x1, y1 in (np.asarray(lines).reshape(-1, 4) if lines is not None else ()):
+        length = float(np.hypot(x1 - x0, y1 - y0))
+        if length < config.min_length_px:
+            continue
+        t = np.linspace(0.0, 1.0, max(2, int(length / 2)))
+        uv = np.stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0)], axis=1) + 0.5  # OpenCV -> COLMAP pixels
+        rays = camera.unproject(uv) @ R_up_from_cam.T
+        lon = np.arctan2(rays[:, 0], rays[:, 2])
+        lat = np.arcsin(np.clip(-rays[:, 1] / np.linalg.norm(rays, axis=1), -1, 1))
+        col = (lon / (2 * np.pi) + 0.5) * W - 0.5
+        row = (0.5 - lat / np.pi) * H - 0.5
+        pts = np.round(np.stack([col, row], axis=1)).astype(np.int32)
+        for a, b in zip(pts[:-1], pts[1:]):
+            if abs(int(a[0]) - int(b[0])) < W // 2:  # no stroke across the seam
+                cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 255, 1)
+    _, cov = upright_equirect(np.zeros((camera.height, camera.width, 3), np.uint8), camera, W, pitch_deg, roll_deg)
     seen = cov > 0.99
     # the border of the seen region is no line of the room
     seen = cv2.erode(seen.astype(np.uint8), np.ones((5, 5), np.uint8), borderValue=0).astype(bool)
-    return orientation_classes(edges & seen, config.vertical_tol_deg) & seen[None], seen
+    edges = (canvas > 0) & seen
+    return orientation_classes(edges, config.vertical_tol_deg) & seen[None], seen
 
 
 def render_edges(render, normals: np.ndarray, config: LayoutConfig) -> np.ndarray:

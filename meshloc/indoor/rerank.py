@@ -54,8 +54,13 @@ class RerankConfig:
     render_width: int = 160  # re-render width (the query camera scaled to it)
     distinct_m: float = 1.0  # hypotheses further than this from v are "distinct places"
     circular: CircularSpec = field(default_factory=CircularSpec)
+    # "circular": re-render every hypothesis and weigh in its circular descriptor; "none": keep the
+    # retrieval order (no renders: the fast path, when verification by PnP decides anyway)
+    mode: str = "circular"
 
     def __post_init__(self) -> None:
+        if self.mode not in ("circular", "none"):
+            raise ValueError(f"RerankConfig: mode must be circular or none, got {self.mode!r}")
         if not (self.tau > 0 and self.tau_prime > 0):
             raise ValueError(f"RerankConfig: temperatures must be positive, got tau={self.tau}, tau'={self.tau_prime}")
         if self.render_width < 16:
@@ -119,6 +124,12 @@ def rerank(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     if not hypotheses:
         raise ValueError("rerank needs at least one hypothesis")
     import cv2
+
+    if config.mode == "none":
+        scores = np.array([h.score for h in hypotheses])
+        prior = np.exp(log_softmax(scores / config.tau))
+        return Reranked(list(hypotheses), prior, prior, np.zeros(len(hypotheses)), np.arange(len(hypotheses)), None,
+                        {"rerender": 0.0, "describe": 0.0, "rerank": 0.0})
 
     t0 = time.perf_counter()
     cam = render_camera(query_camera, config.render_width)
