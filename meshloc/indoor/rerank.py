@@ -129,7 +129,7 @@ def rerank(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
         scores = np.array([h.score for h in hypotheses])
         prior = np.exp(log_softmax(scores / config.tau))
         return Reranked(list(hypotheses), prior, prior, np.zeros(len(hypotheses)), np.arange(len(hypotheses)), None,
-                        {"rerender": 0.0, "describe": 0.0, "rerank": 0.0})
+                        {"rerender": 0.0, "rerank": 0.0})
 
     t0 = time.perf_counter()
     cam = render_camera(query_camera, config.render_width)
@@ -154,4 +154,6 @@ def rerank(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     amb = ambiguity(pos, sims, int(order[0]), config.distinct_m)
     total = time.perf_counter() - t0
     return Reranked([hypotheses[i] for i in order], post[order], prior[order], sims[order], order.copy(), amb,
-                    {"rerender": t_render, "describe": t_desc, "rerank": total - t_render})
+                    # "rerank" includes describing the renders (a key of its own would overwrite the
+                    # retrieval's "describe" in the localizer's times)
+                    {"rerender": t_render, "rerank_describe": t_desc, "rerank": total - t_render})
