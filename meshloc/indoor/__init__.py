@@ -9,7 +9,10 @@ circular-descriptor Bayesian re-ranking -> refinement (after Render-Rank-Refine 
 Modules: :mod:`.rings` (per-column feature rings, masked circular correlation),
 :mod:`.circular` (rotation-invariant circular descriptors), :mod:`.database` (the grid
 panorama database and its folder), :mod:`.rerank` (hypotheses, posterior, ambiguity),
-:mod:`.refine` (render-and-compare search, PnP), :mod:`.localize` (the pipeline),
+:mod:`.refine` (render-and-compare search, PnP), :mod:`.verify` (PnP at distinct places and
+the uniqueness gate), :mod:`.dense` (XFeat ring channels), :mod:`.correlate` (the masked circular
+correlation), :mod:`.layout` (lines against a bare layout mesh; experimental, not in the
+pipeline), :mod:`.localize` (the pipeline),
 :mod:`meshloc.evaluation.indoor` runs the ZInD fold protocol; :mod:`meshloc.synth.rooms` generates test rooms.
 
 Holds: Indoor localization against a room mesh: panorama database, rings and circular correlation,

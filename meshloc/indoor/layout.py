@@ -21,6 +21,12 @@ The gate: ok only when the best chamfer score is at most ``max_score`` and every
 at a *distinct* pose (further than ``distinct_m``, or turned by more than
 ``distinct_yaw_deg``) scores at least ``min_margin`` worse, relatively. A rectangular room
 without a door is the same turned by 180 degrees: its two answers tie, and it gets no_fix.
+
+Status: experimental, not wired into :class:`~meshloc.indoor.localize.IndoorLocalizer`. On a
+generated 5 x 3.6 m room with two doors, two furniture boxes and photometric noise it is
+right at the true pose (the chamfer minimum is there, at the true yaw) but the grid search
+picks the true pose for only 1 of 8 queries, and its gate let one wrong answer through; in
+the symmetric room every query gets no_fix (tests/test_indoor_gate.py).
 """
 
 from __future__ import annotations
