@@ -65,6 +65,21 @@ _GRID = typer.Option(None, "--grid-spacing", help="Grid sampler spacing (m; defa
 _ROADS = typer.Option(None, "--roads", help="OSM XML file (default: the dataset's roads.osm).")
 _PRESET = typer.Option(None, "--road-preset", help="Which OSM highway classes to sample. [preset: all]")
 _MAXV = typer.Option(None, "--max-views", min=1, help="Keep an evenly spread subset of this many views (quick tests).")
+_MESH_MEMORY = typer.Option(None, "--mesh-memory",
+                            help="Stream the mesh by tile under this cap (e.g. 4GiB): each view draws the tiles within "
+                                 "--stream-radius. Default: load the whole mesh.")
+_STREAM_RADIUS = typer.Option(None, "--stream-radius", min=1.0,
+                              help="With --mesh-memory: metres around a view whose tiles are drawn. [preset: 300]")
+
+
+def _memory(text: Optional[str]) -> Optional[int]:
+    from meshloc.errors import InputError
+    from meshloc.meshes.tiled import parse_bytes
+
+    try:
+        return parse_bytes(text)
+    except InputError as e:
+        raise typer.BadParameter(e.problem, param_hint="--mesh-memory") from None
 
 
 @map_app.command("plan")
@@ -76,6 +91,7 @@ def plan_cmd(
     yaws: Optional[int] = _YAWS, height: Optional[float] = _HEIGHT, pitch: Optional[float] = _PITCH,
     sampler: Optional[Sampler] = _SAMPLER, grid_spacing: Optional[float] = _GRID,
     road_preset: Optional[RoadPreset] = _PRESET, max_views: Optional[int] = _MAXV,
+    mesh_memory: Optional[str] = _MESH_MEMORY, stream_radius: Optional[float] = _STREAM_RADIUS,
     allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Print how many views a build would render (and the dropped points) and plot them."""
@@ -83,7 +99,7 @@ def plan_cmd(
 
     cfg = _config(preset, spacing=spacing, yaws=yaws, height=height, pitch=pitch, sampler=sampler,
                   grid_spacing=grid_spacing, roads=None if roads is None else str(roads), road_preset=road_preset,
-                  max_views=max_views)
+                  max_views=max_views, mesh_memory=_memory(mesh_memory), stream_radius=stream_radius)
     plan = plan_map(dataset, cfg, allow_outside_paths=allow_outside_paths)
     typer.echo(f"sampler  {plan.sampler}")
     if plan.network is not None:
@@ -104,6 +120,7 @@ def build_cmd(
     yaws: Optional[int] = _YAWS, height: Optional[float] = _HEIGHT, pitch: Optional[float] = _PITCH,
     sampler: Optional[Sampler] = _SAMPLER, grid_spacing: Optional[float] = _GRID,
     road_preset: Optional[RoadPreset] = _PRESET, max_views: Optional[int] = _MAXV,
+    mesh_memory: Optional[str] = _MESH_MEMORY, stream_radius: Optional[float] = _STREAM_RADIUS,
     camera: Optional[str] = typer.Option(None, "--camera",
                                          help='COLMAP camera of the rendered views, e.g. "PINHOLE 640 480 554.26 '
                                               '554.26 320 240". [preset: that one]'),
@@ -159,7 +176,8 @@ def build_cmd(
                   index=index, index_options=parse_options(index_opt, "--index-opt") if index_opt else None,
                   keep_renders=keep_renders or None,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
-                  plugins=tuple(plugin) if plugin else None)
+                  plugins=tuple(plugin) if plugin else None, mesh_memory=_memory(mesh_memory),
+                  stream_radius=stream_radius)
     if panorama:
         cfg = cfg.panoramic(width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,

@@ -42,6 +42,7 @@ from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 from meshloc.mapping.executors import make_executor
 from meshloc.util.manifest import write_manifest
 from meshloc.mapping.workers import ViewBatch, WorkerSpec, folder_fingerprint, import_plugins
+from meshloc.mapping.tiling import order_batches, stream_spec
 
 PLAN_JSON = "plan.json"
 PLAN_VIEWS = "views.parquet"
@@ -181,7 +182,8 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
     spec = WorkerSpec(key=chash, mesh=tuple(m["path"] for m in plan.mesh), crs=frame.crs,
                       origin=tuple(float(v) for v in frame.origin), camera=config.camera, backend=config.backend,
                       plugins=config.plugins, keep_renders=config.keep_renders,
-                      descriptor_runtime=tuple(runtime.items()), allow_outside_paths=allow_outside_paths)
+                      descriptor_runtime=tuple(runtime.items()), allow_outside_paths=allow_outside_paths,
+                      stream=stream_spec(config))
     if config.workers or config.scheduler:
         plan.scene = None  # workers load their own; this process need not hold the mesh meanwhile
     n_chunks = math.ceil(plan.n_views / config.chunk_size)
@@ -203,7 +205,7 @@ def build_map(dataset_dir: str | Path, out_dir: str | Path, config: MapConfig | 
         chunk_dir = work / CHUNKS_DIR
         done = [k for k in range(n_chunks) if _chunk_ok(chunk_dir / chunk_name(k), batches[k], dinfo["dim"])]
         done_set = set(done)
-        pending = [batches[k] for k in range(n_chunks) if k not in done_set]
+        pending = order_batches([batches[k] for k in range(n_chunks) if k not in done_set], spec.stream)
         if pending:
             if executor is None:
                 executor = make_executor(spec, config, plan.scene)

@@ -53,6 +53,11 @@ class MapConfig:
     seed: int = 0
     max_views: int | None = None  # keep an evenly spread subset of the planned views (quick tests)
     plugins: tuple[str, ...] = ()  # modules imported first everywhere (custom descriptors/renderers)
+    # Streaming (meshloc.mapping.tiling): None loads the whole mesh; bytes stream its tiles under that cap,
+    # each view drawing the tiles within stream_radius m at the LOD of stream_max_sse px of screen error.
+    mesh_memory: int | None = None
+    stream_radius: float = 300.0
+    stream_max_sse: float = 4.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "descriptor_options", dict(self.descriptor_options))
@@ -83,6 +88,11 @@ class MapConfig:
             problems.append(f"fit_views must be an integer >= 1, got {self.fit_views!r}")
         if self.max_views is not None and not (isinstance(self.max_views, int) and self.max_views >= 1):
             problems.append(f"max_views must be an integer >= 1, got {self.max_views!r}")
+        if self.mesh_memory is not None and not (isinstance(self.mesh_memory, int) and self.mesh_memory > 0):
+            problems.append(f"mesh_memory must be a positive number of bytes or None, got {self.mesh_memory!r}")
+        if not (self.stream_radius > 0 and self.stream_max_sse > 0):
+            problems.append(f"stream_radius and stream_max_sse must be positive, got {self.stream_radius!r}, "
+                            f"{self.stream_max_sse!r}")
         if problems:
             raise ValueError("MapConfig: " + "; ".join(problems))
 
@@ -125,6 +135,10 @@ class MapConfig:
         d = self.to_json()
         for k in RUN_FIELDS:
             d.pop(k)
+        # the cap only says how the tiles stream; streaming itself (radius, LOD) changes renders
+        if d.pop("mesh_memory") is None:
+            d.pop("stream_radius")
+            d.pop("stream_max_sse")
         return d
 
 

@@ -92,8 +92,20 @@ class DaskExecutor:
 
     def describe(self, batches: list[ViewBatch], folder: str, key: str, descriptor=None) -> Iterator[ChunkResult]:
         name = self.spec.plugin_name
-        futs = [self.client.submit(dask_describe, name, b, folder, key, pure=False) for b in batches]
+        hints = self._runs(len(batches))
+        futs = [self.client.submit(dask_describe, name, b, folder, key, pure=False, **hints[i])
+                for i, b in enumerate(batches)]
         yield from self._stream(futs)
+
+    def _runs(self, n: int) -> list[dict]:
+        """Streamed meshes: contiguous runs of the (cell-ordered) batches per worker, so each worker
+        loads each tile about once (meshloc.mapping.tiling); others may take over idle work."""
+        if self.spec.stream is None:
+            return [{}] * n
+        from meshloc.mapping.tiling import worker_runs
+
+        runs = worker_runs(n, sorted(self.client.scheduler_info().get("workers", {})))
+        return [{"workers": [w], "allow_other_workers": True} for w in runs] if runs else [{}] * n
 
     def close(self) -> None:
         try:

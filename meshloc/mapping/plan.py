@@ -178,13 +178,21 @@ def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
     inputs = inputs or map_inputs(dataset_dir, config, allow_outside_paths)
     sampler = resolve_sampler(config, inputs)
     frame = inputs.frame
-    if scene is None:
-        scene, faces = load_map_scene([m["path"] for m in inputs.mesh], frame, inputs.dataset, allow_outside_paths)
+    tiled = None
+    if config.mesh_memory is not None and scene is None:  # streamed: the tiles under each point, never all
+        from meshloc.mapping.tiling import open_tiled, stream_spec
+
+        tiled = open_tiled([m["path"] for m in inputs.mesh], frame, stream_spec(config), config.backend,
+                           allow_outside_paths)
+        faces, bounds = [None] * len(inputs.mesh), tiled.bounds
     else:
-        faces = [scene.n_faces] if len(inputs.mesh) == 1 else [None] * len(inputs.mesh)
-    if scene.n_faces == 0:
-        raise InputError(inputs.dataset / DATASET_JSON, "the mesh has no faces")
-    bounds = scene.bounds
+        if scene is None:
+            scene, faces = load_map_scene([m["path"] for m in inputs.mesh], frame, inputs.dataset, allow_outside_paths)
+        else:
+            faces = [scene.n_faces] if len(inputs.mesh) == 1 else [None] * len(inputs.mesh)
+        if scene.n_faces == 0:
+            raise InputError(inputs.dataset / DATASET_JSON, "the mesh has no faces")
+        bounds = scene.bounds
     mesh = [dict(m, faces=f) for m, f in zip(inputs.mesh, faces)]
 
     network = None
@@ -201,8 +209,14 @@ def plan_map(dataset_dir: str | Path, config: MapConfig | None = None, *,
         points = sample_grid_points(bounds[:, :2], config.effective_grid_spacing)
         road_ids = None
 
-    caster = RayCaster(scene)
-    viewpoints, drops = make_viewpoints(points, caster, height=config.height, yaws=config.yaws,
+    if tiled is not None:
+        from meshloc.mapping.tiling import streamed_ground
+
+        ground = streamed_ground(points, tiled, config.height)
+        tiled.clear()
+    else:
+        ground = RayCaster(scene)
+    viewpoints, drops = make_viewpoints(points, ground, height=config.height, yaws=config.yaws,
                                         pitch=config.pitch, source=sampler, road_ids=road_ids, scene=scene)
     n_planned = len(viewpoints)
     if config.max_views is not None and n_planned > config.max_views:

@@ -199,8 +199,9 @@ def make_viewpoints(
 ) -> tuple[list[Viewpoint], DropStats]:
     """Cameras at ``height`` m over the ground at each point, ``yaws`` equally spaced yaws each.
 
-    ``ground`` is a ray caster (``cast(origins, directions) -> (distance, face_id)``), or a
-    function from (N, 2) xy to ground z (NaN where there is none). With a ray caster,
+    ``ground`` is a ray caster (``cast(origins, directions) -> (distance, face_id)``), a
+    function from (N, 2) xy to ground z (NaN where there is none), or the :class:`DropStats`
+    of the points, already found (a streamed mesh: :func:`meshloc.mapping.tiling.streamed_ground`). With a ray caster,
     ``scene`` (or ``ground.scene``) gives the mesh top and the face normals; without a scene
     pass ``z_top`` (normals unknown: the back-face test is skipped). Yaw ``k`` is
     ``yaw_offset + k * 360 / yaws`` (mod 360). Ids run from ``start_id``, point-major.
@@ -214,7 +215,11 @@ def make_viewpoints(
     if len(rid) != len(xy):
         raise ValueError(f"road_ids has {len(rid)} entries for {len(xy)} points")
 
-    if isinstance(ground, RayCasterLike):
+    if isinstance(ground, DropStats):
+        if ground.n_points != len(xy):
+            raise ValueError(f"ground has drop stats of {ground.n_points} points for {len(xy)} points")
+        stats = ground
+    elif isinstance(ground, RayCasterLike):
         scene = scene if scene is not None else getattr(ground, "scene", None)
         stats = _ground_by_rays(xy, ground, scene, z_top, height, clearance, backface_check, max_layers)
     elif callable(ground):

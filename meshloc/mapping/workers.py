@@ -50,6 +50,7 @@ class WorkerSpec:
     keep_renders: bool = False
     descriptor_runtime: tuple[tuple[str, Any], ...] = ()  # load_descriptor runtime options (allow_network)
     allow_outside_paths: bool = False  # the mesh's own files may lead outside its folder
+    stream: Any = None  # a meshloc.mapping.tiling.StreamSpec: render from tiles near each view, not the whole mesh
 
     @property
     def plugin_name(self) -> str:
@@ -111,11 +112,19 @@ class ViewWorker:
         self.spec = spec
         self.name = name
         self.camera = Camera.from_colmap(spec.camera)
-        # ``scene``: the caller's already loaded scene of the same files (single-process builds)
-        self.scene = scene if scene is not None else \
-            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
-                           allow_outside_paths=spec.allow_outside_paths)[0]
-        self.renderer = renderers.create(spec.backend, self.scene)
+        self.streamed = None
+        if spec.stream is not None:  # tiles near each view (meshloc.mapping.tiling), never the whole mesh
+            from meshloc.mapping.tiling import StreamedRenderer
+
+            self.scene, self.renderer = None, None
+            self.streamed = StreamedRenderer(spec.stream, spec.mesh, GeoFrame(spec.crs, np.asarray(spec.origin)),
+                                             spec.backend, spec.allow_outside_paths)
+        else:
+            # ``scene``: the caller's already loaded scene of the same files (single-process builds)
+            self.scene = scene if scene is not None else \
+                load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
+                               allow_outside_paths=spec.allow_outside_paths)[0]
+            self.renderer = renderers.create(spec.backend, self.scene)
         self._descriptor: tuple[str, Any] | None = None
 
     def set_descriptor(self, key: str, descriptor) -> None:
@@ -133,6 +142,8 @@ class ViewWorker:
         from meshloc.geometry.pose import Pose
 
         t0 = time.perf_counter()
+        if self.streamed is not None:
+            return self.streamed.render(self.camera, batch.poses), time.perf_counter() - t0
         images = []
         for x, y, z, yaw, pitch in np.asarray(batch.poses, np.float64):
             pose = Pose.from_yaw_pitch(np.array([x, y, z]), float(yaw), float(pitch))
@@ -151,7 +162,7 @@ class ViewWorker:
         return ChunkResult(batch.chunk, np.asarray(batch.ids, np.int64), d, jpegs, render_s, describe_s, self.name)
 
     def close(self) -> None:
-        self.renderer.close()
+        (self.streamed if self.streamed is not None else self.renderer).close()
 
 
 # ---------------------------------------------------------------------------- Dask side
