@@ -40,7 +40,7 @@ def test_streaming_leaves_the_default_config_hash_alone():
     d = MapConfig().content_json()
     assert not {"mesh_memory", "stream_radius", "stream_max_sse"} & set(d)
     s = MapConfig(mesh_memory=1 << 30).content_json()
-    assert s["stream_radius"] == 300.0 and "mesh_memory" not in s
+    assert s["stream_radius"] == 200.0 and "mesh_memory" not in s
     assert MapConfig(mesh_memory=1 << 30).content_json() == MapConfig(mesh_memory=2 << 30).content_json()
     with pytest.raises(ValueError, match="mesh_memory"):
         MapConfig(mesh_memory=-5)

@@ -69,7 +69,7 @@ _MESH_MEMORY = typer.Option(None, "--mesh-memory",
                             help="Stream the mesh by tile under this cap (e.g. 4GiB): each view draws the tiles within "
                                  "--stream-radius. Default: load the whole mesh.")
 _STREAM_RADIUS = typer.Option(None, "--stream-radius", min=1.0,
-                              help="With --mesh-memory: metres around a view whose tiles are drawn. [preset: 300]")
+                              help="With --mesh-memory: metres around a view whose tiles are drawn. [preset: 200]")
 
 
 def _memory(text: Optional[str]) -> Optional[int]:

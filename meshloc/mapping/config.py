@@ -56,7 +56,7 @@ class MapConfig:
     # Streaming (meshloc.mapping.tiling): None loads the whole mesh; bytes stream its tiles under that cap,
     # each view drawing the tiles within stream_radius m at the LOD of stream_max_sse px of screen error.
     mesh_memory: int | None = None
-    stream_radius: float = 300.0
+    stream_radius: float = 200.0
     stream_max_sse: float = 4.0
 
     def __post_init__(self) -> None:

@@ -44,7 +44,7 @@ class StreamSpec:
     """How a worker streams the mesh (picklable: it travels in the WorkerSpec)."""
 
     memory_bytes: int
-    radius_m: float = 300.0
+    radius_m: float = 200.0
     max_sse_px: float = 4.0
 
     @property

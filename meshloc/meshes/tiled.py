@@ -252,7 +252,7 @@ def focal_px(camera) -> float | None:
 class TiledScene:
     """Scenes of the tiles near a point or box, from a :class:`TileTree`, under a memory cap."""
 
-    def __init__(self, tree: TileTree, memory_cap_bytes: int | None = None, radius_m: float = 300.0,
+    def __init__(self, tree: TileTree, memory_cap_bytes: int | None = None, radius_m: float = 200.0,
                  max_screen_error_px: float = 4.0, overhead_per_face: float = 0.0, scene_cache: int = 1) -> None:
         if memory_cap_bytes is not None and memory_cap_bytes <= 0:
             raise InputError(None, f"memory cap must be positive, got {memory_cap_bytes}")

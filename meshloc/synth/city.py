@@ -24,6 +24,7 @@ import numpy as np
 
 from meshloc.geometry.geo import GeoFrame
 from meshloc.geometry.scene import MeshPart, MeshScene
+from meshloc.synth import district, furniture
 from meshloc.synth import textures as tx
 from meshloc.synth.layout import Building, CityLayout, make_layout
 from meshloc.synth.meshes import PartBuilder, grid_atlas, hstack_atlas
@@ -102,7 +103,7 @@ def _building_parts(b: Building, idx: int, p: CityParams, details: PartBuilder, 
     roof = tx.roof_texture(rng, min(H, 128))
     atlas, rects = hstack_atlas(walls + [roof], height=H)
     pb = PartBuilder(2)
-    pb.extrude(fp, 0.0, b.height, rects[:n], rects[n], top_label=1)
+    pb.extrude(fp, 0.0, b.height, rects[:n], rects[n], top_label=1, step=p.detail_m)
     # balconies (query scene only): boxes under some upper-floor windows of street/courtyard walls
     if b.style.balconies:
         for k in range(n):
@@ -277,11 +278,12 @@ def _ground_image(layout: CityLayout, p: CityParams, rng: np.random.Generator) -
     return np.clip(img, 0, 255).astype(np.uint8), gc
 
 
-def _ground_tiles(img: np.ndarray, gc: _GroundCanvas, name: str) -> list[MeshPart]:
-    """Split the ground image into quads sharing one texel row/column at every seam."""
+def _ground_tiles(img: np.ndarray, gc: _GroundCanvas, name: str, tile_px: int = GROUND_TILE_PX,
+                  grid_m: float | None = None) -> list[MeshPart]:
+    """Split the ground image into quads (grids of ``grid_m`` cells) sharing one texel row/column at every seam."""
     H, W = img.shape[:2]
     parts = []
-    step = GROUND_TILE_PX - 1
+    step = tile_px - 1
     for r0 in range(0, H - 1, step):
         for c0 in range(0, W - 1, step):
             r1, c1 = min(r0 + step, H - 1), min(c0 + step, W - 1)
@@ -293,7 +295,12 @@ def _ground_tiles(img: np.ndarray, gc: _GroundCanvas, name: str) -> list[MeshPar
             u0, u1 = 0.5 / tw, 1 - 0.5 / tw
             v0, v1 = 0.5 / th, 1 - 0.5 / th
             pb = PartBuilder(0)
-            pb.quad([[xa, ya, 0], [xb, ya, 0], [xb, yb, 0], [xa, yb, 0]], (u0, v0, u1, v1))
+            corners = [[xa, ya, 0], [xb, ya, 0], [xb, yb, 0], [xa, yb, 0]]
+            if grid_m is None:
+                pb.quad(corners, (u0, v0, u1, v1))
+            else:
+                pb.grid(corners, (u0, v0, u1, v1), district.grid_steps(xb - xa, grid_m),
+                        district.grid_steps(yb - ya, grid_m))
             parts.append(pb.build(f"{name}_r{r0 // step}c{c0 // step}", tex))
     return parts
 
@@ -322,83 +329,6 @@ def _field_ring(lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator) -> lis
     return out
 
 
-# ---------------------------------------------------------------------------- furniture
-def _tree_parts(layout: CityLayout, rng: np.random.Generator) -> tuple[PartBuilder, np.ndarray]:
-    imgs = [tx.foliage_texture(rng, 128) for _ in range(5)] + [cv2.resize(tx.bark_texture(rng, 64), (128, 128))]
-    atlas, rects = grid_atlas(imgs, 3)
-    pb = PartBuilder(3)
-    for t in layout.trees:
-        pb.cylinder(t.xy, 0.0, t.trunk_h + 0.3 * t.crown_h, t.trunk_r, 6, rects[5])
-        leaf = rects[int(rng.integers(5))]
-        if t.conifer:
-            pb.cone(t.xy, t.trunk_h * 0.7, t.trunk_h + t.crown_h * 1.4, t.crown_r * 0.75, 8, leaf)
-        else:
-            pb.ellipsoid((t.xy[0], t.xy[1], t.trunk_h + t.crown_h / 2), (t.crown_r, t.crown_r, t.crown_h / 2),
-                         rng, 8, 5, leaf)
-    return pb, atlas
-
-
-def _pole_parts(poles, rng: np.random.Generator, label: int = 4) -> tuple[PartBuilder, np.ndarray]:
-    imgs = [tx.paint_texture(rng, c, (32, 32)) for c in
-            [(70, 72, 75), (40, 80, 60), (200, 200, 200), (190, 30, 30), (30, 60, 160), (230, 180, 40)]]
-    atlas, rects = grid_atlas(imgs, 3)
-    pb = PartBuilder(label)
-    for q in poles:
-        x, y = q.xy
-        u = np.array([np.cos(q.heading), np.sin(q.heading)])
-        if q.kind == "light":
-            pb.cylinder(q.xy, 0.0, q.height, 0.09, 6, rects[int(rng.integers(2))])
-            arm = np.array([x, y]) + u * 0.8
-            pb.box(arm, q.height - 0.12, 1.6, 0.1, 0.1, q.heading, rects[0])
-            pb.box(np.array([x, y]) + u * 1.5, q.height - 0.3, 0.6, 0.3, 0.2, q.heading, rects[2])
-        elif q.kind == "sign":
-            pb.cylinder(q.xy, 0.0, q.height, 0.04, 6, rects[2])
-            pb.box((x, y), q.height - 0.3, 0.05, 0.65, 0.6, q.heading, rects[3 + int(rng.integers(3))])
-        elif q.kind == "bin":
-            pb.cylinder(q.xy, 0.0, q.height, 0.3, 8, rects[1 + int(rng.integers(2))])
-        else:  # bollard
-            pb.cylinder(q.xy, 0.0, q.height, 0.08, 6, rects[0])
-    return pb, atlas
-
-
-def _car_parts(layout: CityLayout, rng: np.random.Generator) -> tuple[PartBuilder, np.ndarray] | None:
-    if not layout.cars:
-        return None
-    imgs = []
-    for c in layout.cars:
-        imgs.append(tx.paint_texture(rng, c.color, (32, 64), 0.12, stripes=1))
-        imgs.append(tx.car_glass_texture(rng))
-    atlas, rects = grid_atlas(imgs, 8)
-    pb = PartBuilder(5)
-    for k, c in enumerate(layout.cars):
-        body, glass = rects[2 * k], rects[2 * k + 1]
-        hb = c.height * 0.55
-        pb.box(c.xy, 0.0, c.length, c.width, hb, c.heading, body)
-        off = np.array([np.cos(c.heading), np.sin(c.heading)]) * float(rng.uniform(-0.3, 0.1)) * c.length
-        pb.box(np.asarray(c.xy) + off, hb, c.length * 0.55, c.width * 0.9, c.height - hb, c.heading, glass, body)
-    return pb, atlas
-
-
-def _pedestrian_parts(layout: CityLayout, rng: np.random.Generator) -> tuple[PartBuilder, np.ndarray] | None:
-    if not layout.pedestrians:
-        return None
-    imgs = []
-    for q in layout.pedestrians:
-        imgs.append(tx.paint_texture(rng, q.top, (16, 16), 0.3))
-        imgs.append(tx.paint_texture(rng, q.legs, (16, 16), 0.3))
-        imgs.append(tx.paint_texture(rng, [(230, 190, 160), (160, 110, 80), (90, 60, 40)][int(rng.integers(3))],
-                                     (16, 16), 0.1))
-    atlas, rects = grid_atlas(imgs, 12)
-    pb = PartBuilder(6)
-    for k, q in enumerate(layout.pedestrians):
-        top, legs, skin = rects[3 * k], rects[3 * k + 1], rects[3 * k + 2]
-        hl, ht = q.height * 0.47, q.height * 0.83
-        pb.cylinder(q.xy, 0.0, hl, q.radius * 0.8, 6, legs)
-        pb.cylinder(q.xy, hl, ht, q.radius, 6, top)
-        pb.ellipsoid((q.xy[0], q.xy[1], (ht + q.height) / 2 + 0.01), (0.1, 0.1, (q.height - ht) / 2), None, 6, 4, skin)
-    return pb, atlas
-
-
 # ---------------------------------------------------------------------------- the city
 def build_city(p: CityParams) -> City:
     """Layout, query scene and map scene for ``p`` (deterministic for ``p.seed``)."""
@@ -419,7 +349,8 @@ def build_city(p: CityParams) -> City:
         if in_map:
             scale = p.map_texture_scale if map_scale is None else map_scale
             m_parts.append(MeshPart(name, part.vertices, part.faces, uv=part.uv,
-                                    texture=degrade_texture(tex, scale, p.map_blur_px, map_rng)))
+                                    texture=degrade_texture(tex, scale, p.map_blur_px, map_rng),
+                                    face_labels=part.face_labels if p.artefacts else None))
 
     t0 = time.perf_counter()
     details = PartBuilder(7)
@@ -439,37 +370,54 @@ def build_city(p: CityParams) -> City:
     gimg, gc = _ground_image(layout, p, grng)
     tex_px += gimg.shape[0] * gimg.shape[1]
     ground_gain = map_rng.normal(1.0, 0.03, 3)  # one for all tiles: a seam would be a false edge
-    for part in _ground_tiles(gimg, gc, "ground"):
+    dense = p.detail_m is not None  # a district: ground tiles of one export tile each, as grids
+    tile_px = int(round(district.CELL_M * p.ground_ppm)) + 1 if dense else GROUND_TILE_PX
+    for part in _ground_tiles(gimg, gc, "ground", tile_px, p.detail_m):
         q_parts.append(part)
         m_parts.append(MeshPart(part.name, part.vertices, part.faces, uv=part.uv,
                                 texture=degrade_texture(part.texture, min(1.0, p.map_texture_scale * 1.5),
-                                                        p.map_blur_px, map_rng, ground_gain)))
+                                                        p.map_blur_px, map_rng, ground_gain),
+                                face_labels=part.face_labels if p.artefacts else None))
     lo, hi = ground_extent(gc)
     for name, corners, tex in _field_ring(lo, hi, grng):
         pb = PartBuilder(0)
-        pb.quad(corners, (0.5 / tex.shape[1], 0.5 / tex.shape[0], 1 - 0.5 / tex.shape[1], 1 - 0.5 / tex.shape[0]))
+        rect = (0.5 / tex.shape[1], 0.5 / tex.shape[0], 1 - 0.5 / tex.shape[1], 1 - 0.5 / tex.shape[0])
+        if dense:
+            size = np.ptp(corners, axis=0)
+            pb.grid(corners, rect, *(district.grid_steps(s, district.FIELD_STEP_M) for s in size[:2]))
+        else:
+            pb.quad(corners, rect)
         add(pb, name, tex, map_scale=1.0)
     t_ground = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     orng = stage_rng(p.seed, "textures", 30_000)
     if layout.trees:
-        pb, atlas = _tree_parts(layout, orng)
-        add(pb, "trees", atlas)
+        pb, atlas = furniture.tree_parts(layout, orng)
+        add(pb, "trees", atlas, in_map=not p.artefacts)
+        if p.artefacts:  # reconstructed from photos, a tree is a blob (labelled vegetation)
+            blobs = district.blob_trees(layout.trees, atlas, stage_rng(p.seed, "map", 1)).build("trees", atlas)
+            m_parts.append(MeshPart("trees", blobs.vertices, blobs.faces, uv=blobs.uv, face_labels=blobs.face_labels,
+                                    texture=degrade_texture(atlas, p.map_texture_scale, p.map_blur_px, map_rng)))
     if layout.lights:
-        pb, atlas = _pole_parts(layout.lights, orng)
+        pb, atlas = furniture.pole_parts(layout.lights, orng)
         add(pb, "street_lights", atlas, map_scale=1.0)
-    cars = _car_parts(layout, orng)
+    cars = furniture.car_parts(layout, orng)
     if cars:
         add(cars[0], "cars", cars[1], in_map=False)
-    peds = _pedestrian_parts(layout, orng)
+    peds = furniture.pedestrian_parts(layout, orng)
     if peds:
         add(peds[0], "pedestrians", peds[1], in_map=False)
     if layout.small_poles:
-        pb, atlas = _pole_parts(layout.small_poles, orng, label=7)
+        pb, atlas = furniture.pole_parts(layout.small_poles, orng, label=7)
         add(pb, "street_furniture", atlas, in_map=False)
     t_objects = time.perf_counter() - t0
 
+    if p.artefacts:
+        m_parts = district.photogrammetry(m_parts, layout.buildings, stage_rng(p.seed, "map", 2))
+    if dense:  # parts no larger than an export tile, so that a streamed scene loads only what is near
+        q_parts = [s for part in q_parts for s in district.split_by_cells(part)]
+        m_parts = [s for part in m_parts for s in district.split_by_cells(part)]
     origin = np.asarray(p.origin, np.float64)
     query_scene = MeshScene(q_parts, origin=origin, crs=p.crs, label_names=dict(CITY_LABELS))
     map_scene = MeshScene(m_parts, origin=origin, crs=p.crs, label_names=dict(CITY_LABELS))

@@ -7,7 +7,8 @@ wall semantics, the ground as a TIN relief, trees as vegetation and street light
 furniture, so the file reads back with the city's own label ids (``CITY_LABELS``).
 
 The map scene is unlabelled; the building labels come from the query scene's part of the
-same name, which has the same vertices and faces (the map only degrades the textures).
+same name, which has the same vertices and faces (the map only degrades the textures). A
+map with artefacts (``CityParams.artefacts``: holes, blob trees) carries its own labels.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def city_object_type(part: MeshPart) -> str:
         return "Building"
     if name.startswith(("ground", "field")):
         return "TINRelief"
-    if name == "trees":
+    if name.split("@")[0] == "trees":  # "trees@3_4": a district's trees, cut to tiles
         return "SolitaryVegetationObject"
     return "CityFurniture"  # street lights (and any other street object)
 
@@ -51,8 +52,10 @@ def export_city_mesh(city: City, root: Path, fmt: str) -> str:
     elif fmt == "3dtiles":
         save_tileset(scene, out.parent, tile_size_m=TILE_SIZE_M)
     else:
-        labels = {p.name: p.face_labels for p in city.query_scene.parts}
-        parts = [MeshPart(p.name, p.vertices, p.faces, face_labels=labels.get(p.name)) for p in scene.parts]
+        labels = {p.name: p.face_labels for p in city.query_scene.parts}  # a map with artefacts has its own
+        parts = [MeshPart(p.name, p.vertices, p.faces,
+                          face_labels=p.face_labels if p.face_labels is not None else labels.get(p.name))
+                 for p in scene.parts]
         labelled = MeshScene(parts, origin=scene.origin, crs=scene.crs, label_names=scene.label_names)
         # 0.1 mm steps: at 1 mm, grazing views of the ground would differ from the GLB by ~1 cm in depth
         save_cityjson(labelled, out, city_object_type, scale=1e-4, title=f"meshloc synth city seed {city.params.seed}")

@@ -45,19 +45,36 @@ class PartBuilder:
         u0, v0, u1, v1 = rect
         self.add(corners, [[0, 1, 2], [0, 2, 3]], [[u0, v0], [u1, v0], [u1, v1], [u0, v1]], label)
 
+    def grid(self, corners, rect: UVRect, nu: int, nv: int, label: int | None = None) -> None:
+        """:meth:`quad` as ``nu`` x ``nv`` cells (corners and uvs interpolated bilinearly): a dense mesh."""
+        c = np.asarray(corners, np.float64)
+        S, T = (a.ravel() for a in np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1)))
+        w = np.column_stack([(1 - S) * (1 - T), S * (1 - T), S * T, (1 - S) * T])
+        u0, v0, u1, v1 = rect
+        idx = np.arange((nu + 1) * (nv + 1)).reshape(nv + 1, nu + 1)
+        a, b, cc, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+        faces = np.concatenate([np.column_stack([a, b, cc]), np.column_stack([a, cc, d])])
+        self.add(w @ c, faces, np.column_stack([u0 + S * (u1 - u0), v0 + T * (v1 - v0)]), label)
+
     def extrude(self, footprint, z0: float, z1: float, wall_rects: list[UVRect] | UVRect = FULL,
-                top_rect: UVRect | None = FULL, top_label: int | None = None) -> None:
+                top_rect: UVRect | None = FULL, top_label: int | None = None, step: float | None = None) -> None:
         """A vertical prism over a counter-clockwise convex footprint: walls and a flat top.
 
         ``wall_rects`` is one rect per wall (footprint[k] -> footprint[k+1]) or one for all.
-        The top maps the footprint's bounding box onto ``top_rect``.
+        The top maps the footprint's bounding box onto ``top_rect``. ``step`` (m): walls as
+        grids of cells about that size (:meth:`grid`) instead of one quad each.
         """
         fp = np.asarray(footprint, np.float64)
         n = len(fp)
         rects = wall_rects if isinstance(wall_rects, list) else [wall_rects] * n
         for k in range(n):
             a, b = fp[k], fp[(k + 1) % n]
-            self.quad([[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], z1], [a[0], a[1], z1]], rects[k])
+            corners = [[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], z1], [a[0], a[1], z1]]
+            if step is None:
+                self.quad(corners, rects[k])
+            else:
+                nu, nv = (max(1, int(np.ceil(L / step))) for L in (np.linalg.norm(b - a), z1 - z0))
+                self.grid(corners, rects[k], nu, nv)
         if top_rect is not None:
             lo, hi = fp.min(0), fp.max(0)
             rel = (fp - lo) / np.maximum(hi - lo, 1e-9)

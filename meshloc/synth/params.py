@@ -71,6 +71,10 @@ class CityParams:
     crs: str = "EPSG:32633"
     origin: tuple[float, float, float] = (391000.0, 5820000.0, 34.0)  # near Berlin, west of 15 E
     prior: PriorModel = field(default_factory=PriorModel)
+    # A district (meshloc.synth.district): walls and ground as grids of this step (m), parts cut to the
+    # export's tiles; None keeps one quad per wall. Left out of to_json (and the digest) while unset.
+    detail_m: float | None = None
+    artefacts: bool = False  # photogrammetry-like map mesh: melted facades, blobby labelled trees, holes
 
     def __post_init__(self) -> None:
         if self.size < 1:
@@ -86,11 +90,16 @@ class CityParams:
         lo, hi = self.height_m
         if not (0 < lo <= hi):
             raise ValueError(f"height_m must be 0 < min <= max, got {self.height_m}")
+        if self.detail_m is not None and not self.detail_m >= 0.05:
+            raise ValueError(f"detail_m must be >= 0.05 m (or None), got {self.detail_m}")
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["block_m"], d["height_m"], d["hfov_deg"], d["origin"] = (
             list(self.block_m), list(self.height_m), list(self.hfov_deg), list(self.origin))
+        for k, default in (("detail_m", None), ("artefacts", False)):  # the classic city's digest stays
+            if d[k] == default:
+                del d[k]
         return d
 
     @classmethod
