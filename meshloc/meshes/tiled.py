@@ -30,8 +30,9 @@ selection is served, least recently used tiles outside it are evicted until the 
 bytes plus ``overhead_per_face`` times the selection's faces (what a renderer built on it
 will add: merged buffers, normals, BVH) fit ``memory_cap_bytes``; a selection that cannot
 fit raises :class:`~meshloc.errors.InputError`. The union scene of the last selection is
-kept (``scene_cache`` of them); the caller drops its renderer before asking for another
-scene, or the arrays it holds cannot be freed.
+kept (``scene_cache`` of them: more than one keeps arrays alive that the byte count no longer
+sees); the caller drops its renderer before asking for another scene, or the arrays it holds
+cannot be freed.
 """
 
 from __future__ import annotations
