@@ -163,6 +163,7 @@ def streamed_ground(points_xy: np.ndarray, tiled: TiledScene, height: float, cle
     keys = np.floor(xy / PLAN_CELL_M).astype(np.int64)
     cells, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
+    last: tuple[Selection, object, object] | None = None  # Z-ordered neighbours often share their tiles
     for c in _morton(np.column_stack([cells, np.zeros(len(cells), np.int64)])).argsort():
         idx = np.flatnonzero(inverse == c)
         lo = np.array([*(cells[c] * PLAN_CELL_M), -np.inf])
@@ -171,7 +172,11 @@ def streamed_ground(points_xy: np.ndarray, tiled: TiledScene, height: float, cle
         if not sel.tiles:
             reasons[idx] = "no_ground"
             continue
-        scene = tiled.scene_for(sel)
-        st = _ground_by_rays(xy[idx], RayCaster(scene), scene, z_top, height, clearance, backface_check, max_layers)
+        if last is None or last[0] != sel:
+            last = None  # the previous caster goes before the next selection's tiles load
+            scene = tiled.scene_for(sel)
+            last = (sel, scene, RayCaster(scene))
+        _, scene, caster = last
+        st = _ground_by_rays(xy[idx], caster, scene, z_top, height, clearance, backface_check, max_layers)
         reasons[idx], ground[idx] = st.reasons, st.ground_z
     return DropStats(reasons, ground)
