@@ -25,7 +25,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import renderers  # noqa: E402
 from meshloc.evaluation.folds import fold_split, load_floor, texture_scene  # noqa: E402
 from meshloc.evaluation.indoor import IndoorEvalConfig, make_crops  # noqa: E402
 from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database, camera_height_from_poses  # noqa: E402

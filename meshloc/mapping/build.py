@@ -57,6 +57,7 @@ from meshloc.mapping.plan import MapInputs, MapPlan, map_inputs, plan_map
 from meshloc.mapping.executors import make_executor
 from meshloc.util.manifest import write_manifest
 from meshloc.mapping.workers import ViewBatch, WorkerSpec, folder_fingerprint, import_plugins
+from meshloc.mapping.tiling import order_batches, stream_spec
 
 PLAN_JSON = "plan.json"
 PLAN_VIEWS = "views.parquet"
@@ -216,7 +217,8 @@ def _build_locked(out: Path, inputs: MapInputs, chash: str, config: MapConfig, r
                       origin=tuple(float(v) for v in frame.origin), camera=config.camera, backend=config.backend,
                       plugins=config.plugins, keep_renders=config.keep_renders,
                       local_features=config.local_family, local_max_keypoints=config.local_max_keypoints,
-                      descriptor_runtime=tuple(runtime.items()), allow_outside_paths=allow_outside_paths)
+                      descriptor_runtime=tuple(runtime.items()), allow_outside_paths=allow_outside_paths,
+                      stream=stream_spec(config))
     if config.workers or config.scheduler:
         plan.scene = None  # workers load their own; this process need not hold the mesh meanwhile
     n_chunks = math.ceil(plan.n_views / config.chunk_size)
@@ -242,7 +244,7 @@ def _build_locked(out: Path, inputs: MapInputs, chash: str, config: MapConfig, r
         stale = sum(1 for k in range(n_chunks) if k not in done_set and (chunk_dir / chunk_name(k)).is_file())
         if stale:
             say(f"{stale} chunk file(s) damaged or written by another build or descriptor state: redone")
-        pending = [batches[k] for k in range(n_chunks) if k not in done_set]
+        pending = order_batches([batches[k] for k in range(n_chunks) if k not in done_set], spec.stream)
         if pending:
             if executor is None:
                 executor = make_executor(spec, config, plan.scene)

@@ -53,6 +53,7 @@ class WorkerSpec:
     max_rel_jump: float = 0.05  # depth-discontinuity rule of the lifting (as the refinement's)
     descriptor_runtime: tuple[tuple[str, Any], ...] = ()  # load_descriptor runtime options (allow_network)
     allow_outside_paths: bool = False  # the mesh's own files may lead outside its folder
+    stream: Any = None  # a meshloc.mapping.tiling.StreamSpec: render from tiles near each view, not the whole mesh
 
     @property
     def plugin_name(self) -> str:
@@ -109,11 +110,19 @@ class ViewWorker:
         self.spec = spec
         self.name = name
         self.camera = Camera.from_colmap(spec.camera)
-        # ``scene``: the caller's already loaded scene of the same files (single-process builds)
-        self.scene = scene if scene is not None else \
-            load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
-                           allow_outside_paths=spec.allow_outside_paths)[0]
-        self.renderer = renderers.create(spec.backend, self.scene)
+        self.streamed = None
+        if spec.stream is not None:  # tiles near each view (meshloc.mapping.tiling), never the whole mesh
+            from meshloc.mapping.tiling import StreamedRenderer
+
+            self.scene, self.renderer = None, None
+            self.streamed = StreamedRenderer(spec.stream, spec.mesh, GeoFrame(spec.crs, np.asarray(spec.origin)),
+                                             spec.backend, spec.allow_outside_paths)
+        else:
+            # ``scene``: the caller's already loaded scene of the same files (single-process builds)
+            self.scene = scene if scene is not None else \
+                load_map_scene(list(spec.mesh), GeoFrame(spec.crs, np.asarray(spec.origin)),
+                               allow_outside_paths=spec.allow_outside_paths)[0]
+            self.renderer = renderers.create(spec.backend, self.scene)
         self._descriptor: tuple[str, Any] | None = None
         self.extractor = None
         if spec.local_features is not None:
@@ -147,6 +156,8 @@ class ViewWorker:
         """(poses, RenderResults, seconds) of a batch."""
         t0 = time.perf_counter()
         poses = self.poses(batch)
+        if self.streamed is not None:
+            return poses, self.streamed.render(self.camera, batch.poses), time.perf_counter() - t0
         return poses, [self.renderer.render(self.camera, p) for p in poses], time.perf_counter() - t0
 
     def render(self, batch: ViewBatch) -> tuple[list[np.ndarray], float]:
@@ -174,7 +185,7 @@ class ViewWorker:
                            features)
 
     def close(self) -> None:
-        self.renderer.close()
+        (self.streamed if self.streamed is not None else self.renderer).close()
 
 
 # ---------------------------------------------------------------------------- Dask side
