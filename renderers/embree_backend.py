@@ -34,13 +34,17 @@ class EmbreeRenderer(Renderer):
         self._offsets = np.array([p.face_offset for p in scene.parts] + [scene.n_faces], np.int64)
 
     def _colours(self, fid: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        b1, b2 = bary[:, 0], bary[:, 1]
+        w0 = 1 - b1 - b2
+        parts = self.scene.parts
+        if len(parts) == 1:  # the common case: no search for which part each face is in
+            return parts[0].colour_at_weights(fid, w0, b1, b2)
         rgb = np.zeros((len(fid), 3), np.uint8)
         part_of = np.searchsorted(self._offsets, fid, side="right") - 1
-        for k, part in enumerate(self.scene.parts):
+        for k, part in enumerate(parts):
             sel = np.nonzero(part_of == k)[0]
             if len(sel):
-                w = np.stack([1 - bary[sel, 0] - bary[sel, 1], bary[sel, 0], bary[sel, 1]], axis=1)
-                rgb[sel] = part.colour_at(fid[sel] - part.face_offset, w)
+                rgb[sel] = part.colour_at_weights(fid[sel] - part.face_offset, w0[sel], b1[sel], b2[sel])
         return rgb
 
     def _render(self, camera: CameraModel, pose: Rigid) -> RenderResult:
@@ -54,8 +58,9 @@ class EmbreeRenderer(Renderer):
         hits = self.caster.intersect(pose.center[None], dirs.reshape(-1, 3))
         fid = hits.face_id
         m = fid >= 0
-        rgb = np.zeros((H * W, 3), np.uint8)
-        rgb[m] = self._colours(fid[m], hits.bary[m])
+        # Colour every pixel, misses as face 0, rather than gather the hits and scatter them
+        # back: cheaper when most rays hit; finish() zeroes the misses.
+        rgb = self._colours(np.where(m, fid, 0), hits.bary)
         depth = np.where(m, hits.t, 0.0)  # t along z = 1 rays is z-depth; along unit rays, distance
         return finish(self.table, self.lighting, rgb.reshape(H, W, 3), depth.reshape(H, W),
                       fid.reshape(H, W), lambda: dirs)

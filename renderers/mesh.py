@@ -79,20 +79,34 @@ class MeshPart:
         """(N, 3) uint8 colour at barycentric weights ``bary`` (N, 3) of this part's faces ``face``:
         bilinear texture at the interpolated uv, interpolated vertex colours, the face colour,
         or grey (the same precedence as :attr:`appearance`)."""
+        w = np.asarray(bary, np.float64)
+        return self.colour_at_weights(face, w[:, 0], w[:, 1], w[:, 2])
+
+    def colour_at_weights(self, face: np.ndarray, w0: np.ndarray, w1: np.ndarray, w2: np.ndarray) -> np.ndarray:
+        """:meth:`colour_at` with the three weights as separate (N,) arrays (the renderers' form)."""
         face = np.asarray(face, dtype=np.int64)
         if len(face) == 0:
             return np.zeros((0, 3), np.uint8)
         kind = self.appearance
         if kind == "face":
             return np.asarray(self.face_colors[face, :3], np.uint8)
-        tri = self.faces[face]
-        w = np.asarray(bary, np.float64)
+        w = (w0, w1, w2)
+        # column by column: 1-D gathers and products (an (N, 3, C) einsum costs several times more)
+        corners = [np.take(self.faces[:, k], face) for k in range(3)]
         if kind == "texture":
             from renderers.sampling import texture_lookup
 
-            return texture_lookup(self.texture, np.einsum("nk,nkc->nc", w, self.uv[tri].astype(np.float64)))
-        col = np.einsum("nk,nkc->nc", w, self.vertex_rgb()[tri].astype(np.float64))
+            uv = self._uv_columns
+            interp = [w[0] * np.take(uv[c], corners[0]) + w[1] * np.take(uv[c], corners[1])
+                      + w[2] * np.take(uv[c], corners[2]) for c in range(2)]
+            return texture_lookup(self.texture, interp[0], interp[1])
+        rgb = self.vertex_rgb().astype(np.float64)
+        col = sum(w[k][:, None] * np.take(rgb, corners[k], axis=0) for k in range(3))
         return np.clip(np.rint(col), 0, 255).astype(np.uint8)
+
+    @cached_property
+    def _uv_columns(self) -> np.ndarray:
+        return np.ascontiguousarray(self.uv.T, np.float64)
 
     def vertex_rgb(self) -> np.ndarray:
         """(V, 3) uint8 colours for backends that cannot sample textures per pixel (fallback grey)."""

@@ -18,6 +18,7 @@ so depths agree to far below a millimetre whatever the engine.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from renderers.mesh import Mesh, face_normals
@@ -82,18 +83,24 @@ class RayCaster:
                                           o3d.core.Tensor(np.ascontiguousarray(self.faces.astype(np.uint32))))
 
     def _trace(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(t float32 (inf: miss), face id int64 (-1: miss), b1, b2) of float32 rays (N, 3)."""
+        """(t float32 (inf: miss), face id int64 (-1: miss), b1, b2) of float32 rays: directions
+        ``d`` (N, 3) from origins ``o`` (N, 3), or from one origin ``o`` (3,)."""
         if self.engine == "embree":
+            if o.ndim == 1:
+                o = np.ascontiguousarray(np.broadcast_to(o, d.shape))
             res = self._scene.run(o, d, output=1)
-            hit = res["primID"] >= 0
-            return (np.where(hit, res["tfar"], np.inf), np.where(hit, res["primID"], -1).astype(np.int64),
-                    res["u"], res["v"])
-        res = self._scene.cast_rays(self._o3d.core.Tensor(np.concatenate([o, d], axis=1)))
+            prim = res["primID"]
+            hit = prim >= 0
+            return np.where(hit, res["tfar"], np.inf), prim.astype(np.int64), res["u"], res["v"]
+        rays = np.empty((len(d), 6), np.float32)  # one packet array, filled in place: no concatenate
+        rays[:, :3] = o
+        rays[:, 3:] = d
+        res = self._scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
         prim = res["primitive_ids"].numpy()
-        hit = prim != _O3D_MISS
+        fid = prim.astype(np.int64)
+        fid[prim == _O3D_MISS] = -1
         uv = res["primitive_uvs"].numpy()
-        return (np.where(hit, res["t_hit"].numpy(), np.inf), np.where(hit, prim.astype(np.int64), -1),
-                uv[:, 0], uv[:, 1])
+        return res["t_hit"].numpy(), fid, uv[:, 0], uv[:, 1]  # t_hit is inf for a miss already
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
         """First hit of ``origins + t * directions`` (t > 0), t refined in float64."""
@@ -103,30 +110,45 @@ class RayCaster:
         if not one_origin and o.shape != d.shape:
             raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
         n = len(d)
-        t = np.full(n, np.inf)
-        fid = np.full(n, -1, np.int64)
-        bary = np.zeros((n, 2))
         if self.n_faces == 0 or n == 0:
-            return RayHits(t, fid, bary)
-        o32 = np.ascontiguousarray(np.broadcast_to(o, d.shape), np.float32) if one_origin else None
+            return RayHits(np.full(n, np.inf), np.full(n, -1, np.int64), np.zeros((n, 2)))
+        o32 = o[0].astype(np.float32) if one_origin else None
+        parts = []
         for s in range(0, n, _CHUNK):
             e = min(n, s + _CHUNK)
-            oc = o32[s:e] if one_origin else np.ascontiguousarray(o[s:e], np.float32)
-            t[s:e], fid[s:e], bary[s:e, 0], bary[s:e, 1] = self._trace(oc, np.ascontiguousarray(d[s:e], np.float32))
-        # The engines work in float32; intersect the hit face's plane again in float64.
+            oc = o32 if one_origin else np.ascontiguousarray(o[s:e], np.float32)
+            parts.append(self._trace(oc, np.ascontiguousarray(d[s:e], np.float32)))
+        t, fid, b1, b2 = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
+        t = t.astype(np.float64)
+        bary = np.stack([b1, b2], axis=1).astype(np.float64, copy=False)
+        # The engines work in float32; intersect the hit face's plane again in float64, one
+        # coordinate column at a time (gathers and products of contiguous 1-D arrays are the
+        # cheapest numpy has; an (N, 3) einsum costs several times more).
         h = np.flatnonzero(fid >= 0)
         if len(h):
-            f = fid[h]
-            n_f = self.normals[f]
-            dh = d[h]
-            denom = np.einsum("ij,ij->i", n_f, dh)
-            ok = np.abs(denom) > 1e-9 * np.sqrt(np.einsum("ij,ij->i", dh, dh))
-            n_o = n_f @ o[0] if one_origin else np.einsum("ij,ij->i", n_f, o[h])
-            t64 = (self.offsets[f] - n_o) / np.where(ok, denom, 1)
-            th = t[h]
+            every = len(h) == n
+            f = fid if every else fid[h]
+            dc = d.T if every else d[h].T
+            nc = self._normal_columns
+            n0, n1, n2 = np.take(nc[0], f), np.take(nc[1], f), np.take(nc[2], f)
+            denom = n0 * dc[0] + n1 * dc[1] + n2 * dc[2]
+            oc = o[0] if one_origin else (o.T if every else o[h].T)
+            num = np.take(self.offsets, f) - (n0 * oc[0] + n1 * oc[1] + n2 * oc[2])
+            len2 = dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]
+            ok = denom * denom > 1e-18 * len2  # |n . d| > 1e-9 |d|: not grazing
+            t64 = num / np.where(ok, denom, 1)
+            th = t if every else t[h]
             close = ok & (np.abs(t64 - th) <= 1e-4 * th + 1e-4)
-            t[h] = np.where(close, t64, th)
+            refined = np.where(close, t64, th)
+            if every:
+                t = refined
+            else:
+                t[h] = refined
         return RayHits(t, fid, bary)
+
+    @cached_property
+    def _normal_columns(self) -> np.ndarray:
+        return np.ascontiguousarray(self.normals.T, np.float64)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,) float64 metres, inf = miss; face_id (N,) int64, -1 = miss).

@@ -41,9 +41,13 @@ def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False
     return out[:n]
 
 
-def texture_lookup(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(N, 3) uint8 texture colour at OpenGL uv (v up, texel centres at (k + 0.5) / size, repeat wrap)."""
-    tex = np.ascontiguousarray(np.asarray(texture)[..., :3], np.uint8)
+def texture_lookup(texture: np.ndarray, uv: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) uint8 texture colour at OpenGL uv (v up, texel centres at (k + 0.5) / size, repeat
+    wrap); ``uv`` is (N, 2), or the (N,) u column with ``v`` the v column."""
+    tex = texture if (texture.ndim == 3 and texture.shape[2] == 3 and texture.dtype == np.uint8
+                      and texture.flags.c_contiguous) else np.ascontiguousarray(np.asarray(texture)[..., :3], np.uint8)
     H, W = tex.shape[:2]
-    rgb = bilinear(tex, uv[:, 0] * W - 0.5, (1.0 - uv[:, 1]) * H - 0.5, wrap_x=True, wrap_y=True)
+    u = uv[:, 0] if v is None else uv
+    v = uv[:, 1] if v is None else v
+    rgb = bilinear(tex, u * W - 0.5, (1.0 - v) * H - 0.5, wrap_x=True, wrap_y=True)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)

@@ -509,7 +509,11 @@ def test_an_interrupted_grid_resumes_to_the_same_table_and_a_bug_costs_one_cell(
         return [{**row, "metrics": {k: v for k, v in row["metrics"].items() if not k.startswith("t_")}}
                 for row in res.table.to_json()["rows"]]
 
-    assert untimed(resumed) == untimed(whole)
+    for a, b in zip(untimed(resumed), untimed(whole)):
+        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        diff.update({f"metrics.{k}": (a["metrics"][k], b["metrics"].get(k)) for k in a["metrics"]
+                     if a["metrics"][k] != b["metrics"].get(k)})
+        assert not diff, diff
     for key in ("gfr-snnr-lfr__orb", "gfr__orb"):
         assert (out / "runs" / key / "poses.txt").read_text() == (tmp_path / "whole/runs" / key / "poses.txt").read_text()
     assert not (out / ".journal.jsonl").exists() and not (out / ".journal-images").exists()
