@@ -41,6 +41,22 @@ class Model:
         return out
 
 
+def import_cjio():
+    """cjio's cityjson module, without the global change it makes on import: it replaces the
+    json module's float encoder (floats written with 6 decimals, the C encoder turned off),
+    which would silently change every JSON file and hash written later in this process."""
+    import json.encoder as enc
+
+    saved_c, had_float = enc.c_make_encoder, "float" in vars(enc)
+    try:
+        from cjio import cityjson
+    finally:
+        enc.c_make_encoder = saved_c
+        if not had_float:
+            vars(enc).pop("float", None)  # the encoder's `float` is the builtin again
+    return cityjson
+
+
 def model_json(version: str = "2.0") -> dict:
     m = Model()
     base = m.add(*[(x, y, 0.0) for x, y in FOOT])
@@ -131,7 +147,7 @@ def test_surfaces_areas_and_winding(model):
 
 def test_vertices_and_areas_agree_with_cjio(model):
     """cjio decompresses the vertices and triangulates (holes through Shewchuk's Triangle) on its own."""
-    from cjio import cityjson as cj
+    cj = import_cjio()
 
     with open(model) as f:
         cm = cj.CityJSON(file=f)
@@ -254,7 +270,7 @@ def test_bad_cityjson_gets_one_line_each(tmp_path):
 
 # ---------------------------------------------------------------------------- the synthetic city as CityJSON
 def test_synth_city_as_cityjson_renders_like_the_glb_with_the_city_labels(tmp_path):
-    from cjio import cityjson as cj
+    cj = import_cjio()
 
     from meshloc.datasets import Dataset
     from meshloc.geometry.scene import MeshPart, MeshScene
@@ -288,3 +304,11 @@ def test_synth_city_as_cityjson_renders_like_the_glb_with_the_city_labels(tmp_pa
     assert seen >= {0, 2} and seen <= {0, 1, 2, 3, 4}
     assert {CITYJSON_LABELS[k] for k in (0, 1, 3, 4)} == {"ground", "roof", "vegetation", "furniture"}
     assert [CITY_LABELS[k] for k in (0, 1, 2, 3, 4)] == ["ground", "roof", "facade", "tree", "pole"]
+
+
+def test_cjio_leaves_json_encoding_alone():
+    import json
+    import pathlib
+
+    import_cjio()
+    assert json.dumps({"b": [1, 2.5, None], "x": pathlib.Path("/a")}, default=str) == '{"b": [1, 2.5, null], "x": "/a"}'

@@ -195,6 +195,7 @@ def test_a_map_without_a_store_still_localizes(world, tmp_path):
     shutil.rmtree(bare / "features")
     man = json.loads((bare / "manifest.json").read_text())
     man["local_features"] = {}
+    man["files"] = {k: v for k, v in man["files"].items() if not k.startswith("features/")}
     (bare / "manifest.json").write_text(json.dumps(man))
     assert MapFolder.load(bare).feature_families == []
     cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})

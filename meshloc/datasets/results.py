@@ -441,6 +441,7 @@ class ResultJournal:
         self.path = Path(folder) / name
         self.key = key
         self._f = None
+        self._fresh = True
 
     def read(self) -> dict[str, dict]:
         """Finished queries of an earlier run with the same key ({} when none); a journal of other
@@ -467,19 +468,21 @@ class ResultJournal:
         return out
 
     def start(self, fresh: bool) -> None:
-        """Open for appending; ``fresh`` starts a new journal (the previous one is discarded)."""
-        import json
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if fresh or not self.path.is_file():
-            with open(self.path, "w", encoding="utf-8") as f:
-                f.write(json.dumps({"key": self.key}) + "\n")
-        self._f = open(self.path, "a", encoding="utf-8")
+        """Get ready to append; ``fresh`` starts a new journal (the previous one is discarded).
+        Nothing is written before the first :meth:`append`: a run that fails before its first
+        result (a map that does not load) leaves no folder behind."""
+        self._fresh = fresh or not self.path.is_file()
 
     def append(self, name: str, record: dict) -> None:
         import json
         import os
 
+        if self._f is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            if self._fresh:
+                with open(self.path, "w", encoding="utf-8") as f:
+                    f.write(json.dumps({"key": self.key}) + "\n")
+            self._f = open(self.path, "a", encoding="utf-8")
         self._f.write(json.dumps({"name": name, **record}) + "\n")
         self._f.flush()
         os.fsync(self._f.fileno())

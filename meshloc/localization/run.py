@@ -200,7 +200,7 @@ def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_d
     journal = ResultJournal(out_dir, run_key(m.root, config.to_dict(), ds, [q.name for q in queries]))
     done = journal.read() if resume else {}
     journal.start(fresh=not resume)
-    if not resume:
+    if not resume and out_dir.is_dir():
         (out_dir / ERRORS_FILE).unlink(missing_ok=True)
     finished = {name: result_from_json(rec) for name, rec in done.items()}
     todo = [q for q in queries if q.name not in finished]
@@ -227,6 +227,8 @@ def localize_queries(map_dir: str | Path, config, dataset_dir: str | Path, out_d
     except KeyboardInterrupt:
         journal.close()
         kept = [finished[q.name] for q in queries if q.name in finished]
+        if not kept:
+            raise Interrupted("no query had finished; nothing was written") from None
         write_results(out_dir, kept)
         write_run_json(out_dir, m.root, config, backend, ds.root, kept, workers=description, complete=False,
                        n_planned=len(queries))
