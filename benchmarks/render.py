@@ -223,7 +223,7 @@ def main() -> None:
     resolutions = [(640, 480)] if args.quick else [(640, 480), (1280, 960)]
     min_renders, min_seconds = (2, 1.0) if args.quick else (3, 3.0)
     names = [b for b in args.backends.split(",") if b]
-    meshes: list[tuple[str, object]] = [(f"terrain {tri:.0e}", tri) for tri in sizes]
+    meshes: list[tuple[str, object]] = [(f"terrain {tri:.2g}", tri) for tri in sizes]
     if not args.quick and not args.no_toufeng:
         meshes.append(("toufeng", None))
 

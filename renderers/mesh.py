@@ -90,23 +90,24 @@ class MeshPart:
         kind = self.appearance
         if kind == "face":
             return np.asarray(self.face_colors[face, :3], np.uint8)
-        w = (w0, w1, w2)
-        # column by column: 1-D gathers and products (an (N, 3, C) einsum costs several times more)
-        corners = [np.take(self.faces[:, k], face) for k in range(3)]
         if kind == "texture":
             from renderers.sampling import texture_lookup
 
-            uv = self._uv_columns
-            interp = [w[0] * np.take(uv[c], corners[0]) + w[1] * np.take(uv[c], corners[1])
-                      + w[2] * np.take(uv[c], corners[2]) for c in range(2)]
-            return texture_lookup(self.texture, interp[0], interp[1])
+            # one gather of the face's three uv pairs (a (F, 6) table) per pixel: on a large mesh
+            # every gather is a cache miss, and a vertex lookup per corner would cost three more
+            fu = np.ascontiguousarray(np.take(self._face_uv, face, axis=0).T, np.float64)  # (6, N) rows
+            u = w0 * fu[0] + w1 * fu[2] + w2 * fu[4]
+            v = w0 * fu[1] + w1 * fu[3] + w2 * fu[5]
+            return texture_lookup(self.texture, u, v)
+        tri = np.take(self.faces, face, axis=0)
         rgb = self.vertex_rgb().astype(np.float64)
-        col = sum(w[k][:, None] * np.take(rgb, corners[k], axis=0) for k in range(3))
+        col = sum(w[:, None] * np.take(rgb, tri[:, k], axis=0) for k, w in enumerate((w0, w1, w2)))
         return np.clip(np.rint(col), 0, 255).astype(np.uint8)
 
     @cached_property
-    def _uv_columns(self) -> np.ndarray:
-        return np.ascontiguousarray(self.uv.T, np.float64)
+    def _face_uv(self) -> np.ndarray:
+        """(F, 6) float32: (u0, v0, u1, v1, u2, v2) of each face's corners."""
+        return np.ascontiguousarray(self.uv[self.faces].reshape(-1, 6), np.float32)
 
     def vertex_rgb(self) -> np.ndarray:
         """(V, 3) uint8 colours for backends that cannot sample textures per pixel (fallback grey)."""

@@ -121,19 +121,19 @@ class RayCaster:
         t, fid, b1, b2 = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
         t = t.astype(np.float64)
         bary = np.stack([b1, b2], axis=1).astype(np.float64, copy=False)
-        # The engines work in float32; intersect the hit face's plane again in float64, one
-        # coordinate column at a time (gathers and products of contiguous 1-D arrays are the
-        # cheapest numpy has; an (N, 3) einsum costs several times more).
+        # The engines work in float32; intersect the hit face's plane again in float64. One
+        # gather of a (F, 4) row [n, offset] per ray: on a large mesh each gather is a cache
+        # miss, and four column gathers would cost four.
         h = np.flatnonzero(fid >= 0)
         if len(h):
             every = len(h) == n
             f = fid if every else fid[h]
-            dc = d.T if every else d[h].T
-            nc = self._normal_columns
-            n0, n1, n2 = np.take(nc[0], f), np.take(nc[1], f), np.take(nc[2], f)
+            dc = np.ascontiguousarray(d.T if every else d[h].T)
+            P = np.ascontiguousarray(np.take(self._planes, f, axis=0).T)  # rows: contiguous arithmetic
+            n0, n1, n2 = P[0], P[1], P[2]
             denom = n0 * dc[0] + n1 * dc[1] + n2 * dc[2]
             oc = o[0] if one_origin else (o.T if every else o[h].T)
-            num = np.take(self.offsets, f) - (n0 * oc[0] + n1 * oc[1] + n2 * oc[2])
+            num = P[3] - (n0 * oc[0] + n1 * oc[1] + n2 * oc[2])
             len2 = dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]
             ok = denom * denom > 1e-18 * len2  # |n . d| > 1e-9 |d|: not grazing
             t64 = num / np.where(ok, denom, 1)
@@ -147,8 +147,9 @@ class RayCaster:
         return RayHits(t, fid, bary)
 
     @cached_property
-    def _normal_columns(self) -> np.ndarray:
-        return np.ascontiguousarray(self.normals.T, np.float64)
+    def _planes(self) -> np.ndarray:
+        """(F, 4) float64 rows (normal, offset): the plane n . X = offset of each face."""
+        return np.column_stack([self.normals, self.offsets]).astype(np.float64)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,) float64 metres, inf = miss; face_id (N,) int64, -1 = miss).

@@ -12,10 +12,12 @@ _ROW = 1024  # samples are laid out 1024 to a row: remap's maps must stay under 
 _MAX_ROWS = 32000
 
 
-def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False, wrap_y: bool = False) -> np.ndarray:
+def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False, wrap_y: bool = False,
+             dtype=np.float32) -> np.ndarray:
     """(N, C) samples of ``img`` (H, W, C) uint8 at OpenCV pixel coordinates (x, y) (the centre of
-    the top-left pixel is (0, 0)), float32. Neighbours beyond an edge wrap around (``wrap_*``: a
-    repeating texture, a panorama's 0/360 seam) or repeat the border pixel."""
+    the top-left pixel is (0, 0)), float32 (or ``dtype``: remap's own rounded uint8 for uint8
+    images). Neighbours beyond an edge wrap around (``wrap_*``: a repeating texture, a
+    panorama's 0/360 seam) or repeat the border pixel."""
     import cv2
 
     H, W = img.shape[:2]
@@ -32,7 +34,7 @@ def bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool = False
     my = np.zeros(rows * _ROW, np.float32)
     mx[:n], my[:n] = x, y
     src = img if img.ndim == 3 else img[..., None]
-    out = np.empty((rows * _ROW, src.shape[2]), np.float32)
+    out = np.empty((rows * _ROW, src.shape[2]), dtype)
     for r0 in range(0, rows, _MAX_ROWS):
         sl = slice(r0 * _ROW, min(rows, r0 + _MAX_ROWS) * _ROW)
         got = cv2.remap(src, mx[sl].reshape(-1, _ROW), my[sl].reshape(-1, _ROW), cv2.INTER_LINEAR,
@@ -49,5 +51,4 @@ def texture_lookup(texture: np.ndarray, uv: np.ndarray, v: np.ndarray | None = N
     H, W = tex.shape[:2]
     u = uv[:, 0] if v is None else uv
     v = uv[:, 1] if v is None else v
-    rgb = bilinear(tex, u * W - 0.5, (1.0 - v) * H - 0.5, wrap_x=True, wrap_y=True)
-    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    return bilinear(tex, u * W - 0.5, (1.0 - v) * H - 0.5, wrap_x=True, wrap_y=True, dtype=np.uint8)
