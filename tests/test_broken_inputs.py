@@ -72,6 +72,9 @@ def one_error(res, where, *needles: str) -> str:
     problem = lines[0][len(prefix):]
     for n in needles:
         assert n in problem, (n, lines[0])
+    if os.environ.get("MESHLOC_CATALOGUE"):  # the note's catalogue table: case -> the line a user sees
+        with open(os.environ["MESHLOC_CATALOGUE"], "a") as f:
+            f.write(json.dumps({"case": os.environ.get("PYTEST_CURRENT_TEST", "?"), "line": lines[0]}) + "\n")
     return problem
 
 
