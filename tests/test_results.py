@@ -267,5 +267,11 @@ def test_journal_round_trips_results_and_survives_a_cut_last_line(tmp_path):
                (r.status, r.reason, r.n_inliers, r.init_view_id, r.confidence, r.times, r.funnel)
         for p, q in ((b.pose, r.pose), (b.init_pose, r.init_pose)):
             assert (p is None) == (q is None) and (p is None or np.allclose(p.matrix, q.matrix))
+    # resuming cuts the broken row off, so the next row starts a line of its own
+    again = ResultJournal(tmp_path, key="k1")
+    again.start(fresh=False)
+    again.append("c.jpg", result_to_json(QueryResult("c.jpg", "no_fix", reason="pnp failed")))
+    again.close()
+    assert list(ResultJournal(tmp_path, key="k1").read()) == ["a.jpg", "b.jpg", "c.jpg"]
     with pytest.raises(InputError, match="other settings"):
         ResultJournal(tmp_path, key="k2").read()

@@ -109,7 +109,8 @@ def build(
 @user_errors
 def eval_cmd(
     zind: Path = typer.Option(..., "--zind", help="ZInD tour folder (holds zind_data.json)."),
-    out: Path = typer.Option(..., "--out", help="Output folder: report.json, report.md, per_query.csv."),
+    out: Path = typer.Option(..., "--out", help="Output folder: report.json, report.md, per_query.csv (and errors.log "
+                                                "when a query hit a bug)."),
     preset: str = typer.Option("indoor", "--preset", help="Named settings to start from "
                                                           "(meshloc.evaluation.indoor.PRESETS); options override them."),
     folds: Optional[int] = typer.Option(None, "--folds", min=2,
@@ -135,11 +136,14 @@ def eval_cmd(
                                                                   "[preset: colorize]"),
     floor: Optional[str] = typer.Option(None, "--floor", help="Floor id (default: the floor with most panoramas)."),
     max_queries: Optional[int] = typer.Option(None, "--max-queries", min=1, help="At most this many queries per fold (smoke runs)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run into OUT (same tour, floor and "
+                                                        "settings): finished queries are kept, finished folds are "
+                                                        "not rebuilt."),
     allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Fold protocol on a ZInD tour: texture from the other folds, build the database, localize crops.
 
-    Writes report.json (per stage retrieval / rerank / refine and subset all / textured / untextured: the keys of `meshloc evaluate`, error statistics, ambiguity strata, QPS), report.md and per_query.csv.
+    Writes report.json (per stage retrieval / rerank / refine and subset all / textured / untextured: the keys of `meshloc evaluate`, error statistics, ambiguity strata, QPS), report.md and per_query.csv, all three at the end. Each finished query is journaled in OUT/.journal.jsonl at once: Ctrl-C or SIGTERM keeps it (exit 130) and --resume continues; a query that hits a bug is a no_fix "internal error: ..." with its traceback in OUT/errors.log.
     """
     from meshloc.evaluation.folds import REPORT_MD
     from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
@@ -164,10 +168,10 @@ def eval_cmd(
         from meshloc.evaluation.panoramas import run_panorama_eval
 
         report = run_panorama_eval(zind, out, cfg, floor_id=floor, log=typer.echo,
-                                   allow_outside_paths=allow_outside_paths)
+                                   allow_outside_paths=allow_outside_paths, resume=resume)
     else:
         report = run_indoor_eval(zind, out, cfg, floor_id=floor, log=typer.echo,
-                                 allow_outside_paths=allow_outside_paths)
+                                 allow_outside_paths=allow_outside_paths, resume=resume)
     typer.echo((out / REPORT_MD).read_text())
     typer.echo(f"{report['n_queries']} queries in {report['wall_s']:.0f} s -> {out}")
 

@@ -474,6 +474,12 @@ class ResultJournal:
         if fresh or not self.path.is_file():
             with open(self.path, "w", encoding="utf-8") as f:
                 f.write(json.dumps({"key": self.key}) + "\n")
+        else:
+            # a row cut short by a kill (read() dropped it): cut it off, or the next row would join it
+            data = self.path.read_bytes()
+            if data and not data.endswith(b"\n"):
+                with open(self.path, "r+b") as f:
+                    f.truncate(data.rfind(b"\n") + 1)
         self._f = open(self.path, "a", encoding="utf-8")
 
     def append(self, name: str, record: dict) -> None:

@@ -8,25 +8,45 @@ returns one record per query. Two protocols use it: perspective crops
 (:mod:`meshloc.evaluation.indoor`) and the panoramas themselves
 (:mod:`meshloc.evaluation.panoramas`).
 
-A record has ``name``, ``fold``, ``textured`` (some panorama of another fold lies in its
-room), ``gt`` (Pose), ``times`` (seconds per stage) and ``query_result(stage)``; the report
-blocks (:func:`stage_table`) are the same for both.
+A protocol (:class:`FoldProtocol`) lists each fold's queries (cheap, in fold order),
+builds one fold's database and localizer (:class:`FoldLocalizer`, the expensive part) and
+turns a query into a record. A record has ``name``, ``fold``, ``textured`` (some panorama
+of another fold lies in its room), ``gt`` (Pose), ``times`` (seconds per stage),
+``query_result(stage)`` and ``to_json()``; the report blocks (:func:`stage_table`) are the
+same for both protocols.
+
+Nothing finished is lost (:func:`fold_journal`): every query's record is appended to
+``OUT/.journal.jsonl`` (flushed and synced) as soon as it is known, and so is every fold's
+build (its texture note and database facts), keyed by the tour, the floor and the settings.
+SIGINT/SIGTERM stop the run with :class:`~meshloc.errors.Interrupted`; ``resume=True`` skips
+the finished queries, and a fold whose queries are all finished is neither textured nor
+rebuilt, so the final files equal those of an uninterrupted run (apart from timings). An
+unexpected exception in one query makes its record a no_fix at every stage with reason
+``internal error: <type>: <message>`` (traceback in ``OUT/errors.log``); the run goes on.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
 import math
 import time
+import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from meshloc.datasets.results import QueryResult
+from meshloc.datasets.results import QueryResult, ResultJournal
+from meshloc.errors import Interrupted
 from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshScene
+from meshloc.localization.run import ERRORS_FILE, append_error_log, internal_error_reason
+from meshloc.util.interrupt import terminate_as_interrupt
 
 # An ok answer further than this from the truth is a wrong fix (the gate's failure, worse than no_fix).
 WRONG_FIX_M = 1.0
@@ -52,6 +72,8 @@ class FoldRecord(Protocol):
     def times(self) -> Mapping[str, float]: ...
 
     def query_result(self, stage: str) -> QueryResult: ...
+
+    def to_json(self) -> dict: ...
 
 
 @dataclass(eq=False)
@@ -105,34 +127,168 @@ def load_floor(tour_dir: str | Path, floor_id: str | None = None, allow_outside_
     return floor, {p.name: read_rgb(p.image_path) for p in floor.panos}
 
 
-def run_folds(floor, images: dict[str, np.ndarray], config,
-              localize_fold: Callable[[Fold], tuple[list[FoldRecord], dict]],
-              log: Callable[[str], None] = lambda s: None) -> tuple[list[FoldRecord], list[dict], set[str]]:
+class FoldQuery(Protocol):
+    name: str  # unique in the run, no whitespace
+
+
+class FoldLocalizer(Protocol):
+    """One fold's database and localizer, built once per fold (the expensive part)."""
+
+    info: dict  # facts of the build for the report (db_views, db_build_s)
+
+    def localize(self, query: Any) -> FoldRecord: ...
+
+    def close(self) -> None: ...
+
+
+class FoldProtocol(Protocol):
+    """What :func:`run_folds` needs of a protocol (perspective crops, panoramas)."""
+
+    def queries(self, fold: int, names: list[str]) -> Sequence[FoldQuery]:
+        """The queries of fold ``fold`` (its panoramas ``names``); called for every fold in order,
+        also for folds a resumed run skips (a protocol that draws queries at random stays in step)."""
+        ...
+
+    def prepare(self, fold: Fold) -> FoldLocalizer: ...
+
+    def failed(self, query: Any, fold: Fold, reason: str) -> FoldRecord:
+        """The record of a query whose localization raised: a no_fix at every stage with ``reason``."""
+        ...
+
+    def record_from_json(self, d: dict) -> FoldRecord: ...
+
+
+def fold_entry(k: int) -> str:
+    """The journal name of fold ``k``'s build (a space: never a query name)."""
+    return f"fold {k}"
+
+
+class FoldJournal:
+    """The finished queries and fold builds of one run in ``OUT/.journal.jsonl`` (see the module notes)."""
+
+    def __init__(self, out: str | Path, key: str, resume: bool) -> None:
+        self.out = Path(out)
+        self._journal = ResultJournal(self.out, key)
+        self.done: dict[str, dict] = self._journal.read() if resume else {}  # refuses other settings
+        self._journal.start(fresh=not resume)
+        if not resume:
+            (self.out / ERRORS_FILE).unlink(missing_ok=True)
+        self.n_planned = 0
+
+    @property
+    def path(self) -> Path:
+        return self._journal.path
+
+    def fold(self, k: int, facts: dict) -> None:
+        self._journal.append(fold_entry(k), facts)
+
+    def query(self, name: str, record: dict, seconds: float, tb: str | None) -> None:
+        if tb is not None:  # the log first: the journal line is the promise that the query is done
+            append_error_log(self.out, name, tb)
+        self._journal.append(name, {"record": record, "seconds": seconds})
+
+    def n_finished(self) -> int:
+        """Queries in the journal file: what a resume will skip (read back, so that a signal between
+        a row's write and any counter cannot make the count wrong)."""
+        return sum(1 for n in self._journal.read() if not n.startswith("fold "))
+
+    def close(self, remove: bool = False) -> None:
+        self._journal.close(remove=remove)
+
+
+def run_key(tour_dir: str | Path, floor_id: str, names: Sequence[str], settings: Any) -> str:
+    """What makes two runs the same: the tour's zind_data.json (not its images: hashing them would
+    read every panorama), the floor, its panoramas and the settings (JSON-able)."""
+    from meshloc.datasets.zind import ZIND_JSON
+
+    h = hashlib.sha256(hashlib.sha256((Path(tour_dir) / ZIND_JSON).read_bytes()).digest())
+    h.update(json.dumps({"floor": floor_id, "names": list(names), "settings": settings}, sort_keys=True,
+                        default=str).encode())
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def fold_journal(out: str | Path, key: str, resume: bool) -> Iterator[FoldJournal]:
+    """The journal of a run, open for the block, with SIGTERM raised as KeyboardInterrupt in it;
+    an interrupt leaves the journal and becomes :class:`~meshloc.errors.Interrupted`. Call
+    :meth:`FoldJournal.close` with ``remove=True`` once the final files are written."""
+    journal = FoldJournal(out, key, resume)
+    try:
+        with terminate_as_interrupt():
+            yield journal
+    except KeyboardInterrupt:
+        journal.close()
+        raise Interrupted(f"{journal.n_finished()} of {journal.n_planned or '?'} queries finished, kept in "
+                          f"{journal.path}; continue with --resume") from None
+    finally:
+        journal.close()
+
+
+def run_folds(floor, images: dict[str, np.ndarray], config, protocol: FoldProtocol,
+              log: Callable[[str], None] = lambda s: None,
+              journal: FoldJournal | None = None) -> tuple[list[FoldRecord], list[dict], set[str]]:
     """Every fold of ``floor``: (records, per-fold info, texture notes).
 
     ``floor`` has ``panos`` (name, pose, room_id) and ``scene``; ``config`` has ``folds``,
-    ``seed``, ``texture``, ``texel_size_m`` and ``source_width``. ``localize_fold(fold)``
-    returns the fold's records and a dict of its own facts (database size, timings).
+    ``seed``, ``texture``, ``texel_size_m`` and ``source_width``. With ``journal`` every record
+    is journaled as it is known and the journal's finished queries and folds are skipped.
     """
     names = [p.name for p in floor.panos]
+    folds = fold_split(names, config.folds, config.seed)
+    plan = [list(protocol.queries(k, list(fold))) for k, fold in enumerate(folds)]
+    done = journal.done if journal is not None else {}
+    if journal is not None:
+        journal.n_planned = sum(len(q) for q in plan)
+    finished: dict[str, tuple[FoldRecord, float]] = {
+        n: (protocol.record_from_json(rec["record"]), rec["seconds"]) for n, rec in done.items()
+        if not n.startswith("fold ")}
     records: list[FoldRecord] = []
     fold_info: list[dict] = []
     notes: set[str] = set()
-    folds = fold_split(names, config.folds, config.seed)
-    for k, fold in enumerate(folds):
-        t0 = time.perf_counter()
-        others = [p for p in floor.panos if p.name not in fold]
-        scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold), config)
-        notes.add(note)
-        t1 = time.perf_counter()
-        recs, info = localize_fold(Fold(k, list(fold), scene, {p.room_id for p in others}))
-        t2 = time.perf_counter()
+    for k, (fold_names, queries) in enumerate(zip(folds, plan)):
+        others = [p for p in floor.panos if p.name not in fold_names]
+        todo = [q for q in queries if q.name not in finished]
+        facts = done.get(fold_entry(k))
+        if todo or facts is None:  # a fold with nothing left to do is neither textured nor rebuilt
+            t0 = time.perf_counter()
+            scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold_names), config)
+            texture_s = round(time.perf_counter() - t0, 2)
+            fold = Fold(k, list(fold_names), scene, {p.room_id for p in others})
+            worker = protocol.prepare(fold)
+            try:
+                facts = {"note": note, "colorize": tstats, "texture_s": texture_s, **worker.info}
+                if journal is not None:
+                    journal.fold(k, facts)
+                for q in todo:
+                    t = time.perf_counter()
+                    tb = None
+                    try:
+                        rec = worker.localize(q)
+                    except Exception as e:  # noqa: BLE001 - a bug must cost one query, not the run
+                        rec, tb = protocol.failed(q, fold, internal_error_reason(e)), traceback.format_exc()
+                    seconds = time.perf_counter() - t
+                    if journal is not None:
+                        journal.query(q.name, rec.to_json(), seconds, tb)
+                    elif tb is not None:
+                        log(f"--- query {q.name}\n{tb.rstrip()}")
+                    finished[q.name] = (rec, seconds)
+            finally:
+                worker.close()
+            how = ", ".join(f"{key} {v}" for key, v in worker.info.items())
+        else:
+            how = "from the journal"
+        notes.add(facts["note"])
+        recs = [finished[q.name][0] for q in queries]
+        localize_s = round(sum(finished[q.name][1] for q in queries), 2)
+        build = {key: v for key, v in facts.items() if key not in ("name", "note", "colorize", "texture_s")}
         records.extend(recs)
-        fold_info.append({"fold": k, "panoramas": list(fold), "n_queries": len(recs), "texture_s": round(t1 - t0, 2),
-                          **info, "fold_s": round(t2 - t0, 2), "colorize": tstats})
+        fold_info.append({"fold": k, "panoramas": list(fold_names), "n_queries": len(recs),
+                          "texture_s": facts["texture_s"], **build, "localize_s": localize_s,
+                          "fold_s": round(facts["texture_s"] + build.get("db_build_s", 0.0) + localize_s, 2),
+                          "colorize": facts["colorize"]})
         ok = sum(1 for r in recs if (p := r.query_result("refine").pose) is not None and r.gt.error(p)[0] <= 0.5)
-        log(f"fold {k + 1}/{len(folds)}: {len(fold)} panoramas, {len(recs)} queries, "
-            + ", ".join(f"{key} {v}" for key, v in info.items()) + f"; refined within 50 cm: {ok}/{len(recs)}")
+        log(f"fold {k + 1}/{len(folds)}: {len(fold_names)} panoramas, {len(recs)} queries, {how}, "
+            f"localize_s {localize_s}; refined within 50 cm: {ok}/{len(recs)}")
     return records, fold_info, notes
 
 
@@ -205,10 +361,23 @@ def fold_report(tour_dir, floor, config_json: dict, records: Sequence[FoldRecord
 
 
 def write_fold_report(out: str | Path, report: dict, markdown: str, per_query_csv: str) -> None:
-    from meshloc.util.files import write_json_atomic, write_text_atomic
+    """report.json, report.md and per_query.csv: all three texts built, then all written to
+    temporary files, then renamed (a failure leaves the previous files)."""
+    from meshloc.util.files import atomic_path, json_text
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / REPORT_JSON, report)
-    write_text_atomic(out / REPORT_MD, markdown)
-    write_text_atomic(out / PER_QUERY_CSV, per_query_csv)
+    texts = {REPORT_JSON: json_text(report), REPORT_MD: markdown,
+             PER_QUERY_CSV: per_query_csv}
+    with contextlib.ExitStack() as stack:
+        for name, text in texts.items():
+            stack.enter_context(atomic_path(out / name, fsync=True)).write_text(text, encoding="utf-8")
+
+
+def pose_to_json(p: Pose | None) -> list[float] | None:
+    """R (row-major) + t: exact, so a resumed run writes the same digits."""
+    return None if p is None else [*p.R.ravel().tolist(), *p.t.tolist()]
+
+
+def pose_from_json(v: Sequence[float] | None) -> Pose | None:
+    return None if v is None else Pose(np.reshape(v[:9], (3, 3)), v[9:])

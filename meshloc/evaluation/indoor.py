@@ -21,6 +21,10 @@ The report has, per stage ("retrieval", "rerank", "refine") and per subset ("all
 max / mean / median translation in cm and rotation in degrees, over the queries with a
 pose), ``by_ambiguity`` and ``by_margin`` (the same per tertile of A(v) and of cos(v) - A(v))
 and ``qps`` (queries per second of the cumulative pipeline).
+
+Each query's record is journaled as soon as it is known and ``resume=True`` continues an
+interrupted run (:func:`meshloc.evaluation.folds.fold_journal`): the crops are drawn for every
+fold in order, also for the folds a resumed run skips, so they are the same crops.
 """
 
 from __future__ import annotations
@@ -36,10 +40,10 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.datasets.results import QueryResult
+from meshloc.datasets.results import QueryResult, result_from_json, result_to_json
 from meshloc.evaluation.folds import (
-    STAGES, SUBSETS, TEXTURES, THRESHOLDS, Fold, error_summary, fold_report, load_floor, run_folds, stage_table,
-    write_fold_report,
+    STAGES, SUBSETS, TEXTURES, THRESHOLDS, Fold, error_summary, fold_journal, fold_report, load_floor, pose_from_json,
+    pose_to_json, run_folds, run_key, stage_table, write_fold_report,
 )
 from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.camera import Camera
@@ -144,19 +148,40 @@ def perspective_crop(pano: np.ndarray, pano_camera: Camera, pano_pose: Pose, cam
     return out
 
 
-def make_crops(pano_image: np.ndarray, pano, config: IndoorEvalConfig, rng: np.random.Generator) -> list[Crop]:
-    """``config.crops`` random crops of one :class:`~meshloc.datasets.zind.ZindPano`."""
-    cam = Camera.from_fov(config.crop_width, config.crop_height, config.fov_deg)
-    pcam = Camera.equirectangular(pano_image.shape[1], pano_image.shape[0])
+@dataclass(frozen=True)
+class CropSpec:
+    """Where a crop looks: drawn for every fold up front (cheap), cut only when it is localized."""
+
+    name: str
+    pano: str
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+
+
+def draw_crops(pano, config: IndoorEvalConfig, rng: np.random.Generator) -> list[CropSpec]:
+    """``config.crops`` random views of one :class:`~meshloc.datasets.zind.ZindPano`: yaw uniform,
+    pitch and roll uniform in +-``max_tilt_deg`` (three draws per crop, in this order)."""
     out = []
     stem = Path(pano.name).stem
     for k in range(config.crops):
         yaw = float((pano.yaw_deg + rng.uniform(0, 360)) % 360)
         pitch, roll = (float(v) for v in rng.uniform(-config.max_tilt_deg, config.max_tilt_deg, 2))
-        pose = Pose.from_yaw_pitch(pano.center, yaw, pitch, roll)
-        img = perspective_crop(pano_image, pcam, pano.pose, cam, pose)
-        out.append(Crop(f"{stem}_crop{k}", pano.name, pano.room_id, img, cam, pose, pitch, roll))
+        out.append(CropSpec(f"{stem}_crop{k}", pano.name, yaw, pitch, roll))
     return out
+
+
+def cut_crop(pano_image: np.ndarray, pano, spec: CropSpec, config: IndoorEvalConfig) -> Crop:
+    cam = Camera.from_fov(config.crop_width, config.crop_height, config.fov_deg)
+    pcam = Camera.equirectangular(pano_image.shape[1], pano_image.shape[0])
+    pose = Pose.from_yaw_pitch(pano.center, spec.yaw_deg, spec.pitch_deg, spec.roll_deg)
+    img = perspective_crop(pano_image, pcam, pano.pose, cam, pose)
+    return Crop(spec.name, pano.name, pano.room_id, img, cam, pose, spec.pitch_deg, spec.roll_deg)
+
+
+def make_crops(pano_image: np.ndarray, pano, config: IndoorEvalConfig, rng: np.random.Generator) -> list[Crop]:
+    """``config.crops`` random crops of one :class:`~meshloc.datasets.zind.ZindPano`."""
+    return [cut_crop(pano_image, pano, s, config) for s in draw_crops(pano, config, rng)]
 
 
 # ---------------------------------------------------------------------------- records
@@ -170,26 +195,48 @@ def ambiguity_bins(values: Sequence[float | None]) -> tuple[float, float] | None
 
 @dataclass(eq=False)
 class QueryRecord:
-    crop: Crop
+    """One crop's outcome as the report needs it, and as the journal stores it (:meth:`to_json`)."""
+
+    name: str
+    pano: str
+    room_id: str
     fold: int
     textured: bool
-    result: IndoorResult
+    gt: Pose
+    stages: dict[str, QueryResult]  # retrieval / rerank / refine
     gt_rank: int | None  # retrieval rank of the first hypothesis within 0.5 m / 10 deg of the truth
+    n_hypotheses: int = 0
+    ambiguity: float | None = None  # A(v), see IndoorResult.ambiguity
+    margin: float | None = None  # cos(v) - A(v)
+    refine_reason: str | None = None
+    refine_inliers: int | None = None  # None: no refinement ran
+    second_inliers: int | None = None
+    refine_places: int | None = None
+    times: dict[str, float] = field(default_factory=dict)
 
-    @property
-    def name(self) -> str:
-        return self.crop.name
-
-    @property
-    def gt(self) -> Pose:
-        return self.crop.pose
-
-    @property
-    def times(self) -> dict[str, float]:
-        return self.result.times
+    @classmethod
+    def from_result(cls, crop: Crop, fold: int, textured: bool, result: IndoorResult) -> "QueryRecord":
+        ref = result.refined
+        return cls(crop.name, crop.pano, crop.room_id, fold, textured, crop.pose,
+                   {s: result.query_result(s) for s in STAGES}, gt_rank(result, crop.pose), len(result.hypotheses),
+                   result.ambiguity, result.ambiguity_margin,
+                   None if ref is None else ref.reason, None if ref is None else ref.n_inliers,
+                   None if ref is None else ref.second_inliers, None if ref is None else ref.n_evals,
+                   dict(result.times))
 
     def query_result(self, stage: str) -> QueryResult:
-        return self.result.query_result(stage)
+        return self.stages[stage]
+
+    def to_json(self) -> dict:
+        d = {k: getattr(self, k) for k in ("name", "pano", "room_id", "fold", "textured", "gt_rank", "n_hypotheses",
+                                           "ambiguity", "margin", "refine_reason", "refine_inliers", "second_inliers",
+                                           "refine_places", "times")}
+        return d | {"gt": pose_to_json(self.gt), "stages": {s: result_to_json(r) for s, r in self.stages.items()}}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "QueryRecord":
+        return cls(**(d | {"gt": pose_from_json(d["gt"]),
+                           "stages": {s: result_from_json(r) for s, r in d["stages"].items()}}))
 
 
 def gt_rank(result: IndoorResult, gt: Pose, t_m: float = 0.5, r_deg: float = 10.0) -> int | None:
@@ -202,7 +249,7 @@ def gt_rank(result: IndoorResult, gt: Pose, t_m: float = 0.5, r_deg: float = 10.
 
 def _strata(records: Sequence[QueryRecord], stage: str, value: Callable[[QueryRecord], float | None]) -> dict:
     """Recall and errors of ``stage`` per tertile of ``value`` (queries where it is known)."""
-    vals = {r.crop.name: value(r) for r in records}
+    vals = {r.name: value(r) for r in records}
     edges = ambiguity_bins(list(vals.values()))
     if edges is None:
         return {}
@@ -210,10 +257,10 @@ def _strata(records: Sequence[QueryRecord], stage: str, value: Callable[[QueryRe
     for i, nm in enumerate(("low", "mid", "high")):
         lo = -np.inf if i == 0 else edges[i - 1]
         hi = np.inf if i == 2 else edges[i]
-        sel = [r for r in records if vals[r.crop.name] is not None and lo < vals[r.crop.name] <= hi]
+        sel = [r for r in records if vals[r.name] is not None and lo < vals[r.name] <= hi]
         if not sel:
             continue
-        m = evaluate([r.result.query_result(stage) for r in sel], {r.crop.name: r.crop.pose for r in sel}, THRESHOLDS)
+        m = evaluate([r.query_result(stage) for r in sel], {r.name: r.gt for r in sel}, THRESHOLDS)
         strata[nm] = {"range": [None if not math.isfinite(lo) else round(lo, 4),
                                 None if not math.isfinite(hi) else round(hi, 4)],
                       "n": len(sel), "recall": m.to_json()["recall"],
@@ -225,13 +272,12 @@ def summarize(records: Sequence[QueryRecord]) -> dict:
     """The stage x subset blocks, ambiguity strata and the retrieval funnel (see the module notes)."""
     out: dict = {"stages": stage_table(records, STAGE_KEYS), "by_ambiguity": {}, "by_margin": {}, "funnel": {}}
     for stage in STAGES:
-        for key, value in (("by_ambiguity", lambda r: r.result.ambiguity),
-                           ("by_margin", lambda r: r.result.ambiguity_margin)):
+        for key, value in (("by_ambiguity", lambda r: r.ambiguity), ("by_margin", lambda r: r.margin)):
             strata = _strata(records, stage, value)
             if strata:
                 out[key][stage] = strata
     ranks = [r.gt_rank for r in records]
-    k = max((len(r.result.hypotheses) for r in records), default=0)
+    k = max((r.n_hypotheses for r in records), default=0)
     out["funnel"] = {"gt_in_topk": round(float(np.mean([x is not None for x in ranks])), 4) if ranks else None,
                      "gt_top1_retrieval": round(float(np.mean([x == 0 for x in ranks])), 4) if ranks else None,
                      "top_k": k}
@@ -322,57 +368,90 @@ def per_query_csv(records: Sequence[QueryRecord]) -> str:
     head += ["refine_reason", "refine_inliers", "second_inliers", "refine_places", "status", "reason"]
     w.writerow(head)
     for r in records:
-        row = [r.crop.name, r.crop.pano, r.crop.room_id, r.fold, int(r.textured),
-               "" if r.result.ambiguity is None else f"{r.result.ambiguity:.4f}",
-               "" if r.result.ambiguity_margin is None else f"{r.result.ambiguity_margin:.4f}",
+        row = [r.name, r.pano, r.room_id, r.fold, int(r.textured),
+               "" if r.ambiguity is None else f"{r.ambiguity:.4f}", "" if r.margin is None else f"{r.margin:.4f}",
                "" if r.gt_rank is None else r.gt_rank]
         for s in STAGES:
-            p = r.result.stage_pose(s)
+            p = r.query_result(s).pose
             if p is None:
                 row += ["", "", "no_fix"]
             else:
-                dt, dr = r.crop.pose.error(p)
+                dt, dr = r.gt.error(p)
                 row += [f"{dt:.4f}", f"{dr:.3f}", "ok"]
-        ref = r.result.refined
-        row += [(ref.reason or "") if ref is not None else "", ref.n_inliers if ref is not None else "",
-                ref.second_inliers if ref is not None else "", ref.n_evals if ref is not None else ""]
-        q = r.result.query_result("refine")
+        row += [r.refine_reason or "", *("" if v is None else v for v in (r.refine_inliers, r.second_inliers,
+                                                                             r.refine_places))]
+        q = r.query_result("refine")
         row += [q.status, q.reason or ""]
         w.writerow(row)
     return buf.getvalue()
 
 
+class CropProtocol:
+    """The perspective-crop protocol's parts for :func:`~meshloc.evaluation.folds.run_folds`."""
+
+    def __init__(self, floor, images: dict[str, np.ndarray], config: IndoorEvalConfig) -> None:
+        self.images, self.config = images, config
+        self.by_name = {p.name: p for p in floor.panos}
+        height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
+        self.db_cfg = replace(config.database, height=height)
+        self.rooms = floor.rooms
+        self.rng = np.random.default_rng(config.seed)  # crops are drawn fold after fold from one generator
+
+    def queries(self, fold: int, names: list[str]) -> list[CropSpec]:
+        specs = [c for n in names for c in draw_crops(self.by_name[n], self.config, self.rng)]
+        return specs if self.config.max_queries_per_fold is None else specs[:self.config.max_queries_per_fold]
+
+    def prepare(self, fold: Fold) -> "CropFold":
+        return CropFold(self, fold)
+
+    def failed(self, spec: CropSpec, fold: Fold, reason: str) -> QueryRecord:
+        p = self.by_name[spec.pano]
+        gt = Pose.from_yaw_pitch(p.center, spec.yaw_deg, spec.pitch_deg, spec.roll_deg)
+        return QueryRecord(spec.name, p.name, p.room_id, fold.index, p.room_id in fold.textured_rooms, gt,
+                           {s: QueryResult(spec.name, "no_fix", reason=reason) for s in STAGES}, None)
+
+    @staticmethod
+    def record_from_json(d: dict) -> QueryRecord:
+        return QueryRecord.from_json(d)
+
+
+class CropFold:
+    """One fold's database (built on the fold's textured scene) and its localizer."""
+
+    def __init__(self, protocol: CropProtocol, fold: Fold) -> None:
+        import renderers
+
+        t0 = time.perf_counter()
+        self.protocol, self.fold = protocol, fold
+        self.renderer = renderers.create(protocol.db_cfg.backend, fold.scene)
+        db = build_database(fold.scene, protocol.rooms, protocol.db_cfg, renderer=self.renderer)
+        self.loc = IndoorLocalizer(db, fold.scene, protocol.config.localize, renderer=self.renderer)
+        self.info = {"db_views": len(db), "db_build_s": round(time.perf_counter() - t0, 2)}
+
+    def localize(self, spec: CropSpec) -> QueryRecord:
+        p, cfg = self.protocol.by_name[spec.pano], self.protocol.config
+        c = cut_crop(self.protocol.images[spec.pano], p, spec, cfg)
+        res = self.loc.localize(c.image, c.camera, gravity=(c.pitch_deg, c.roll_deg) if cfg.gravity else None,
+                                name=c.name)
+        return QueryRecord.from_result(c, self.fold.index, c.room_id in self.fold.textured_rooms, res)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
 def run_indoor_eval(tour_dir: str | Path, out: str | Path, config: IndoorEvalConfig = IndoorEvalConfig(), *,
                     floor_id: str | None = None, log: Callable[[str], None] = print,
-                    allow_outside_paths: bool = False) -> dict:
-    """The crop protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv."""
-    import renderers
-
+                    allow_outside_paths: bool = False, resume: bool = False) -> dict:
+    """The crop protocol on one floor of a ZInD tour; writes report.json, report.md, per_query.csv
+    (``resume``: continue an interrupted run of the same settings into ``out``)."""
     t_start = time.perf_counter()
     floor, images = load_floor(tour_dir, floor_id, allow_outside_paths)
-    by_name = {p.name: p for p in floor.panos}
-    height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
-    db_cfg = replace(config.database, height=height)
-    rng = np.random.default_rng(config.seed)  # crops are drawn fold after fold from one generator
-
-    def localize_fold(fold: Fold) -> tuple[list[QueryRecord], dict]:
-        t0 = time.perf_counter()
-        renderer = renderers.create(db_cfg.backend, fold.scene)
-        db = build_database(fold.scene, floor.rooms, db_cfg, renderer=renderer)
-        t1 = time.perf_counter()
-        loc = IndoorLocalizer(db, fold.scene, config.localize, renderer=renderer)
-        crops = [c for n in fold.names for c in make_crops(images[n], by_name[n], config, rng)]
-        if config.max_queries_per_fold is not None:
-            crops = crops[:config.max_queries_per_fold]
-        recs = []
-        for c in crops:
-            g = (c.pitch_deg, c.roll_deg) if config.gravity else None
-            res = loc.localize(c.image, c.camera, gravity=g, name=c.name)
-            recs.append(QueryRecord(c, fold.index, c.room_id in fold.textured_rooms, res, gt_rank(res, c.pose)))
-        return recs, {"db_views": len(db), "db_build_s": round(t1 - t0, 2),
-                      "localize_s": round(time.perf_counter() - t1, 2)}
-
-    records, fold_info, notes = run_folds(floor, images, config, localize_fold, log)
-    report = fold_report(tour_dir, floor, config.to_json(), records, fold_info, notes, t_start, **summarize(records))
-    write_fold_report(out, report, markdown_report(report), per_query_csv(records))
+    key = run_key(tour_dir, floor.floor_id, [p.name for p in floor.panos], {"queries": "crops",
+                                                                           "config": config.to_json()})
+    with fold_journal(out, key, resume) as journal:
+        records, fold_info, notes = run_folds(floor, images, config, CropProtocol(floor, images, config), log, journal)
+        report = fold_report(tour_dir, floor, config.to_json(), records, fold_info, notes, t_start,
+                             **summarize(records))
+        write_fold_report(out, report, markdown_report(report), per_query_csv(records))
+        journal.close(remove=True)
     return report

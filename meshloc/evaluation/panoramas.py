@@ -14,7 +14,11 @@ The report has the perspective protocol's keys, with its stage names: ``retrieva
 coarse top-1 candidate's position, turned by the yaw the face shifts found for it),
 ``rerank`` (the fine top-1, likewise) and ``refine`` (the metric pose, or no_fix), per
 subset (all / textured / untextured rooms), plus ``recall_at_n``: Recall@N for coarse and
-coarse+fine with a tolerance of ``tolerance_m`` (the place-recognition metric).
+coarse+fine with a tolerance of ``tolerance_m`` (the place-recognition metric), and next to the
+pose recall the ``wrong_fixes``: ok answers more than 1 m from the truth.
+
+Each query's record is journaled as soon as it is known and ``resume=True`` continues an
+interrupted run (:func:`meshloc.evaluation.folds.fold_journal`).
 """
 
 from __future__ import annotations
@@ -29,9 +33,10 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from meshloc.datasets.results import QueryResult
+from meshloc.datasets.results import QueryResult, result_from_json, result_to_json
 from meshloc.evaluation.folds import (
-    STAGES, SUBSETS, THRESHOLDS, Fold, fold_report, load_floor, run_folds, stage_table, write_fold_report,
+    STAGES, SUBSETS, THRESHOLDS, WRONG_FIX_M, Fold, FoldJournal, fold_journal, fold_report, load_floor, pose_from_json, pose_to_json, run_folds,
+    run_key, stage_table, write_fold_report,
 )
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
@@ -78,104 +83,171 @@ class PanoramaEvalConfig:
 
 @dataclass(eq=False)
 class PanoramaRecord:
+    """One panorama query's outcome as the report needs it, and as the journal stores it (:meth:`to_json`)."""
+
     name: str
     fold: int
     room_id: str
     textured: bool
     gt: Pose
-    result: PanoramicResult
-    database_poses: list[Pose]
+    stages: dict[str, QueryResult]  # retrieval / rerank / refine
+    coarse_ranking: list[int]  # database ids, best first
+    fine_ranking: list[int]  # the re-ranked candidates, then the rest of the coarse list
+    fine_top1: int | None  # None: no candidate was re-ranked
+    times: dict[str, float] = field(default_factory=dict)
 
-    @property
-    def times(self) -> dict[str, float]:
-        return self.result.times
+    @classmethod
+    def from_result(cls, name: str, fold: int, room_id: str, textured: bool, gt: Pose, result: PanoramicResult,
+                    database_poses: Sequence[Pose]) -> "PanoramaRecord":
+        def candidate(stage: str) -> QueryResult:
+            ids = result.coarse.ids if stage == "retrieval" else (
+                result.fine.ids if result.fine else np.zeros(0, np.int64))
+            pose = _candidate_pose(result, database_poses, int(ids[0])) if len(ids) else None
+            if pose is None:
+                return QueryResult(name, "no_fix", "no candidates")
+            return QueryResult(name, "ok", pose=pose, init_view_id=int(ids[0]))
 
-    def _candidate_pose(self, db_id: int) -> Pose | None:
-        """The candidate's position with the query heading the face shifts found for it."""
-        c = next((c for c in self.result.fine.candidates if c.db_id == db_id), None) if self.result.fine else None
-        if c is None:
-            return None
-        R = yaw_rotation(c.yaw_offset_deg).T @ self.database_poses[db_id].R  # query <- candidate <- world
-        return Pose.from_center(R, self.database_poses[db_id].center)
+        r = result
+        refine = QueryResult(name, r.pose.status, r.pose.reason, r.pose.pose, r.pose.n_inliers, r.pose.n_matches,
+                             r.pose.db_id, times=dict(r.times))
+        fine_top = int(r.fine.ids[0]) if r.fine is not None and len(r.fine.ids) else None
+        return cls(name, fold, room_id, textured, gt,
+                   {"retrieval": candidate("retrieval"), "rerank": candidate("rerank"), "refine": refine},
+                   [int(i) for i in r.coarse_ranking], [int(i) for i in r.fine_ranking], fine_top, dict(r.times))
 
     def query_result(self, stage: str) -> QueryResult:
-        r = self.result
-        if stage == "refine":
-            return QueryResult(self.name, r.pose.status, r.pose.reason, r.pose.pose, r.pose.n_inliers, r.pose.n_matches,
-                               r.pose.db_id, times=dict(r.times))
-        ids = r.coarse.ids if stage == "retrieval" else (r.fine.ids if r.fine else np.zeros(0, np.int64))
-        pose = self._candidate_pose(int(ids[0])) if len(ids) else None
-        if pose is None:
-            return QueryResult(self.name, "no_fix", "no candidates")
-        return QueryResult(self.name, "ok", pose=pose, init_view_id=int(ids[0]))
+        return self.stages[stage]
+
+    def to_json(self) -> dict:
+        d = {k: getattr(self, k) for k in ("name", "fold", "room_id", "textured", "coarse_ranking", "fine_ranking",
+                                           "fine_top1", "times")}
+        return d | {"gt": pose_to_json(self.gt), "stages": {s: result_to_json(r) for s, r in self.stages.items()}}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "PanoramaRecord":
+        return cls(**(d | {"gt": pose_from_json(d["gt"]),
+                           "stages": {s: result_from_json(r) for s, r in d["stages"].items()}}))
 
 
-def evaluate_folds(floor, images: dict[str, np.ndarray], config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
-                   log: Callable[[str], None] = lambda s: None) -> tuple[list[PanoramaRecord], list[dict], set[str]]:
-    """Run the folds on a loaded floor (``floor.panos``: name, pose, room_id; ``floor.scene``;
-    ``floor.rooms``) with ``images`` by panorama name. ``config`` gives the fold settings
-    (folds, seed, texture: an :class:`~meshloc.evaluation.indoor.IndoorEvalConfig`)."""
-    import renderers
+def _candidate_pose(result: PanoramicResult, database_poses: Sequence[Pose], db_id: int) -> Pose | None:
+    """The candidate's position with the query heading the face shifts found for it."""
+    c = next((c for c in result.fine.candidates if c.db_id == db_id), None) if result.fine else None
+    if c is None:
+        return None
+    R = yaw_rotation(c.yaw_offset_deg).T @ database_poses[db_id].R  # query <- candidate <- world
+    return Pose.from_center(R, database_poses[db_id].center)
 
-    by_name = {p.name: p for p in floor.panos}
+
+def database_poses(floor, config, pcfg: PanoramaEvalConfig) -> list[Pose]:
+    """The rendered database panoramas: the room grid (``spacing``, ``margin``) at the camera height, yaw 0."""
     height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
     xy, _ = grid_points(floor.rooms, pcfg.spacing, pcfg.margin)
     if not len(xy):
         raise ValueError("no grid point fits inside the rooms (check spacing and margin)")
-    db_poses = [Pose.from_yaw_pitch([x, y, height], 0.0) for x, y in xy]
-    cam = Camera.equirectangular(pcfg.width)
-    describer = create_panorama_descriptor(pcfg.descriptor, pcfg.strip)
-    matcher = FaceReranker(pcfg.matcher, pcfg.fine).matcher
+    return [Pose.from_yaw_pitch([x, y, height], 0.0) for x, y in xy]
 
-    def localize_fold(fold: Fold) -> tuple[list[PanoramaRecord], dict]:
+
+class PanoramaProtocol:
+    """The panorama-query protocol's parts for :func:`~meshloc.evaluation.folds.run_folds`."""
+
+    def __init__(self, floor, images: dict[str, np.ndarray], config, pcfg: PanoramaEvalConfig) -> None:
+        self.images, self.config, self.pcfg = images, config, pcfg
+        self.by_name = {p.name: p for p in floor.panos}
+        self.db_poses = database_poses(floor, config, pcfg)
+        self.camera = Camera.equirectangular(pcfg.width)
+        self.describer = create_panorama_descriptor(pcfg.descriptor, pcfg.strip)
+        self.matcher = FaceReranker(pcfg.matcher, pcfg.fine).matcher  # loaded once, shared by the folds
+
+    def queries(self, fold: int, names: list[str]) -> list:
+        cap = self.config.max_queries_per_fold
+        return [self.by_name[n] for n in (names if cap is None else names[:cap])]
+
+    def prepare(self, fold: Fold) -> "PanoramaFold":
+        return PanoramaFold(self, fold)
+
+    def failed(self, pano, fold: Fold, reason: str) -> PanoramaRecord:
+        return PanoramaRecord(pano.name, fold.index, pano.room_id, pano.room_id in fold.textured_rooms, pano.pose,
+                              {s: QueryResult(pano.name, "no_fix", reason=reason) for s in STAGES}, [], [], None)
+
+    @staticmethod
+    def record_from_json(d: dict) -> PanoramaRecord:
+        return PanoramaRecord.from_json(d)
+
+
+class PanoramaFold:
+    """One fold's rendered database panoramas (on the fold's textured scene) and its localizer."""
+
+    def __init__(self, protocol: PanoramaProtocol, fold: Fold) -> None:
+        import renderers
+
         t0 = time.perf_counter()
-        with renderers.create(config.database.backend, fold.scene) as r:
-            db = PanoramaDatabase.render(r, cam, db_poses, describer, fit=describer.requires_fit)
-        reranker = FaceReranker(matcher, pcfg.fine)  # a new database: no cached candidate features
-        loc = PanoramicLocalizer(db, describer, reranker, pcfg.gate, pcfg.top_k)
-        t1 = time.perf_counter()
-        queries = fold.names if config.max_queries_per_fold is None else fold.names[:config.max_queries_per_fold]
-        recs = []
-        for n in queries:
-            img = images[n]
-            if img.shape[1] != pcfg.width:
-                img = cv2.resize(img, (pcfg.width, pcfg.width // 2), interpolation=cv2.INTER_AREA)
-            res = loc.localize(img, cam, retrieve=pcfg.retrieve)
-            p = by_name[n]
-            recs.append(PanoramaRecord(n, fold.index, p.room_id, p.room_id in fold.textured_rooms, p.pose, res,
-                                       db_poses))
-        return recs, {"db_views": len(db), "db_build_s": round(t1 - t0, 2),
-                      "localize_s": round(time.perf_counter() - t1, 2)}
+        self.protocol, self.fold = protocol, fold
+        self.renderer = renderers.create(protocol.config.database.backend, fold.scene)
+        d = protocol.describer
+        db = PanoramaDatabase.render(self.renderer, protocol.camera, protocol.db_poses, d, fit=d.requires_fit)
+        pcfg = protocol.pcfg
+        reranker = FaceReranker(protocol.matcher, pcfg.fine)  # a new database: no cached candidate features
+        self.loc = PanoramicLocalizer(db, d, reranker, pcfg.gate, pcfg.top_k)
+        self.info = {"db_views": len(db), "db_build_s": round(time.perf_counter() - t0, 2)}
 
+    def localize(self, pano) -> PanoramaRecord:
+        pr, cam = self.protocol, self.protocol.camera
+        img = pr.images[pano.name]
+        if img.shape[1] != cam.width:
+            img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        res = self.loc.localize(img, cam, retrieve=pr.pcfg.retrieve)
+        return PanoramaRecord.from_result(pano.name, self.fold.index, pano.room_id,
+                                          pano.room_id in self.fold.textured_rooms, pano.pose, res, pr.db_poses)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def evaluate_folds(floor, images: dict[str, np.ndarray], config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
+                   log: Callable[[str], None] = lambda s: None,
+                   journal: FoldJournal | None = None) -> tuple[list[PanoramaRecord], list[dict], set[str]]:
+    """Run the folds on a loaded floor (``floor.panos``: name, pose, room_id; ``floor.scene``;
+    ``floor.rooms``) with ``images`` by panorama name. ``config`` gives the fold settings
+    (folds, seed, texture: an :class:`~meshloc.evaluation.indoor.IndoorEvalConfig`); ``journal``:
+    a :class:`~meshloc.evaluation.folds.FoldJournal`."""
     with torch_threads(pcfg.torch_threads):
-        return run_folds(floor, images, config, localize_fold, log)
+        return run_folds(floor, images, config, PanoramaProtocol(floor, images, config, pcfg), log, journal)
 
 
-def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig) -> dict:
+def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig, db_positions: np.ndarray) -> dict:
+    """The stage x subset blocks, Recall@N against the database panoramas at ``db_positions``,
+    the pose recall and, next to it, the wrong fixes."""
     out: dict = {"stages": stage_table(records, STAGE_KEYS)}
-    pos = positives_by_distance([r.gt.center for r in records], np.array([p.center for p in records[0].database_poses]),
-                                pcfg.tolerance_m) if records else []
-    rep = compare([r.result.coarse_ranking for r in records], [r.result.fine_ranking for r in records], pos,
-                  RECALL_NS, pcfg.tolerance_m, "m")
+    pos = positives_by_distance([r.gt.center for r in records], np.asarray(db_positions), pcfg.tolerance_m) \
+        if records else []
+    rep = compare([np.asarray(r.coarse_ranking, np.int64) for r in records],
+                  [np.asarray(r.fine_ranking, np.int64) for r in records], pos, RECALL_NS, pcfg.tolerance_m, "m")
     out["recall_at_n"] = recall_json(rep)
     refine = [r.query_result("refine") for r in records]
     ok = [r.pose.error(rec.gt) for r, rec in zip(refine, records) if r.pose is not None]
     out["pose_recall_0.5m_5deg"] = round(sum(1 for t, d in ok if t <= 0.5 and d <= 5.0) / max(len(records), 1), 4)
+    out["wrong_fixes"] = sum(1 for t, _ in ok if t > WRONG_FIX_M)
     return out
 
 
 def run_panorama_eval(tour_dir: str | Path, out: str | Path, config, pcfg: PanoramaEvalConfig = PanoramaEvalConfig(),
                       *, floor_id: str | None = None, log: Callable[[str], None] = print,
-                      allow_outside_paths: bool = False) -> dict:
-    """``meshloc indoor eval --queries panoramas``: report.json / report.md / per_query.csv in ``out``."""
+                      allow_outside_paths: bool = False, resume: bool = False) -> dict:
+    """``meshloc indoor eval --queries panoramas``: report.json / report.md / per_query.csv in ``out``
+    (``resume``: continue an interrupted run of the same settings)."""
     t_start = time.perf_counter()
     floor, images = load_floor(tour_dir, floor_id, allow_outside_paths)
-    records, fold_info, notes = evaluate_folds(floor, images, config, pcfg, log)
     cfg = config.to_json()
     cfg["queries"] = "panoramas"
-    report = fold_report(tour_dir, floor, cfg, records, fold_info, notes, t_start, panorama=pcfg.to_json(),
-                         **summarize(records, pcfg), by_ambiguity={}, by_margin={}, funnel={})
-    write_fold_report(out, report, markdown(report), per_query_csv(records))
+    key = run_key(tour_dir, floor.floor_id, [p.name for p in floor.panos], {"queries": "panoramas", "config": cfg,
+                                                                           "panorama": pcfg.to_json()})
+    with fold_journal(out, key, resume) as journal:
+        records, fold_info, notes = evaluate_folds(floor, images, config, pcfg, log, journal)
+        positions = np.array([p.center for p in database_poses(floor, config, pcfg)])
+        report = fold_report(tour_dir, floor, cfg, records, fold_info, notes, t_start, panorama=pcfg.to_json(),
+                             **summarize(records, pcfg, positions), by_ambiguity={}, by_margin={}, funnel={})
+        write_fold_report(out, report, markdown(report), per_query_csv(records))
+        journal.close(remove=True)
     return report
 
 
@@ -219,8 +291,7 @@ def per_query_csv(records: Sequence[PanoramaRecord]) -> str:
     for r in records:
         q = r.query_result("refine")
         err = q.pose.error(r.gt) if q.pose is not None else (None, None)
-        fine_top = int(r.result.fine.ids[0]) if r.result.fine is not None and len(r.result.fine.ids) else ""
         w.writerow([r.name, r.fold, r.room_id, r.textured, q.status, q.reason or "", q.n_inliers,
-                    int(r.result.coarse.ids[0]) if len(r.result.coarse.ids) else "", fine_top,
+                    r.coarse_ranking[0] if r.coarse_ranking else "", "" if r.fine_top1 is None else r.fine_top1,
                     "" if err[0] is None else f"{err[0]:.4f}", "" if err[1] is None else f"{err[1]:.3f}"])
     return buf.getvalue()

@@ -89,10 +89,15 @@ def localize_one(loc: Localizer, ds: Dataset, query) -> tuple[QueryResult, Local
         return internal_error_result(query.name, e, times), None, traceback.format_exc()
 
 
+def internal_error_reason(e: BaseException) -> str:
+    """``internal error: <type>: <message>`` on one line (the message's whitespace folded, cut at 300)."""
+    message = " ".join(str(e).split())[:300]
+    return f"{INTERNAL_ERROR}: {type(e).__name__}: {message}"
+
+
 def internal_error_result(name: str, e: BaseException, times: dict[str, float]) -> QueryResult:
     """The no_fix of a query that hit an unexpected exception (one line: the type and message)."""
-    message = " ".join(str(e).split())[:300]
-    return QueryResult(name, "no_fix", reason=f"{INTERNAL_ERROR}: {type(e).__name__}: {message}", times=times)
+    return QueryResult(name, "no_fix", reason=internal_error_reason(e), times=times)
 
 
 def append_error_log(out_dir: Path, name: str, tb: str) -> None:

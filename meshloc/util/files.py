@@ -103,8 +103,13 @@ def write_text_atomic(path: str | Path, text: str, *, fsync: bool = False) -> No
         tmp.write_text(text)
 
 
+def json_text(obj: Any) -> str:
+    """The text :func:`write_json_atomic` writes (indented; numpy scalars and arrays, paths as JSON)."""
+    return json.dumps(obj, indent=2, default=_json_default) + "\n"
+
+
 def write_json_atomic(path: str | Path, obj: Any, *, fsync: bool = True) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, default=_json_default) + "\n", fsync=fsync)
+    write_text_atomic(path, json_text(obj), fsync=fsync)
 
 
 def save_npy_atomic(path: str | Path, array: np.ndarray, *, fsync: bool = True) -> None:
