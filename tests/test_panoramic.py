@@ -18,6 +18,7 @@ from meshloc.panoramic import (CandidateScore, FaceLayout, FaceSampler, Panorama
                                positives_by_distance, positives_by_frames, recall_at_n, resample_face)
 from meshloc.panoramic.faces import face_rotation
 from meshloc.panoramic.fine import FacePair, QueryView, QueryViews
+from meshloc.panoramic.verify import VERIFY_FAILED, RenderCheckConfig, RenderChecker
 from meshloc.geometry.pose import Pose
 from meshloc.retrieval.strip import StripSpec, panorama_strip
 
@@ -431,11 +432,21 @@ def test_end_to_end_metric_pose_and_no_fix_far_away(street):
     frames = range(3, 10)
     loc, cam = _localizer(street, 1024, frames)
     gt = Pose.from_yaw_pitch([-1.0, 18.7, 2.0], 176.0)
-    with renderers.create("embree", street.query_scene, lighting="lit") as rq:
-        res = loc.localize(render_query(rq, cam, gt, seed=5), cam)
+    with renderers.create("embree", street.query_scene, lighting="lit") as rq, \
+            renderers.create("embree", street.map_scene) as rm:
+        loc.checker = RenderChecker(rm, street.map_scene.normals)
+        query = render_query(rq, cam, gt, seed=5)
+        res = loc.localize(query, cam)
         assert res.pose.status == "ok", res.pose.reason
+        assert res.pose.check is not None and res.pose.check.reason is None and "verify" in res.times
         dt, dr = res.pose.pose.error(gt)
         assert dt < 0.5 and dr < 2.0, (dt, dr)
+        # the same pose when the render-and-compare check refuses it: no_fix with the check's reason
+        loc.checker = RenderChecker(rm, street.map_scene.normals, RenderCheckConfig(min_score=0.999))
+        refused = loc.localize(query, cam)
+        assert refused.pose.pose is None and refused.pose.reason.startswith(VERIFY_FAILED)
+        assert refused.pose.check.score == pytest.approx(res.pose.check.score)
+        assert refused.query_result("q0", loc.database).status == "no_fix"
         assert np.linalg.norm(loc.database.positions[res.pose.db_id][:2] - gt.center[:2]) < 4.0
         q = res.query_result("q0", loc.database)
         assert q.status == "ok" and q.init_view_id == res.pose.db_id and q.n_inliers >= 30
@@ -445,7 +456,8 @@ def test_end_to_end_metric_pose_and_no_fix_far_away(street):
                          ((0, [0, 0, 0.4]), (90, [0.3, 0, 0]), (180, [0, 0, -0.4]), (270, [-0.3, 0, 0]))]
         images = [render_query(rq, rig_cam, T @ gt, seed=10 + k) for k, T in enumerate(cams_from_rig)]
         rig = loc.localize_rig(images, [rig_cam] * 4, cams_from_rig)
-        assert rig.pose.status == "ok", rig.pose.reason
+        assert rig.pose.status == "ok", rig.pose.reason  # a rig sees part of the sphere: not checked
+        assert rig.pose.check is None
         dt, dr = rig.pose.pose.error(gt)
         assert dt < 0.5 and dr < 2.0, (dt, dr)
 
@@ -533,17 +545,43 @@ def test_panoramic_map_build_and_localize_from_the_map_folder(street, tmp_path):
     assert m.recall == [1.0], [(r.name, r.status, r.reason) for r in results]
 
 
+def test_render_check_passes_the_true_pose_and_refuses_a_moved_or_turned_one():
+    """The verification independent of the PnP inliers: a render at the pose must look like the
+    query (a lit render with a camera's appearance change) at that heading."""
+    import renderers
+    from meshloc.panoramic import RenderChecker
+    from meshloc.synth.rooms import BoxRoom, box_rooms
+    from meshloc.synth.street import appearance_change
+
+    scene, _ = box_rooms([BoxRoom("a", (0, 0), (5, 4), seed=1, poster=True), BoxRoom("b", (8, 0), (5, 4), seed=2)])
+    cam = Camera.equirectangular(512)
+    gt = Pose.from_yaw_pitch([2.0, 1.5, 1.5], 30.0)
+    with renderers.create("embree", scene, lighting="lit") as r:
+        query = appearance_change(r.render(cam, gt).rgb, 0)
+    with renderers.create("embree", scene) as r:
+        checker = RenderChecker(r, scene.normals)
+        right = checker.check(query, cam, gt)
+        assert right.reason is None and abs(right.best_shift_deg) < 3 and right.margin > 0.5, right
+        assert checker.check(query, cam, Pose.from_yaw_pitch([2.2, 1.6, 1.5], 31.0)).reason is None  # 22 cm off
+        for wrong in (Pose.from_yaw_pitch([3.5, 1.5, 1.5], 30.0),  # 1.5 m away
+                      Pose.from_yaw_pitch([2.0, 1.5, 1.5], 50.0),  # turned by 20 degrees
+                      Pose.from_yaw_pitch([10.0, 1.5, 1.5], 30.0)):  # the other room
+            c = checker.check(query, cam, wrong)
+            assert c.reason is not None and c.reason.startswith("verification failed"), (wrong.center, c)
+
+
 def test_indoor_fold_protocol_with_panorama_queries():
     """The panorama-query fold protocol on two generated box rooms (label texture, so no
-    colorize): the report carries the perspective protocol's stages plus Recall@N, and a
-    pose it returns is right."""
+    colorize): the report carries the perspective protocol's stages plus Recall@N, the method
+    localizes what it was measured to (N_WITHIN of 6), every ok passed the render check, and
+    there is no wrong fix."""
     from dataclasses import dataclass
 
     import renderers
     from meshloc.evaluation.indoor import IndoorEvalConfig
     from meshloc.synth.rooms import BoxRoom, box_rooms
     from meshloc.panoramic import FineConfig
-    from meshloc.evaluation.panoramas import PanoramaEvalConfig, evaluate_folds, markdown, summarize
+    from meshloc.evaluation.panoramas import PanoramaEvalConfig, database_poses, evaluate_folds, markdown, summarize
     from meshloc.synth.street import appearance_change
 
     @dataclass
@@ -571,20 +609,31 @@ def test_indoor_fold_protocol_with_panorama_queries():
             images[f"p{k}"] = appearance_change(r.render(cam, pose).rgb, k)
     pcfg = PanoramaEvalConfig(width=512, spacing=1.25, matcher="sift", fine=FineConfig(),
                               gate=RefineConfig(min_inliers=15))
-    records, folds, _ = evaluate_folds(Floor(panos, scene, regions), images, IndoorEvalConfig(folds=2, texture="labels"),
-                                       pcfg)
+    floor, config = Floor(panos, scene, regions), IndoorEvalConfig(folds=2, texture="labels")
+    records, folds, _ = evaluate_folds(floor, images, config, pcfg)
     assert len(records) == 6 and sum(f["n_queries"] for f in folds) == 6
-    s = summarize(records, pcfg)
+    s = summarize(records, pcfg, np.array([p.center for p in database_poses(floor, config, pcfg)]))
     assert set(s["stages"]) == {"retrieval", "rerank", "refine"}
     assert set(s["stages"]["refine"]) == {"all", "textured", "untextured"}
     rn = s["recall_at_n"]
     assert set(rn["coarse"]) == set(rn["coarse+fine"]) == {"1", "5", "10", "20"}
     assert rn["coarse+fine"]["1"] >= rn["coarse"]["1"]
-    ok = [r for r in records if r.result.pose.pose is not None]
-    assert ok and all(r.result.pose.pose.error(r.gt)[0] < 0.25 and r.result.pose.pose.error(r.gt)[1] < 2.0 for r in ok)
+    refined = {r.name: r.query_result("refine") for r in records}
+    errors = {r.name: refined[r.name].pose.error(r.gt) for r in records if refined[r.name].pose is not None}
+    print("panorama fold protocol:", {n: (q.status, q.reason, q.n_inliers, errors.get(n)) for n, q in refined.items()},
+          {r.name: r.check for r in records})
+    within = [n for n, (dt, dr) in errors.items() if dt < 0.25 and dr < 2.0]
+    assert len(within) >= N_WITHIN, (within, refined)
+    assert s["wrong_fixes"] == 0 == s["stages"]["refine"]["all"]["wrong_fixes"] and s["rejected_by_check"] == 0
+    assert all(r.check is not None and r.check["reason"] is None for r in records if refined[r.name].pose is not None)
     report = {"tour": "boxes", "n_queries": 6, "config": {"folds": 2}, "db_views_mean": 1.0, "texture": "labels",
               "panorama": pcfg.to_json(), **s}
-    assert "Recall@N" in markdown(report) and "coarse+fine" in markdown(report)
+    assert "Recall@N" in markdown(report) and "coarse+fine" in markdown(report) and "**0 wrong fixes**" in markdown(report)
+
+
+# of the 6 panorama queries of the fold test, within 25 cm and 2 degrees: measured 4 (the two in
+# room b, which has no poster, stop at "too few matches"; none is refused by the render check)
+N_WITHIN = 4
 
 
 def test_face_sampler_shifted_tables_equal_direct_ones():

@@ -12,7 +12,8 @@ The whole-panorama descriptor (the strip, registered as ``"pano-strip"``) is
 panoramas, top-K, prior filter), :mod:`~meshloc.panoramic.fine` (face matching +
 fundamental-matrix inliers, yaw offsets), :mod:`~meshloc.panoramic.pose` (lifting through
 the candidate's depth, generalized PnP, the no_fix gate, the pipeline, whole dataset
-folders), :mod:`~meshloc.panoramic.recall` (Recall@N), :mod:`~meshloc.evaluation.panoramas`
+folders), :mod:`~meshloc.panoramic.verify` (render-and-compare at the pose, before ok),
+:mod:`~meshloc.panoramic.recall` (Recall@N), :mod:`~meshloc.evaluation.panoramas`
 (the indoor fold protocol with panorama queries), :mod:`~meshloc.synth.street` (the
 forward/backward street scenario for tests and benchmarks). Rig queries are read by
 :mod:`meshloc.datasets.rig`; a panoramic map is built with ``meshloc map build --panorama``
@@ -33,11 +34,12 @@ from meshloc.panoramic.pose import (PanoramaPose, PanoramicLocalizer, PanoramicR
                                     localize_dataset)
 from meshloc.panoramic.recall import (RECALL_NS, RecallReport, compare, merge_rankings, positives_by_distance,
                                       positives_by_frames, recall_at_n)
+from meshloc.panoramic.verify import RenderCheck, RenderCheckConfig, RenderChecker
 
 __all__ = [
     "RECALL_NS", "CandidateScore", "CoarseResult", "Face", "FaceLayout", "FaceReranker", "FaceSampler", "FineConfig",
     "FineResult", "PanoramaDatabase", "PanoramaIndex", "PanoramaPose", "PanoramicLocalizer", "PanoramicResult",
-    "QueryViews", "RecallReport", "compare", "compose_panorama", "estimate_pose", "face_to_pano", "localize_dataset",
+    "QueryViews", "RecallReport", "RenderCheck", "RenderCheckConfig", "RenderChecker", "compare", "compose_panorama", "estimate_pose", "face_to_pano", "localize_dataset",
     "make_face", "merge_rankings", "pano_to_face", "positives_by_distance", "positives_by_frames", "recall_at_n",
     "resample_face",
 ]

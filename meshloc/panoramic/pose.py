@@ -11,7 +11,10 @@ world -> rig pose from all views at once.
 
 Acceptance is the pinhole localizer's ``no_fix`` gate (:class:`~meshloc.localization.refine.RefineConfig`:
 ``min_inliers``, ``max_reproj_px`` median, optional gravity check), with the same
-canonical reasons; the candidate's pose is never returned as the estimate.
+canonical reasons, and then, for panorama queries when the localizer has a ``checker``, a
+check independent of the inliers: a panorama rendered at the pose must look like the query
+at that heading (:mod:`meshloc.panoramic.verify`; reason ``verification failed: ...``). The
+candidate's pose is never returned as the estimate.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from meshloc.panoramic.coarse import CoarseResult, PanoramaDatabase
 from meshloc.panoramic.faces import compose_panorama, face_to_pano
 from meshloc.panoramic.fine import CandidateScore, FaceReranker, FineResult, QueryViews
 from meshloc.panoramic.recall import merge_rankings
+from meshloc.panoramic.verify import RenderCheck, RenderChecker
 from meshloc.geometry.pnp import PnPResult, RigView, solve_generalized_pnp
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import QueryResult
@@ -48,6 +52,7 @@ class PanoramaPose:
     pnp: PnPResult | None = None
     lift_counts: dict[str, int] = field(default_factory=dict)
     times: dict[str, float] = field(default_factory=dict)
+    check: RenderCheck | None = None  # the render-and-compare verification of a PnP pose the gate accepted
 
     @property
     def status(self) -> str:
@@ -134,18 +139,26 @@ class PanoramicResult:
                            n_matches=p.n_matches, init_view_id=p.db_id, init_pose=init,
                            t_init_s=self.times.get("describe", 0.0) + self.times.get("coarse", 0.0)
                            + self.times.get("fine", 0.0),
-                           t_refine_s=self.times.get("pose", 0.0), times=dict(self.times))
+                           t_refine_s=self.times.get("pose", 0.0) + self.times.get("verify", 0.0),
+                           times=dict(self.times))
 
 
 class PanoramicLocalizer:
-    """coarse (whole-panorama descriptor, top-K) -> fine (face re-rank) -> metric pose."""
+    """coarse (whole-panorama descriptor, top-K) -> fine (face re-rank) -> metric pose -> verification.
+
+    ``checker`` (:class:`~meshloc.panoramic.verify.RenderChecker`): verify every pose of a
+    panorama query that the gate accepts by render-and-compare; None skips it (rig and pinhole
+    queries are not checked either: they see only part of the sphere).
+    """
 
     def __init__(self, database: PanoramaDatabase, describer: PanoramaDescriber, reranker: FaceReranker,
-                 gate: RefineConfig = RefineConfig(), top_k: int = 10, prior_radius_m: float | None = None) -> None:
+                 gate: RefineConfig = RefineConfig(), top_k: int = 10, prior_radius_m: float | None = None,
+                 checker: RenderChecker | None = None) -> None:
         if top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {top_k}")
         self.database, self.describer, self.reranker = database, describer, reranker
         self.gate, self.top_k, self.prior_radius_m = gate, int(top_k), prior_radius_m
+        self.checker = checker
 
     def localize(self, image: np.ndarray, camera: Camera, *, prior_xy: Sequence[float] | None = None,
                  gravity: np.ndarray | None = None, fine: bool = True, retrieve: int | None = None) -> PanoramicResult:
@@ -157,7 +170,7 @@ class PanoramicLocalizer:
         """
         if camera.is_panorama:
             return self._run(lambda: (image, camera), lambda: self.reranker.prepare_panorama(image, camera),
-                             prior_xy, gravity, fine, retrieve)
+                             prior_xy, gravity, fine, retrieve, check=True)
         return self.localize_rig([image], [camera], [Pose.identity()], prior_xy=prior_xy, gravity=gravity,
                                  fine=fine, retrieve=retrieve)
 
@@ -174,7 +187,8 @@ class PanoramicLocalizer:
         return self._run(pano, lambda: self.reranker.prepare_rig(images, cameras, cams_from_rig),
                          prior_xy, gravity, fine, retrieve)
 
-    def _run(self, pano, views_fn, prior_xy, gravity, fine: bool, retrieve: int | None) -> PanoramicResult:
+    def _run(self, pano, views_fn, prior_xy, gravity, fine: bool, retrieve: int | None,
+             check: bool = False) -> PanoramicResult:
         times: dict[str, float] = {}
         t0 = time.perf_counter()
         image, camera = pano()
@@ -197,7 +211,13 @@ class PanoramicLocalizer:
         best = ranked.best
         pose = estimate_pose(views, best, self.database.poses[best.db_id], self.database.depth(best.db_id),
                              self.database.camera, self.gate, gravity=gravity)
-        times["pose"] = time.perf_counter() - t3
+        t4 = time.perf_counter()
+        times["pose"] = t4 - t3
+        if check and self.checker is not None and pose.pose is not None:
+            pose.check = self.checker.check(image, camera, pose.pose)
+            if pose.check.reason is not None:
+                pose.pose, pose.reason = None, pose.check.reason
+            times["verify"] = time.perf_counter() - t4
         return PanoramicResult(coarse, ranked, pose, times)
 
 
