@@ -77,13 +77,13 @@ def _untimed(obj):
     return obj
 
 
-def _comparable(out: Path) -> tuple[dict, str, str]:
+def _comparable(out: Path, qps_column: bool = True) -> tuple[dict, str, str]:
     """report.json and report.md without timings, per_query.csv as it is."""
     md = []
     for line in (out / "report.md").read_text().splitlines():
         if line.startswith("Mean seconds"):
             continue
-        if line.startswith(("| retrieval |", "| rerank |", "| refine |", "| stage |", "|---")):
+        if qps_column and line.startswith(("| retrieval |", "| rerank |", "| refine |", "| stage |", "|---")):
             line = line.rsplit("|", 2)[0] + "|"  # the QPS column
         md.append(line)
     return _untimed(json.loads((out / "report.json").read_text())), "\n".join(md), (out / "per_query.csv").read_text()
@@ -184,6 +184,48 @@ def test_an_internal_error_costs_one_query_and_its_traceback_goes_to_errors_log(
     assert log.count("--- query") == 1
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["refine"]["all"]["n_no_fix"] >= 1 and report["n_queries"] == N_QUERIES
+
+
+def test_the_panorama_protocol_resumes_to_the_same_files(tour, tmp_path, monkeypatch):
+    from meshloc.errors import Interrupted
+    from meshloc.evaluation.indoor import IndoorEvalConfig
+    from meshloc.evaluation.panoramas import PanoramaEvalConfig, run_panorama_eval
+    from meshloc.panoramic import pose as pose_module
+    from meshloc.panoramic.pose import PanoramaPose, PanoramicLocalizer
+    from meshloc.retrieval.strip import StripSpec
+
+    config = IndoorEvalConfig(folds=2, texture="labels")
+    pcfg = PanoramaEvalConfig(width=256, spacing=1.0, matcher="orb", top_k=4, retrieve=8,
+                              strip=StripSpec(width=256, elev_min_deg=-45.0, elev_max_deg=45.0))
+    quiet = {"log": lambda s: None}
+
+    def at_the_candidate(views, candidate, db_pose, *a, **k):  # the label-coloured tour has no keypoints to match
+        return PanoramaPose(db_pose, None, candidate.db_id)
+
+    monkeypatch.setattr(pose_module, "estimate_pose", at_the_candidate)  # so every query meets the render check
+    run_panorama_eval(tour, tmp_path / "whole", config, pcfg, **quiet)
+    real, calls = PanoramicLocalizer.localize, []
+
+    def stop_at_the_second(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(PanoramicLocalizer, "localize", stop_at_the_second)
+    out = tmp_path / "eval"
+    with pytest.raises(Interrupted, match="1 of 3 queries finished"):
+        run_panorama_eval(tour, out, config, pcfg, **quiet)
+    journaled = [json.loads(line)["record"] for line in (out / ".journal.jsonl").read_text().splitlines()
+                 if '"record"' in line]
+    assert len(journaled) == 1 and journaled[0]["check"]["score"] is not None  # read back on resume
+    monkeypatch.setattr(PanoramicLocalizer, "localize", real)
+    report = run_panorama_eval(tour, out, config, pcfg, resume=True, **quiet)
+    assert report["n_queries"] == 3 and "wrong_fixes" in report and "rejected_by_check" in report
+    rows = list(csv.DictReader(io.StringIO((out / "per_query.csv").read_text())))
+    assert all(r["check_score"] for r in rows)
+    assert _comparable(out, qps_column=False) == _comparable(tmp_path / "whole", qps_column=False)
+    assert not (out / ".journal.jsonl").exists()
 
 
 # The CLI in a child process whose third localization waits (for the test's SIGTERM): the signal

@@ -217,12 +217,16 @@ class QueryRecord:
     @classmethod
     def from_result(cls, crop: Crop, fold: int, textured: bool, result: IndoorResult) -> "QueryRecord":
         ref = result.refined
+
+        def num(v, kind):  # numpy scalars -> Python (the journal is JSON)
+            return None if v is None else kind(v)
+
         return cls(crop.name, crop.pano, crop.room_id, fold, textured, crop.pose,
                    {s: result.query_result(s) for s in STAGES}, gt_rank(result, crop.pose), len(result.hypotheses),
-                   result.ambiguity, result.ambiguity_margin,
-                   None if ref is None else ref.reason, None if ref is None else ref.n_inliers,
-                   None if ref is None else ref.second_inliers, None if ref is None else ref.n_evals,
-                   dict(result.times))
+                   num(result.ambiguity, float), num(result.ambiguity_margin, float),
+                   None if ref is None else ref.reason, None if ref is None else int(ref.n_inliers),
+                   None if ref is None else int(ref.second_inliers), None if ref is None else int(ref.n_evals),
+                   {k: float(v) for k, v in result.times.items()})
 
     def query_result(self, stage: str) -> QueryResult:
         return self.stages[stage]

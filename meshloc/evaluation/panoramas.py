@@ -8,7 +8,9 @@ as the perspective protocol) and, per fold:
    (:func:`meshloc.indoor.database.grid_points`, ``spacing``) and describes them
    (:mod:`meshloc.panoramic.coarse`);
 2. localizes every panorama of the fold: coarse top-K -> face re-rank -> metric pose
-   (:class:`~meshloc.panoramic.pose.PanoramicLocalizer`).
+   (:class:`~meshloc.panoramic.pose.PanoramicLocalizer`) -> the render-and-compare check of
+   every pose the inlier gate accepts (:mod:`meshloc.panoramic.verify`, ``check``), so that an
+   ok rests on more than the PnP inliers.
 
 The report has the perspective protocol's keys, with its stage names: ``retrieval`` (the
 coarse top-1 candidate's position, turned by the yaw the face shifts found for it),
@@ -47,11 +49,12 @@ from meshloc.panoramic.faces import yaw_rotation
 from meshloc.panoramic.fine import FaceReranker, FineConfig
 from meshloc.panoramic.pose import PanoramicLocalizer, PanoramicResult
 from meshloc.panoramic.recall import RECALL_NS, compare, positives_by_distance, recall_json
+from meshloc.panoramic.verify import VERIFY_FAILED, RenderCheckConfig, RenderChecker
 from meshloc.retrieval.strip import StripSpec, create_panorama_descriptor
 from meshloc.util.torch_helpers import torch_threads
 
 STAGE_KEYS = {"retrieval": ("describe", "coarse"), "rerank": ("describe", "coarse", "fine"),
-              "refine": ("describe", "coarse", "fine", "pose")}
+              "refine": ("describe", "coarse", "fine", "pose", "verify")}
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,8 @@ class PanoramaEvalConfig:
     matcher: str = "xfeat"
     fine: FineConfig = field(default_factory=lambda: FineConfig(yaw_mode="correlate"))
     gate: RefineConfig = field(default_factory=lambda: RefineConfig(max_reproj_px=2.0))
+    # every pose the gate accepts is verified by render-and-compare (None: not verified)
+    check: RenderCheckConfig | None = field(default_factory=RenderCheckConfig)
     top_k: int = 10
     retrieve: int = 20
     tolerance_m: float = 1.0  # Recall@N: a database panorama this close is a correct place
@@ -95,6 +100,7 @@ class PanoramaRecord:
     fine_ranking: list[int]  # the re-ranked candidates, then the rest of the coarse list
     fine_top1: int | None  # None: no candidate was re-ranked
     times: dict[str, float] = field(default_factory=dict)
+    check: dict | None = None  # RenderCheck.to_json() of a pose the gate accepted
 
     @classmethod
     def from_result(cls, name: str, fold: int, room_id: str, textured: bool, gt: Pose, result: PanoramicResult,
@@ -113,14 +119,16 @@ class PanoramaRecord:
         fine_top = int(r.fine.ids[0]) if r.fine is not None and len(r.fine.ids) else None
         return cls(name, fold, room_id, textured, gt,
                    {"retrieval": candidate("retrieval"), "rerank": candidate("rerank"), "refine": refine},
-                   [int(i) for i in r.coarse_ranking], [int(i) for i in r.fine_ranking], fine_top, dict(r.times))
+                   [int(i) for i in r.coarse_ranking], [int(i) for i in r.fine_ranking], fine_top,
+                   {k: float(v) for k, v in r.times.items()},
+                   None if r.pose.check is None else r.pose.check.to_json())
 
     def query_result(self, stage: str) -> QueryResult:
         return self.stages[stage]
 
     def to_json(self) -> dict:
         d = {k: getattr(self, k) for k in ("name", "fold", "room_id", "textured", "coarse_ranking", "fine_ranking",
-                                           "fine_top1", "times")}
+                                           "fine_top1", "times", "check")}
         return d | {"gt": pose_to_json(self.gt), "stages": {s: result_to_json(r) for s, r in self.stages.items()}}
 
     @classmethod
@@ -187,7 +195,8 @@ class PanoramaFold:
         db = PanoramaDatabase.render(self.renderer, protocol.camera, protocol.db_poses, d, fit=d.requires_fit)
         pcfg = protocol.pcfg
         reranker = FaceReranker(protocol.matcher, pcfg.fine)  # a new database: no cached candidate features
-        self.loc = PanoramicLocalizer(db, d, reranker, pcfg.gate, pcfg.top_k)
+        checker = None if pcfg.check is None else RenderChecker(self.renderer, fold.scene.normals, pcfg.check)
+        self.loc = PanoramicLocalizer(db, d, reranker, pcfg.gate, pcfg.top_k, checker=checker)
         self.info = {"db_views": len(db), "db_build_s": round(time.perf_counter() - t0, 2)}
 
     def localize(self, pano) -> PanoramaRecord:
@@ -227,6 +236,8 @@ def summarize(records: Sequence[PanoramaRecord], pcfg: PanoramaEvalConfig, db_po
     ok = [r.pose.error(rec.gt) for r, rec in zip(refine, records) if r.pose is not None]
     out["pose_recall_0.5m_5deg"] = round(sum(1 for t, d in ok if t <= 0.5 and d <= 5.0) / max(len(records), 1), 4)
     out["wrong_fixes"] = sum(1 for t, _ in ok if t > WRONG_FIX_M)
+    out["n_ok"] = len(ok)
+    out["rejected_by_check"] = sum(1 for r in refine if (r.reason or "").startswith(VERIFY_FAILED))
     return out
 
 
@@ -279,7 +290,9 @@ def markdown(report: dict) -> str:
         lines.append(f"| {k} | " + " | ".join(f"{rn[k][str(n)]:.3f}" for n in RECALL_NS) + " |")
     ref = report["stages"]["refine"]["all"]
     lines += ["", f"Pose recall at (0.5 m, 5°): {report['pose_recall_0.5m_5deg']:.3f}, with "
-                  f"{ref.get('wrong_fixes', 'n/a')} wrong fixes (ok answers more than 1 m off) among {ref.get('n_ok', '?')} ok.", ""]
+                  f"**{report.get('wrong_fixes', ref.get('wrong_fixes', 'n/a'))} wrong fixes** (ok answers more than "
+                  f"1 m off) among {ref.get('n_ok', '?')} ok; {report.get('rejected_by_check', 'n/a')} poses the "
+                  f"inlier gate accepted were refused by the render-and-compare check.", ""]
     return "\n".join(lines)
 
 
@@ -287,11 +300,13 @@ def per_query_csv(records: Sequence[PanoramaRecord]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["name", "fold", "room_id", "textured", "status", "reason", "n_inliers", "coarse_top1", "fine_top1",
-                "t_err_m", "r_err_deg"])
+                "t_err_m", "r_err_deg", "check_score", "check_shift_deg", "check_far_score"])
     for r in records:
         q = r.query_result("refine")
         err = q.pose.error(r.gt) if q.pose is not None else (None, None)
+        c = r.check or {}
         w.writerow([r.name, r.fold, r.room_id, r.textured, q.status, q.reason or "", q.n_inliers,
                     r.coarse_ranking[0] if r.coarse_ranking else "", "" if r.fine_top1 is None else r.fine_top1,
-                    "" if err[0] is None else f"{err[0]:.4f}", "" if err[1] is None else f"{err[1]:.3f}"])
+                    "" if err[0] is None else f"{err[0]:.4f}", "" if err[1] is None else f"{err[1]:.3f}",
+                    *(c.get(k, "") for k in ("score", "best_shift_deg", "far_score"))])
     return buf.getvalue()
