@@ -29,13 +29,17 @@ VERIFY_FAILED = "verification failed"
 
 @dataclass(frozen=True)
 class RenderCheckConfig:
-    """When a render at the pose counts as the query's view (chosen on ZInD, see the module notes)."""
+    """When a render at the pose counts as the query's view.
+
+    The thresholds: benchmarks/panoramic_verify.py on the ZInD tour's seed-1 folds (not the
+    reported seed 0), the strictest grid point that refuses every wrong pose (> 1 m) with 20 or
+    more PnP inliers (10 below the eval's gate) at the least loss of right top-1 poses (1 of 20)."""
 
     width: int = 256  # render width (equirectangular, height = width / 2)
     ring: RingSpec = field(default_factory=lambda: RingSpec(width=256, columns=128, bands=16, label_weight=0.0))
     max_yaw_deg: float = 8.0  # the best shift must be this close to the pose's own heading
-    min_score: float = 0.2  # masked NCC at zero shift
-    min_margin: float = 0.05  # score at zero shift minus the best score more than far_deg away
+    min_score: float = 0.3  # masked NCC at zero shift
+    min_margin: float = 0.15  # score at zero shift minus the best score more than far_deg away
     far_deg: float = 45.0
 
     def __post_init__(self) -> None:
