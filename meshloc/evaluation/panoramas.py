@@ -289,10 +289,11 @@ def markdown(report: dict) -> str:
     for k in ("coarse", "coarse+fine"):
         lines.append(f"| {k} | " + " | ".join(f"{rn[k][str(n)]:.3f}" for n in RECALL_NS) + " |")
     ref = report["stages"]["refine"]["all"]
+    refused = report.get("rejected_by_check", "n/a")
     lines += ["", f"Pose recall at (0.5 m, 5°): {report['pose_recall_0.5m_5deg']:.3f}, with "
                   f"**{report.get('wrong_fixes', ref.get('wrong_fixes', 'n/a'))} wrong fixes** (ok answers more than "
-                  f"1 m off) among {ref.get('n_ok', '?')} ok; {report.get('rejected_by_check', 'n/a')} poses the "
-                  f"inlier gate accepted were refused by the render-and-compare check.", ""]
+                  f"1 m off) among {ref.get('n_ok', '?')} ok; poses the inlier gate accepted that the "
+                  f"render-and-compare check refused: {refused}.", ""]
     return "\n".join(lines)
 
 
