@@ -1,6 +1,7 @@
 """Retrieval index scale benchmark: build time, per-query latency and recall@10 of IVF-PQ
 against exact search, at 1e4, 1e5 and 1e6 descriptors (synthetic, clustered, unit norm), over a
-grid of nprobe x rerank (exact re-ranking of rerank * 10 PQ candidates).
+grid of nprobe x rerank (exact re-ranking of rerank * 10 PQ candidates), for 8-bit PQ codes
+(``ivfpq``) and 4-bit fast-scan codes (``ivfpq-fs``) of the same size.
 
     python benchmarks/index.py [--quick] [--sizes 1000000] [--dim 256] [--queries 200] [--threads 1]
 
@@ -75,6 +76,8 @@ def recall(ids: np.ndarray, exact: np.ndarray) -> float:
 
 NPROBES = (16, 32, 64, 128, 256)
 RERANKS = (0, 4, 8, 16, 32)
+# 32-byte codes either way: 8-bit codes of 8-d pieces, or 4-bit fast-scan codes of 4-d pieces
+VARIANTS = (("ivfpq", {"fastscan": False}), ("ivfpq-fs", {"fastscan": True}))
 
 
 def run(n: int, d: int, n_queries: int, seed: int, tmp: Path) -> list[dict]:
@@ -98,27 +101,28 @@ def run(n: int, d: int, n_queries: int, seed: int, tmp: Path) -> list[dict]:
 
     # as a map stores and loads it: the index file holds the codes, the re-rank reads descriptors.npy
     np.save(tmp / "descriptors.npy", x)
-    t = time.perf_counter()
-    FeatureIndex.build(x, kind="ivfpq", rerank=0, seed=seed).save(tmp / "index.faiss")
-    build = time.perf_counter() - t
-    del x
     mm = np.load(tmp / "descriptors.npy", mmap_mode="r")
-    index = FeatureIndex.load(tmp / "index.faiss", vectors=mm)
-    for nprobe in sorted({min(p, index.info()["nlist"]) for p in NPROBES}):
-        for rerank in RERANKS:
-            index.nprobe, index.rerank = nprobe, rerank
-            p50, p90, batch, ids = latency(index, q)
-            info = index.info()
-            params = {k: info[k] for k in ("nlist", "m", "nbits", "nprobe", "rerank")}
-            rows.append({"n": n, "kind": "ivfpq" + (f"+rerank{rerank}" if rerank else ""), "params": params,
-                         "auto": auto == "ivfpq",
-                         "build_s": build, "latency_ms_p50": p50, "latency_ms_p90": p90,
-                         "batch_ms_per_query": batch, "recall_at_10": recall(ids, exact),
-                         "index_bytes_per_vector": info["m"] * info["nbits"] / 8 + 8,
-                         "load_avg_1m": os.getloadavg()[0]})
-            print(f"  {rows[-1]['kind']} nprobe {nprobe} build {build:.1f} s p50 {p50:.2f} ms p90 {p90:.2f} ms "
-                  f"recall@10 {rows[-1]['recall_at_10']:.3f} load {rows[-1]['load_avg_1m']:.2f}", flush=True)
-    del index, mm
+    for variant, opts in VARIANTS:
+        t = time.perf_counter()
+        FeatureIndex.build(x, kind="ivfpq", rerank=0, seed=seed, **opts).save(tmp / "index.faiss")
+        build = time.perf_counter() - t
+        index = FeatureIndex.load(tmp / "index.faiss", vectors=mm)
+        for nprobe in sorted({min(p, index.info()["nlist"]) for p in NPROBES}):
+            for rerank in RERANKS:
+                index.nprobe, index.rerank = nprobe, rerank
+                p50, p90, batch, ids = latency(index, q)
+                info = index.info()
+                params = {k: info[k] for k in ("nlist", "m", "nbits", "fastscan", "nprobe", "rerank")}
+                rows.append({"n": n, "kind": variant + (f"+rerank{rerank}" if rerank else ""), "params": params,
+                             "auto": auto == "ivfpq",
+                             "build_s": build, "latency_ms_p50": p50, "latency_ms_p90": p90,
+                             "batch_ms_per_query": batch, "recall_at_10": recall(ids, exact),
+                             "index_bytes_per_vector": info["m"] * info["nbits"] / 8 + 8,
+                             "load_avg_1m": os.getloadavg()[0]})
+                print(f"  {rows[-1]['kind']} nprobe {nprobe} build {build:.1f} s p50 {p50:.2f} ms p90 {p90:.2f} ms "
+                      f"recall@10 {rows[-1]['recall_at_10']:.3f} load {rows[-1]['load_avg_1m']:.2f}", flush=True)
+        del index
+    del mm
     return rows
 
 

@@ -467,6 +467,41 @@ def test_half_written_maps_do_not_load(reference, tmp_path):
         MapFolder.load(tmp_path / "nothing")
 
 
+def test_ivfpq_map_reranks_against_its_memmapped_descriptors(reference, tmp_path):
+    # large maps get IVF-PQ: the manifest's index.rerank makes the loaded index re-rank against
+    # descriptors.npy itself; a map written before rerank existed (no key) searches as built
+    from meshloc.retrieval import FeatureIndex
+    from meshloc.util.files import sha256_file
+
+    x = np.asarray(reference.descriptors)
+    pq = FeatureIndex.build(x, kind="ivfpq", nlist=2, m=2, nbits=4, fastscan=False, nprobe=2, rerank=0)  # 16 codes
+    q = x[::5]
+    brute = q @ x.T
+    d = tmp_path / "ivf"
+    shutil.copytree(reference.root, d)
+    pq.save(d / "index.faiss")
+    man = json.loads((d / "manifest.json").read_text())
+    man["files"]["index.faiss"] = {"bytes": (d / "index.faiss").stat().st_size, "sha256": sha256_file(d / "index.faiss")}
+    rerank = 4
+    short = pq.search(q, 3 * rerank)[1]  # PQ's shortlist: the re-rank must return its exact top 3
+    best = -np.sort(-np.take_along_axis(brute, short, 1), axis=1)[:, :3]
+    assert not np.allclose(best, np.take_along_axis(brute, pq.search(q, 3)[1], 1), atol=1e-5)  # PQ's order is not
+    for stored, want in [(rerank, rerank), (None, 0)]:
+        man["index"] = {**pq.info(), "rerank": stored}
+        if stored is None:
+            del man["index"]["rerank"]
+        (d / "manifest.json").write_text(json.dumps(man))
+        m = MapFolder.load(d)
+        idx = m.index()
+        assert idx.kind == "ivfpq" and idx.rerank == want
+        scores, ids = idx.search(q, 3)
+        if want:
+            assert idx.vectors is m.descriptors and isinstance(idx.vectors, np.memmap)  # the file, no copy
+            assert np.allclose(scores, best, atol=1e-5) and np.allclose(np.take_along_axis(brute, ids, 1), best, atol=1e-5)
+        else:
+            assert idx.vectors is None and np.array_equal(ids, pq.search(q, 3)[1])
+
+
 # ---------------------------------------------------------------------------- real data
 @pytest.mark.shared
 @pytest.mark.skipif(not TOUFENG.is_dir(), reason="../shared/data/odm-toufeng not present")

@@ -437,8 +437,9 @@ def test_ivfpq_recall_against_exact(tmp_path, opq):
     x, rng = clustered(8000, 32, 1)
     q = unit_rows(x[rng.choice(len(x), 200, replace=False)] + 0.05 / np.sqrt(32) * rng.standard_normal((200, 32)))
     exact = FeatureIndex.build(x, kind="flat").search(q, 10)[1]
-    index = FeatureIndex.build(x, kind="ivfpq", nlist=32, m=8, nbits=6, nprobe=8, opq=opq, opq_iters=4)
+    index = FeatureIndex.build(x, kind="ivfpq", nlist=32, m=8, nbits=6, nprobe=8, opq=opq, opq_iters=4, rerank=0)
     assert index.kind == "ivfpq" and index.nprobe == 8 and index.info()["m"] == 8 and index.ntotal == 8000
+    assert index.rerank == 0 and index.vectors is None  # no re-rank: nothing of the database kept
     ids = index.search(q, 10)[1]
     assert recall_at(ids, exact) > 0.6
     assert recall_at(FeatureIndex.build(x, kind="ivfpq", nlist=32, m=8, nbits=6, nprobe=8, refine=4).search(q, 10)[1],
@@ -453,13 +454,74 @@ def test_ivfpq_recall_against_exact(tmp_path, opq):
     np.testing.assert_array_equal(back.search(q, 10)[1], ids)
 
 
+def test_rerank_recovers_exact_top_k_from_a_memmap(tmp_path):
+    from meshloc.retrieval.index import DEFAULT_RERANK
+
+    # every list visited (nprobe = nlist): the only error left is PQ's (6-bit codes of 4-d pieces)
+    x, rng = clustered(4000, 32, 3)
+    q = unit_rows(x[rng.choice(len(x), 100, replace=False)] + 0.05 / np.sqrt(32) * rng.standard_normal((100, 32)))
+    brute = q @ x.T
+    top = -np.sort(-brute, axis=1)[:, :10]  # exact top-10 scores (robust to ties, unlike ids)
+    exact = np.argsort(-brute, axis=1)[:, :10]
+    pq = FeatureIndex.build(x, kind="ivfpq", nlist=16, m=8, nbits=6, nprobe=16, rerank=0)
+    plain = pq.search(q, 10)[1]
+    assert recall_at(plain, exact) < 0.9
+    assert not np.allclose(np.take_along_axis(brute, plain, 1), top, atol=1e-5)
+
+    pq.save(tmp_path / "ivf.faiss")
+    np.save(tmp_path / "x.npy", x)
+    mm = np.load(tmp_path / "x.npy", mmap_mode="r")
+    back = FeatureIndex.load(tmp_path / "ivf.faiss", vectors=mm, rerank=32)  # 320 of 4000 re-ranked
+    assert back.vectors is mm and back.rerank == 32 and back.info()["rerank"] == 32  # the memmap, no copy
+    scores, ids = back.search(q, 10)
+    np.testing.assert_allclose(scores, top, atol=1e-5)  # exact scores, best first ...
+    np.testing.assert_allclose(np.take_along_axis(brute, ids, 1), top, atol=1e-5)  # ... of the right ids
+    assert recall_at(ids, exact) > 0.99
+    back.rerank = 1  # a shortlist of k: PQ's own top-k, only put in exact order
+    r1 = back.search(q, 10)[1]
+    assert all(set(a) == set(b) for a, b in zip(r1, plain))
+    assert not np.array_equal(r1, plain)
+    s1 = np.take_along_axis(brute, r1, 1)
+    assert (np.diff(s1, axis=1) <= 1e-6).all()
+    back.rerank = 0
+    np.testing.assert_array_equal(back.search(q, 10)[1], plain)
+    # the default build re-ranks against the rows it was given
+    assert FeatureIndex.build(x, kind="ivfpq", nlist=16, m=8, nbits=4).rerank == DEFAULT_RERANK > 0
+
+    with pytest.raises(RetrievalError, match="needs the database vectors"):
+        FeatureIndex.load(tmp_path / "ivf.faiss", rerank=4)
+    with pytest.raises(RetrievalError, match=r"re-ranking vectors must be \(4000, 32\)"):
+        FeatureIndex.load(tmp_path / "ivf.faiss", vectors=mm[:10], rerank=4)
+    with pytest.raises(RetrievalError, match="not both"):
+        FeatureIndex.build(x, kind="ivfpq", nlist=16, m=8, nbits=4, refine=4, rerank=4)
+
+
+def test_fastscan_codes_round_trip_and_rerank(tmp_path):
+    x, rng = clustered(4000, 32, 3)
+    q = unit_rows(x[rng.choice(len(x), 100, replace=False)] + 0.05 / np.sqrt(32) * rng.standard_normal((100, 32)))
+    exact = FeatureIndex.build(x, kind="flat").search(q, 10)[1]
+    fs = FeatureIndex.build(x, kind="ivfpq", nlist=16, fastscan=True, nprobe=16, rerank=0)
+    assert type(fs.index).__name__ == "IndexIVFPQFastScan"
+    assert (fs.info()["m"], fs.info()["nbits"], fs.info()["fastscan"]) == (8, 4, True)  # 4-d pieces, 4 bytes
+    fs.save(tmp_path / "fs.faiss")
+    back = FeatureIndex.load(tmp_path / "fs.faiss", vectors=x, rerank=32)
+    assert back.info()["fastscan"] and back.nprobe == 16
+    back.rerank = 0
+    np.testing.assert_array_equal(back.search(q, 10)[1], fs.search(q, 10)[1])
+    assert recall_at(fs.search(q, 10)[1], exact) < 0.8  # 4-bit codes alone are coarse ...
+    back.rerank = 32
+    assert recall_at(back.search(q, 10)[1], exact) > 0.99  # ... their shortlist is not
+    with pytest.raises(RetrievalError, match="fastscan codes are 4 bits"):
+        FeatureIndex.build(x, kind="ivfpq", nlist=16, fastscan=True, nbits=8)
+
+
 def test_index_kind_selection_and_errors():
     x, _ = clustered(3000, 16, 2)
     assert FeatureIndex.build(x).kind == "flat"  # auto: flat below 50k
     auto = FeatureIndex.build(x, flat_threshold=2000, nbits=6)
     assert auto.kind == "ivfpq" and auto.info()["m"] == 2 and auto.info()["nlist"] == round(np.sqrt(3000))  # 8-d sub-vectors
     with pytest.raises(RetrievalError, match="too few"):
-        FeatureIndex.build(x[:100], kind="ivfpq")
+        FeatureIndex.build(x[:10], kind="ivfpq")  # 16 fast-scan centroids per piece
     with pytest.raises(RetrievalError, match="must divide"):
         FeatureIndex.build(x, kind="ivfpq", m=5)
     with pytest.raises(RetrievalError, match="unknown index kind"):

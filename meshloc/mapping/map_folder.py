@@ -6,7 +6,8 @@ MAP/
   views.parquet     one row per view: id (== row of descriptors), x, y, z, yaw, pitch,
                     lat, lon, alt, heading (+ source, road_id)
   descriptors.npy   (N, D) float32, L2-normalised rows
-  index.faiss       meshloc.retrieval.FeatureIndex over the descriptors
+  index.faiss       meshloc.retrieval.FeatureIndex over the descriptors (IVF-PQ maps re-rank
+                    against descriptors.npy: manifest index.rerank; the file holds codes only)
   descriptor/       GlobalDescriptor.save() output (descriptor.json + fitted state)
   features/<family>/ stored local features (meshloc.mapping.feature_store)
   renders/          only with keep_renders: {id:07d}.jpg (RGB, JPEG quality 95)
@@ -244,9 +245,14 @@ class MapFolder:
         if "index" not in self._cache:
             from meshloc.retrieval import FeatureIndex
 
+            # IVF-PQ maps with a rerank re-rank against descriptors.npy (memory-mapped: only the
+            # candidates' rows are read); older maps have none in the manifest and search as built
+            rerank = int(self.manifest.get("index", {}).get("rerank") or 0)
             idx = FeatureIndex.load(self.root / INDEX)
             if idx.ntotal != self.n_views:
                 raise InputError(self.root / INDEX, f"index holds {idx.ntotal} vectors, the map {self.n_views} views")
+            if rerank and idx.kind == "ivfpq":
+                idx = FeatureIndex(idx.index, idx.kind, idx.params, vectors=self.descriptors, rerank=rerank)
             self._cache["index"] = idx
         return self._cache["index"]
 

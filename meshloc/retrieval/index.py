@@ -4,10 +4,19 @@ view positions.
 ``FeatureIndex`` kinds:
 
 - ``flat``: exact ``IndexFlatIP`` (brute force; exact, fine up to ~1e5 views).
-- ``ivfpq``: ``IVF{nlist},PQ{m}x{nbits}`` with inner-product metric, optionally with an OPQ rotation
-  in front and an exact re-ranking of ``refine * k`` candidates (``IndexRefineFlat``, keeps the
-  raw vectors: faster, not smaller). Trained on a seeded sample of the database.
+- ``ivfpq``: ``IVF{nlist}`` lists of PQ codes with inner-product metric, by default 4-bit
+  fast-scan codes (``PQ{m}x4fs``, SIMD-scanned: 5-6x faster to scan than 8-bit ``PQ{m}x8`` codes
+  of the same size), optionally with an OPQ rotation in front. Trained on a seeded sample of the
+  database. By default (``rerank``) the PQ search returns ``rerank * k`` candidates that are
+  re-ranked by exact inner products against the database rows themselves (``vectors``: a map's
+  memory-mapped ``descriptors.npy``), so the index file holds only the codes (32 bytes + 8-byte
+  id per 256-d vector). The older ``refine`` (``IndexRefineFlat``) does the same with its own
+  in-RAM copy of every vector inside the index; such indices, and 8-bit ones, still load.
 - ``auto``: flat below ``flat_threshold`` (50 000) vectors, IVF-PQ above.
+
+The IVF-PQ defaults (fast-scan, ``DEFAULT_NPROBE`` 128, ``DEFAULT_RERANK`` 8, nlist ~ sqrt(N))
+come from ``benchmarks/index.py`` (README "Index"): recall@10 against exact search 0.973 at
+1e6 256-d vectors, 1.8 ms per single query on one thread.
 """
 
 from __future__ import annotations
@@ -23,6 +32,11 @@ from meshloc.retrieval.base import RetrievalError
 
 KINDS = ("auto", "flat", "ivfpq")
 FLAT_THRESHOLD = 50_000
+# from benchmarks/index.py at 1e6 x 256-d: recall@10 0.973 at 1.8 ms per query, one thread; at
+# 1e6 recall is bound by the lists visited (rerank 4 to 32 give the same), 8 leaves a margin
+DEFAULT_NPROBE = 128
+DEFAULT_RERANK = 8
+DEFAULT_FASTSCAN = True
 
 
 def _faiss():
@@ -34,10 +48,19 @@ def _faiss():
 class FeatureIndex:
     """Top-k inner-product search over L2-normalised descriptors (row i of the database = id i)."""
 
-    def __init__(self, index: Any, kind: str, params: dict[str, Any] | None = None) -> None:
+    def __init__(self, index: Any, kind: str, params: dict[str, Any] | None = None, *,
+                 vectors: np.ndarray | None = None, rerank: int = 0) -> None:
+        """``vectors``: the (ntotal, dim) database rows (an ndarray or np.memmap; only the
+        candidates' rows are read), needed when ``rerank`` > 0."""
         self.index = index
         self.kind = kind
         self.params = dict(params or {})
+        self.params.pop("rerank", None)  # a search setting, reported by info() from the attribute
+        self.vectors: np.ndarray | None = None
+        self._rerank = 0
+        if vectors is not None:
+            self.vectors = _check_vectors(vectors, self.ntotal, self.dim)
+        self.rerank = rerank
 
     def __repr__(self) -> str:
         return f"FeatureIndex(kind={self.kind!r}, ntotal={self.ntotal}, dim={self.dim})"
@@ -45,17 +68,24 @@ class FeatureIndex:
     # ------------------------------------------------------------------ build
     @classmethod
     def build(cls, descriptors: np.ndarray, kind: str = "auto", *, nlist: int | None = None, m: int | None = None,
-              nbits: int = 8, opq: bool = False, opq_iters: int = 25, nprobe: int = 16, refine: int = 0,
-              train_size: int | None = None, flat_threshold: int = FLAT_THRESHOLD, seed: int = 0) -> "FeatureIndex":
+              nbits: int | None = None, fastscan: bool | None = None, opq: bool = False, opq_iters: int = 25,
+              nprobe: int = DEFAULT_NPROBE, rerank: int | None = None, refine: int = 0, train_size: int | None = None,
+              flat_threshold: int = FLAT_THRESHOLD, seed: int = 0) -> "FeatureIndex":
         """Index ``descriptors`` (N, D) float32 rows.
 
         IVF-PQ parameters: ``nlist`` inverted lists (default ~sqrt(N), at most N / 39), ``m``
         PQ sub-quantisers of ``nbits`` bits (must divide D; default: the largest divisor of D
         giving sub-vectors of >= 8 dims, i.e. 32 bytes per 256-d vector - FAISS trains 4-d
-        sub-quantisers ~10x slower), ``opq`` learned rotation (``opq_iters`` alternations;
-        training cost grows with it), ``nprobe`` lists visited per query, ``refine`` exact
-        re-ranking factor (0 = off), ``train_size`` training sample (default
-        max(64 nlist, 40 * 2^nbits) capped at N), ``seed`` for the sample and the k-means.
+        sub-quantisers ~10x slower; default ``nbits`` 8), ``fastscan``: 4-bit codes scanned with
+        SIMD lookups (``IVF-PQ...x4fs``; default m: 4-d sub-vectors, the same bytes per vector;
+        coarser scores, many times faster to scan; default ``DEFAULT_FASTSCAN`` unless ``nbits``
+        is given and not 4), ``opq`` learned rotation (``opq_iters`` alternations;
+        training cost grows with it), ``nprobe`` lists visited per query, ``rerank`` exact
+        re-ranking factor against ``descriptors`` themselves (kept by reference, not copied;
+        default ``DEFAULT_RERANK``, 0 = off; a loaded index gets the rows from
+        :meth:`load`), ``refine`` the older re-ranking against a copy stored in the index
+        (``IndexRefineFlat``; 0 = off, excludes ``rerank``), ``train_size`` training sample
+        (default max(64 nlist, 40 * 2^nbits) capped at N), ``seed`` for the sample and the k-means.
         """
         faiss = _faiss()
         x = _as_matrix(descriptors, "descriptors")
@@ -71,7 +101,13 @@ class FeatureIndex:
             index.add(x)
             return cls(index, "flat", {})
 
-        m = int(m or max(k for k in range(1, max(1, d // 8) + 1) if d % k == 0))
+        if fastscan is None:
+            fastscan = DEFAULT_FASTSCAN and nbits in (None, 4)
+        nbits = int(nbits or (4 if fastscan else 8))
+        if fastscan and nbits != 4:
+            raise RetrievalError(f"ivfpq: fastscan codes are 4 bits, got nbits={nbits}")
+        piece = 4 if fastscan else 8
+        m = int(m or max(k for k in range(1, max(1, d // piece) + 1) if d % k == 0))
         if d % m:
             raise RetrievalError(f"ivfpq: m={m} sub-quantisers must divide the dimension {d}")
         nlist = int(nlist or max(1, min(round(math.sqrt(n)), n // 39)))
@@ -81,7 +117,7 @@ class FeatureIndex:
                 f"ivfpq: {n} descriptors are too few to train nlist={nlist} / {2 ** nbits} PQ centroids; use kind='flat'"
             )
         # "np": no polysemous training (slow, and only useful for Hamming-filtered search)
-        key = (f"OPQ{m}," if opq else "") + f"IVF{nlist},PQ{m}x{nbits}np"
+        key = (f"OPQ{m}," if opq else "") + (f"IVF{nlist},PQ{m}x4fs" if fastscan else f"IVF{nlist},PQ{m}x{nbits}np")
         index = faiss.index_factory(d, key, faiss.METRIC_INNER_PRODUCT)
         if opq:
             rot = faiss.downcast_VectorTransform(index.chain.at(0))
@@ -92,12 +128,17 @@ class FeatureIndex:
         sample = x if ntrain >= n else x[np.sort(rng.choice(n, ntrain, replace=False))]
         faiss.extract_index_ivf(index).cp.seed = seed  # the coarse k-means
         index.train(np.ascontiguousarray(sample))
+        if rerank is None:
+            rerank = 0 if refine else DEFAULT_RERANK
+        if refine and rerank:
+            raise RetrievalError("ivfpq: give refine (a vector copy in the index) or rerank, not both")
         if refine:
             index = faiss.IndexRefineFlat(index)
             index.k_factor = float(refine)
         index.add(x)
-        out = cls(index, "ivfpq", {"nlist": nlist, "m": m, "nbits": nbits, "opq": bool(opq),
-                                   "refine": int(refine), "train_size": ntrain, "seed": seed})
+        out = cls(index, "ivfpq", {"nlist": nlist, "m": m, "nbits": nbits, "fastscan": bool(fastscan), "opq": bool(opq),
+                                   "refine": int(refine), "train_size": ntrain, "seed": seed},
+                  vectors=x if rerank else None, rerank=int(rerank))
         out.nprobe = nprobe
         return out
 
@@ -125,23 +166,63 @@ class FeatureIndex:
             raise RetrievalError(f"nprobe must be positive, got {value}")
         ivf.nprobe = min(int(value), ivf.nlist)
 
+    @property
+    def rerank(self) -> int | None:
+        """Exact re-ranking factor (ivfpq only; 0 = the PQ order as is)."""
+        return self._rerank if self.kind == "ivfpq" else None
+
+    @rerank.setter
+    def rerank(self, value: int) -> None:
+        value = int(value or 0)
+        if self.kind != "ivfpq" or value == 0:
+            self._rerank = 0
+            return
+        if value < 1:
+            raise RetrievalError(f"rerank must be >= 0, got {value}")
+        if self.params.get("refine"):
+            raise RetrievalError("this index re-ranks with its own vector copy (refine); rerank must be 0")
+        if self.vectors is None:
+            raise RetrievalError("rerank needs the database vectors (FeatureIndex.load(path, vectors=...))")
+        self._rerank = value
+
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(scores (M, k) float32 inner products, best first; ids (M, k) int64). Missing results
-        (k > ntotal, or too few candidates in the visited lists) are id -1, score -inf."""
+        (k > ntotal, or too few candidates in the visited lists) are id -1, score -inf.
+        With ``rerank`` the scores are exact and equal scores rank by id."""
         q = _as_matrix(queries, "queries", squeeze_ok=True)
         if q.shape[1] != self.dim:
             raise RetrievalError(f"queries have dimension {q.shape[1]}, the index holds {self.dim}-d descriptors")
         if int(k) < 1:
             raise RetrievalError(f"k must be positive, got {k}")
+        if self._rerank:
+            _, cand = self.index.search(q, min(self._rerank * int(k), self.ntotal))
+            return self._exact_top(q, cand, int(k))
         scores, ids = self.index.search(q, int(k))
         ids = ids.astype(np.int64, copy=False)
         scores = scores.astype(np.float32, copy=False)
         scores[ids < 0] = -np.inf
         return scores, ids
 
+    def _exact_top(self, q: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Top ``k`` of each query's candidate ids by exact inner product with ``self.vectors``."""
+        assert self.vectors is not None
+        scores = np.full((len(q), k), -np.inf, np.float32)
+        ids = np.full((len(q), k), -1, np.int64)
+        for i in range(len(q)):
+            # ascending ids: the memmap is read in file order, and the stable sort below puts
+            # equal scores in id order, whatever order the PQ search returned them in
+            c = np.sort(cand[i][cand[i] >= 0]).astype(np.int64, copy=False)
+            s = np.asarray(self.vectors[c], np.float32) @ q[i]
+            top = np.argsort(-s, kind="stable")[:k]
+            scores[i, :len(top)] = s[top]
+            ids[i, :len(top)] = c[top]
+        return scores, ids
+
     def info(self) -> dict[str, Any]:
-        """For the map manifest: kind, size, dim and the build parameters."""
-        return {"kind": self.kind, "ntotal": self.ntotal, "dim": self.dim, "nprobe": self.nprobe, **self.params}
+        """For the map manifest: kind, size, dim, the search settings and the build parameters.
+        ``rerank`` > 0: the map re-ranks against its descriptors.npy (not stored in the index)."""
+        return {"kind": self.kind, "ntotal": self.ntotal, "dim": self.dim, "nprobe": self.nprobe,
+                "rerank": self.rerank, **self.params}
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
@@ -150,7 +231,10 @@ class FeatureIndex:
             faiss.write_index(self.index, str(tmp))
 
     @classmethod
-    def load(cls, path: str | Path) -> "FeatureIndex":
+    def load(cls, path: str | Path, *, vectors: np.ndarray | None = None, rerank: int = 0) -> "FeatureIndex":
+        """Read an index file; ``vectors`` (the database rows, e.g. a map's memory-mapped
+        descriptors.npy) and ``rerank`` restore the exact re-ranking, which the file does not
+        hold (a map's manifest records ``rerank``)."""
         faiss = _faiss()
         path = Path(path)
         if not path.is_file():
@@ -169,11 +253,12 @@ class FeatureIndex:
             ivf = faiss.downcast_index(faiss.extract_index_ivf(base))
         except RuntimeError:
             raise RetrievalError(f"{path}: unsupported FAISS index type {type(index).__name__}") from None
-        if not isinstance(ivf, faiss.IndexIVFPQ):
+        if not isinstance(ivf, (faiss.IndexIVFPQ, faiss.IndexIVFPQFastScan)):
             raise RetrievalError(f"{path}: unsupported FAISS index type {type(ivf).__name__} (expected IVF-PQ)")
         params = {"nlist": int(ivf.nlist), "m": int(ivf.pq.M), "nbits": int(ivf.pq.nbits),
+                  "fastscan": isinstance(ivf, faiss.IndexIVFPQFastScan),
                   "opq": isinstance(base, faiss.IndexPreTransform), "refine": int(index.k_factor) if refine else 0}
-        return cls(index, "ivfpq", params)
+        return cls(index, "ivfpq", params, vectors=vectors, rerank=rerank)
 
 
 class SpatialIndex:
@@ -224,6 +309,15 @@ class SpatialIndex:
         ids = np.asarray(ids, np.int64).reshape(dist.shape)
         ids[ids >= len(self.xyz)] = -1
         return dist, ids
+
+
+def _check_vectors(v: np.ndarray, n: int, d: int) -> np.ndarray:
+    """The re-ranking rows as given (a memmap stays one: checking finiteness would read it all)."""
+    if not isinstance(v, np.ndarray):
+        v = np.asarray(v, np.float32)
+    if v.shape != (n, d) or not np.issubdtype(v.dtype, np.floating):
+        raise RetrievalError(f"re-ranking vectors must be ({n}, {d}) floats like the index, got {v.shape} {v.dtype}")
+    return v
 
 
 def _as_matrix(x: np.ndarray, what: str, squeeze_ok: bool = False) -> np.ndarray:
