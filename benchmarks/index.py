@@ -127,8 +127,8 @@ def run(n: int, d: int, n_queries: int, seed: int, tmp: Path) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| N | index | nlist / m / nprobe / rerank | build s | p50 ms/query | p90 ms | batch ms/query | recall@10 "
-           "| index bytes/vec |",
+    out = [("| N | index | nlist / m / nprobe / rerank | build s | p50 ms/query | p90 ms | batch ms/query | recall@10 "
+            "| index bytes/vec |"),
            "|---:|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         p = r["params"]
