@@ -19,7 +19,7 @@ from meshloc.evaluation.metrics import evaluate
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import QueryResult, write_results
 
-EXPECTED_KEYS = ["n_queries", "n_no_fix", "thresholds", "recall", "outliers", "median_t_m", "median_r_deg",
+EXPECTED_KEYS = ["n_queries", "n_no_fix", "thresholds", "recall", "wrong_fixes", "outliers", "median_t_m", "median_r_deg",
                  "rmse_t_m", "rmse_r_deg", "t_init_s_median", "t_refine_s_median"]
 
 
@@ -85,6 +85,9 @@ def test_hand_computed_case() -> None:
     json.dumps(j, allow_nan=False)
     assert j["thresholds"] == [[0.25, 2.0], [0.5, 2.0], [2.0, 5.0], [5.0, 10.0]]
     assert j["recall"] == [0.25, 0.375, 0.5, 0.625] and j["outliers"] == 0.375
+    # ok beyond (5 m, 10°): q3 only (0.1 m but 179°); q7 no_fix and q8 missing are not fixes
+    assert j["wrong_fixes"] == m.wrong_fixes == 1
+    assert _markdown_values(m.to_markdown())["wrong fixes (ok beyond 5 m, 10°)"] == "1"
     assert j["median_t_m"] == 0.825 and j["median_r_deg"] == 3.25
     assert j["rmse_t_m"] == round(math.sqrt(10.6825 / 5), 3) and j["rmse_r_deg"] == round(math.sqrt(4.95), 3)
     # times over the GT queries that have them (q9 excluded): init q1..q7, refine q1..q6

@@ -63,20 +63,21 @@ def run_localize(map_dir: Path, dataset: Path, out: Path, config, viz: bool, nam
 def preset_config(preset: str, options: dict):
     """The preset's LocalizerConfig with every option that was given (not None) applied.
 
-    ``options`` keys are LocalizerConfig fields, or ``refine.<field>`` for refinement settings.
+    ``options`` keys are LocalizerConfig fields, or ``refine.<field>`` / ``verify.<field>`` for the
+    nested refinement and verification settings.
     """
     from meshloc.localization.config import config_from_preset
 
     top: dict = {}
-    refine: dict = {}
     for k, v in options.items():
         if v is None:
             continue
-        if k.startswith("refine."):
-            refine[k.split(".", 1)[1]] = v
+        if k.startswith(("refine.", "verify.")):
+            group, name = k.split(".", 1)
+            top.setdefault(group, {})[name] = v
         else:
             top[k] = v
-    return config_from_preset(preset, **top, **({"refine": refine} if refine else {}))
+    return config_from_preset(preset, **top)
 
 
 PRESET_HELP = "Named settings to start from (meshloc.localization.config.PRESETS: city, drone); options override them."
@@ -119,6 +120,12 @@ def register(app: typer.Typer) -> None:
         weights: Optional[Path] = typer.Option(None, "--weights", help="Matcher weights (loftr, dedode, ...)."),
         gravity_tol: Optional[float] = typer.Option(None, "--gravity-tol",
                                                     help="Degrees (used when gravity is given). [preset: 5]"),
+        min_confidence: Optional[float] = typer.Option(None, "--min-confidence", min=0.0, max=1.0,
+                                                       help="Turn a fix whose calibrated confidence (P within "
+                                                            "2 m, 5°) is below this into a no_fix. [preset: off]"),
+        no_verify: bool = typer.Option(False, "--no-verify",
+                                       help="Skip the verification of accepted poses (and their confidence and "
+                                            "standard deviations): the inlier gate only."),
         viz: bool = typer.Option(False, "--viz", help="Write RESULTS/viz/<query>.png match images."),
         queries: Optional[str] = typer.Option(None, "--queries", help="Only these queries (comma separated)."),
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
@@ -144,7 +151,8 @@ def register(app: typer.Typer) -> None:
             "descriptor": descriptor, "weights": None if weights is None else str(weights), "threads": threads,
             "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
-            "refine.gravity_tol_deg": gravity_tol,
+            "refine.gravity_tol_deg": gravity_tol, "min_confidence": min_confidence,
+            "verify.enabled": False if no_verify else None,
         })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
                                 workers=workers, scheduler=scheduler, allow_outside_paths=allow_outside_paths,

@@ -11,7 +11,8 @@ Conventions (documented in the README):
   negation are the same pose and 181 degrees reads as 179.
 - A query is within ``(m, deg)`` when ``t_err <= m`` and ``r_err <= deg``.
 - Thresholds are sorted ascending; ``outliers`` = share beyond the *last* one; RMSEs are over
-  the queries within the last one.
+  the queries within the last one. ``wrong_fixes`` = how many ``ok`` answers lie beyond the
+  last one (a pose given with confidence, and wrong: what verification must keep at 0).
 - JSON cannot hold infinity: a median that is infinite (at least half the queries have no
   fix) is ``null``; an RMSE with no query within the last threshold, or a time median with no
   timed query, is ``null`` too. Every number is rounded once (:data:`DECIMALS`) and the
@@ -34,7 +35,7 @@ DEFAULT_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 2.0), 
 
 # The exact keys of Metrics.to_json(), in order.
 JSON_KEYS = (
-    "n_queries", "n_no_fix", "thresholds", "recall", "outliers", "median_t_m", "median_r_deg",
+    "n_queries", "n_no_fix", "thresholds", "recall", "wrong_fixes", "outliers", "median_t_m", "median_r_deg",
     "rmse_t_m", "rmse_r_deg", "t_init_s_median", "t_refine_s_median",
 )
 
@@ -114,6 +115,12 @@ class Metrics:
         return [float(self._within(m, d).mean()) for m, d in self.thresholds]
 
     @property
+    def wrong_fixes(self) -> int:
+        """``ok`` answers beyond the last threshold."""
+        within = self._within(*self.thresholds[-1])
+        return int(sum(e.status == "ok" and not w for e, w in zip(self.errors, within)))
+
+    @property
     def outliers(self) -> float:
         return 1.0 - float(self._within(*self.thresholds[-1]).mean())
 
@@ -147,6 +154,7 @@ class Metrics:
             "n_no_fix": self.n_no_fix,
             "thresholds": [[m, d] for m, d in self.thresholds],
             "recall": [_rnd(r, "fraction") for r in self.recall],
+            "wrong_fixes": self.wrong_fixes,
             "outliers": _rnd(self.outliers, "fraction"),
             "median_t_m": _rnd(self.median_t_m, "m"),
             "median_r_deg": _rnd(self.median_r_deg, "deg"),
@@ -159,12 +167,11 @@ class Metrics:
     def details(self) -> dict:
         """Everything else: breakdown of failures, time percentiles, per-stage and per-query."""
         status = [e.status for e in self.errors]
-        within_last = self._within(*self.thresholds[-1])
         return {
             "n_ok": status.count("ok"),
             "n_no_fix_reported": status.count("no_fix"),
             "n_missing": status.count("missing"),
-            "n_wrong": int(sum(s == "ok" and not w for s, w in zip(status, within_last))),
+            "n_wrong": self.wrong_fixes,
             "n_within": [int(self._within(m, d).sum()) for m, d in self.thresholds],
             "extra_results": list(self.extra_results),
             "t_init_s": _time_stats(self.t_init_s),
@@ -194,6 +201,7 @@ class Metrics:
             rows.append((f"recall ({_g(m)} m, {_g(d)}°)", pct(r)))
         m_last, d_last = j["thresholds"][-1]
         rows += [
+            (f"wrong fixes (ok beyond {_g(m_last)} m, {_g(d_last)}°)", str(j["wrong_fixes"])),
             (f"outliers (beyond {_g(m_last)} m, {_g(d_last)}°)", pct(j["outliers"])),
             ("median t error (m)", num(j["median_t_m"], DECIMALS["m"], "inf")),
             ("median R error (°)", num(j["median_r_deg"], DECIMALS["deg"], "inf")),

@@ -2,7 +2,8 @@
 
 Sections: the table (Table-2 shape, marks as in table.md), the funnel (which stage loses the
 queries: a table, a bar chart and one sentence per run), error CDFs (translation and
-rotation, one curve per run), a map of ground truth / prior / estimate positions over the
+rotation, one curve per run), the reliability of the fixes' confidence (bins of confidence
+against the share within (2 m, 5°), with the expected calibration error), a map of ground truth / prior / estimate positions over the
 roads and the sampled map views, and match images (query | render with the PnP inliers) of
 the best and worst queries of the headline run (the best non-oracle row).
 
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from meshloc.localization.confidence import TARGET as CONFIDENCE_TARGET
 from meshloc.util.files import write_text_atomic
 
 if TYPE_CHECKING:
@@ -33,6 +35,7 @@ if TYPE_CHECKING:
     from meshloc.evaluation.ablation.results import AblationResult, RunOutcome
 
 FUNNEL_D = (10, 25)
+
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
           "#17becf")
 N_MATCH_IMAGES = 2  # best and worst queries shown each
@@ -229,6 +232,70 @@ def map_figure(res: "AblationResult", o: "RunOutcome") -> tuple["Figure", str]:
     return fig, cap
 
 
+def reliability_points(o: "RunOutcome", target: tuple[float, float] = CONFIDENCE_TARGET) -> tuple[list, list]:
+    """(confidences, within ``target``) of a run's ok answers that carry a confidence."""
+    errs = {e.name: e for e in o.metrics.errors}
+    conf, ok = [], []
+    for r in o.results:
+        e = errs.get(r.name)
+        if r.status == "ok" and r.confidence is not None and e is not None:
+            conf.append(r.confidence)
+            ok.append(e.t_m <= target[0] and e.r_deg <= target[1])
+    return conf, ok
+
+
+def reliability_figure(conf: Sequence[float], ok: Sequence[bool], n_bins: int = 10) -> tuple["Figure", float]:
+    """Observed share within the target per confidence bin (bars, with counts) against the diagonal."""
+    from meshloc.localization.confidence import expected_calibration_error
+
+    ece, bins = expected_calibration_error(conf, ok, n_bins)
+    fig = _new_figure(5.5, 4.6)
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], ls="--", color="#888", lw=1, label="perfect calibration")
+    for b in bins:
+        ax.bar((b["lo"] + b["hi"]) / 2, b["accuracy"], width=(b["hi"] - b["lo"]) * 0.9, color="#4c72b0",
+               alpha=0.8, edgecolor="#1d3b6b")
+        ax.plot((b["lo"] + b["hi"]) / 2, b["confidence"], "o", color="#d62728", ms=4)
+        ax.text((b["lo"] + b["hi"]) / 2, min(b["accuracy"] + 0.02, 0.97), str(b["n"]), ha="center", fontsize=7)
+    ax.plot([], [], "o", color="#d62728", ms=4, label="mean confidence in the bin")
+    ax.bar([], [], color="#4c72b0", label="observed share within the target")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("confidence")
+    ax.set_ylabel(f"share within ({CONFIDENCE_TARGET[0]:g} m, {CONFIDENCE_TARGET[1]:g}°)")
+    ax.set_title(f"ECE {ece:.3f} over {len(conf)} fixes" if conf else "no fix with a confidence", fontsize=10)
+    ax.legend(loc="upper left", fontsize=7)
+    ax.grid(True, alpha=0.25)
+    fig.tight_layout()
+    return fig, ece
+
+
+def reliability_html(res: "AblationResult") -> str:
+    """The pooled reliability diagram of the non-oracle runs and each run's ECE."""
+    from meshloc.localization.confidence import expected_calibration_error
+
+    pooled_c, pooled_ok, rows = [], [], []
+    for o in res.runs:
+        c, ok = reliability_points(o)
+        if not o.spec.is_oracle:
+            pooled_c += c
+            pooled_ok += ok
+        ece = expected_calibration_error(c, ok)[0] if c else None
+        rows.append(f"<tr><td>{_e(_label(o))}</td><td class='num'>{len(c)}</td><td class='num'>"
+                    f"{'–' if not c else f'{sum(ok)}'}</td><td class='num'>"
+                    f"{'–' if ece is None else f'{ece:.3f}'}</td></tr>")
+    if not pooled_c:
+        return "<p>No fix carries a confidence (verification was off).</p>"
+    fig, _ = reliability_figure(pooled_c, pooled_ok)
+    m, d = CONFIDENCE_TARGET
+    return (f"<figure>{_img(figure_png(fig), 'image/png', 'reliability diagram')}<figcaption>Reliability of "
+            f"the confidence of every ok answer of the non-oracle runs: per bin of confidence, the share "
+            f"within ({m:g} m, {d:g}°) (bars; the count above) and the bin's mean confidence (dots). ECE: "
+            "the bin-size-weighted mean of |share - confidence|.</figcaption></figure>"
+            "<table><tr><th>Run</th><th>fixes with a confidence</th><th>within "
+            f"({m:g} m, {d:g}°)</th><th>ECE</th></tr>{''.join(rows)}</table>")
+
+
 # ---------------------------------------------------------------------------- HTML parts
 def table_html(res: "AblationResult") -> str:
     t = res.table
@@ -373,6 +440,7 @@ def build_report_html(res: "AblationResult") -> str:
         f"<figure>{_img(cdf_png, 'image/png', 'error CDFs')}<figcaption>Cumulative share of all queries "
         "(no_fix included: a curve ends at the share of ok queries) with a translation / rotation error up to x; "
         "dotted lines: the thresholds; dashed curves: oracle rows.</figcaption></figure>",
+        "<h2>Confidence</h2>", reliability_html(res),
         "<h2>Map</h2>",
         f"<figure>{_img(map_png, 'image/png', 'map')}<figcaption>Ground truth, GNSS prior (orange lines: prior "
         f"error) and the estimates of {_e(_label(head_run))} (blue lines: estimate error), over the sampled map "

@@ -22,6 +22,7 @@ from typing import Any, Mapping
 from meshloc.errors import MeshlocError
 from meshloc.localization.refine import RefineConfig
 from meshloc.localization.strategies import STRATEGIES
+from meshloc.localization.verify import VerifyConfig
 from meshloc.util.presets import build, merge, to_dict
 
 
@@ -59,6 +60,8 @@ class LocalizerConfig:
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)  # checks on the accepted pose (verify.py)
+    min_confidence: float | None = None  # an ok fix below this calibrated confidence becomes a no_fix
     backend: str | None = None  # None: the renderer the map was built with
     descriptor: str | None = None  # expected global descriptor; None: the map's
     weights: str | None = None  # matcher weights for matchers that need them
@@ -83,6 +86,10 @@ class LocalizerConfig:
             raise MeshlocError(f"lfr_min_matches must be >= 0, got {self.lfr_min_matches}")
         if not isinstance(self.refine, RefineConfig):
             raise MeshlocError(f"refine must be a RefineConfig, got {type(self.refine).__name__}")
+        if not isinstance(self.verify, VerifyConfig):
+            raise MeshlocError(f"verify must be a VerifyConfig, got {type(self.verify).__name__}")
+        if self.min_confidence is not None and not 0 <= self.min_confidence <= 1:
+            raise MeshlocError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
         object.__setattr__(self, "snn_radii", tuple(float(r) for r in self.snn_radii))
 
     @property

@@ -40,6 +40,7 @@ from meshloc.features import Features, Matcher
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.localization.config import LocalizerConfig
+from meshloc.localization.confidence import confidence, stored_models
 from meshloc.localization.query import (
     LocalizationError, QueryPackage, check_query_image, has_xy, read_query_image,
 )
@@ -48,6 +49,7 @@ from meshloc.localization.strategies import (
     NEEDS_GT, NEEDS_LFR, NEEDS_PRIOR, NEEDS_RETRIEVAL, LfrScore, best_lfr, lfr_scores, snn_candidates, snn_rerank,
     views_near,
 )
+from meshloc.localization.verify import LOW_CONFIDENCE, Evidence, confidence_features, gather_evidence, verdict
 from meshloc.localization.view_features import StoredViewFeatures, ViewFeatures, ViewFeatureSource
 from meshloc.util.torch_helpers import torch_threads
 
@@ -79,6 +81,7 @@ class Localization:
     camera: Camera
     init: Initialization | None = None
     refinement: Refinement | None = None
+    evidence: Evidence | None = None  # what verification measured about an accepted pose
     view_image: Any = None  # view id -> RGB of that map view (a round that matched stored features shows it)
 
 
@@ -117,6 +120,7 @@ class Localizer:
         self.views_xyz = views[["x", "y", "z"]].to_numpy(np.float64)
         self.views_yaw = views["yaw"].to_numpy(np.float64)
         self.frame = map_folder.frame
+        self.confidence_models = stored_models()
         self._owns_renderer = owns_renderer
 
     @classmethod
@@ -199,6 +203,7 @@ class Localizer:
         t_init = time.perf_counter() - t0
 
         ref: Refinement | None = None
+        ev: Evidence | None = None
         t_refine = None
         if init.reason is None:
             t0 = time.perf_counter()
@@ -207,11 +212,26 @@ class Localizer:
                 stored = self.view_features.stored(init.view_id)  # the first round from stored 2D-3D points
             ref = refine_pose(image, camera, init.pose, self.renderer, self.matcher, cfg.refine,
                               query_features=init.query_features, gravity=q.gravity, stored=stored)
-            t_refine = time.perf_counter() - t0
             for k, v in ref.times.items():
                 times[k] = times.get(k, 0.0) + v
-        result = self._result(q, init, ref, times, t_init, t_refine)
-        return Localization(result, image, camera, init, ref, self.view_image)
+            if ref.pose is not None and cfg.verify.enabled:
+                ev = self._verify(q, camera, init, ref, times)
+            t_refine = time.perf_counter() - t0
+        result = self._result(q, init, ref, times, t_init, t_refine, ev)
+        return Localization(result, image, camera, init, ref, ev, self.view_image)
+
+    def _verify(self, q: QueryPackage, camera: Camera, init: Initialization, ref: Refinement,
+                times: dict[str, float]) -> Evidence:
+        """Evidence about the accepted pose, its verdict and confidence (see verify.py)."""
+        cfg = self.config
+        prior_xy = np.asarray(q.prior.local_xyz[:2], np.float64) if has_xy(q.prior) else None
+        ev = gather_evidence(ref, camera, cfg.verify, scale=ref.threshold_px / cfg.refine.threshold_px,
+                             prior_xy=prior_xy, prior_acc_m=None if q.prior is None else q.prior.h_acc_m,
+                             renderer=self.renderer, matcher=self.matcher, max_rel_jump=cfg.refine.max_rel_jump,
+                             lfr=init.lfr, chosen_view=init.view_id, views_xyz=self.views_xyz)
+        for k, v in ev.times.items():
+            times[k] = times.get(k, 0.0) + v
+        return ev
 
     # ------------------------------------------------------------------ internals
     def view_image(self, view_id: int) -> np.ndarray:
@@ -311,7 +331,7 @@ class Localizer:
         return f
 
     def _result(self, q: QueryPackage, init: Initialization, ref: Refinement | None, times: dict[str, float],
-                t_init: float, t_refine: float | None) -> QueryResult:
+                t_init: float, t_refine: float | None, ev: Evidence | None = None) -> QueryResult:
         prior_dist = None
         if init.view_id is not None and has_xy(q.prior):
             prior_dist = float(np.linalg.norm(self.views_xyz[init.view_id, :2] - q.prior.local_xyz[:2]))
@@ -323,6 +343,20 @@ class Localizer:
         if ref is None or ref.pose is None:
             reason = init.reason if ref is None else ref.reason
             return QueryResult(q.name, "no_fix", reason=reason, **kw)
+        if ev is not None:
+            kw["funnel"].update(ev.funnel())
+            reason = verdict(ev, self.config.verify)
+            conf = confidence(confidence_features(ev), self.confidence_models)
+            if reason is None and conf is not None and self.config.min_confidence is not None \
+                    and conf < self.config.min_confidence:
+                reason = f"{LOW_CONFIDENCE}: {conf:.2f} < {self.config.min_confidence:g}"
+            if reason is not None:
+                return QueryResult(q.name, "no_fix", reason=reason, **kw)
+            kw["confidence"] = conf
+            if ev.covariance is not None:
+                sx, sy, sz = ev.covariance.std_center_m
+                kw.update(std_x_m=float(sx), std_y_m=float(sy), std_z_m=float(sz),
+                          std_rot_deg=ev.covariance.std_rot_deg)
         pose = ref.pose
         if self.frame.is_georeferenced:
             lat, lon, alt = self.frame.local_to_wgs84(pose.center)

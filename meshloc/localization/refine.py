@@ -130,6 +130,8 @@ class Refinement:
     best: Round | None  # the round that gave ``pose`` (or the most informative failure)
     threshold_px: float  # the PnP threshold used, query pixels
     times: dict[str, float] = field(default_factory=dict)  # [extract,] render, match, lift, pnp (summed)
+    query_features: Features | None = None  # what the rounds matched (verification matches them again)
+    render_camera: Camera | None = None  # the camera the rounds rendered with
 
     @property
     def n_matches(self) -> int:
@@ -308,4 +310,5 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
 
     best = max(rounds, key=_round_key)  # max keeps the earliest of equals
     est = best.pnp.pose if best.reason is None and best.pnp is not None else None
-    return Refinement(est, best.reason, rounds, best, best.threshold_px or threshold, times)
+    return Refinement(est, best.reason, rounds, best, best.threshold_px or threshold, times,
+                      query_features=query_features, render_camera=rcam)

@@ -39,6 +39,7 @@ class Column:
 def table_columns(thresholds: Sequence[Sequence[float]]) -> list[Column]:
     cols = [Column(f"recall_{m:g}m_{d:g}deg", f"({m:g} m, {d:g}°)", True, 1, 100.0) for m, d in thresholds]
     return cols + [
+        Column("wrong_fixes", "Wrong", False, 0, none="–"),  # next to recall: ok answers beyond the last threshold
         Column("outliers", "Outliers", False, 1, 100.0),
         Column("median_t_m", "ME t (m)", False, 2, none="inf"),
         Column("median_r_deg", "ME R (°)", False, 2, none="inf"),
@@ -59,7 +60,7 @@ def row_values(metrics_json: Mapping[str, Any], columns: Sequence[Column]) -> di
     for i, c in enumerate(columns[:n_rec]):
         out[c.key] = rec[i]
     for c in columns[n_rec:]:
-        v = metrics_json[c.key]
+        v = metrics_json.get(c.key)  # metrics written before a column existed leave it undefined
         out[c.key] = math.inf if v is None and c.key.startswith("median_") else v
     return out
 
@@ -138,7 +139,8 @@ class AblationTable:
 
     def caption(self) -> str:
         m, d = self.thresholds[-1]
-        return (f"Recall (%) at (m, °) thresholds; outliers (%): beyond ({m:g} m, {d:g}°), no_fix included; "
+        return (f"Recall (%) at (m, °) thresholds; wrong: ok answers beyond ({m:g} m, {d:g}°) (count); "
+                f"outliers (%): beyond ({m:g} m, {d:g}°), no_fix included; "
                 "ME: median error over all queries (a no_fix counts as infinite); RMSE: over the queries within "
                 f"({m:g} m, {d:g}°); t_in / t_ref: median seconds of initialization / refinement. "
                 "Underlined: best of its initialization; bold: best overall (oracle rows excluded: "

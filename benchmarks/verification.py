@@ -1,0 +1,284 @@
+"""Verification of accepted poses: record the evidence, choose thresholds, report before / after.
+
+    python benchmarks/verification.py run --seeds 3,4         # generated cities: city, map, the grid
+    python benchmarks/verification.py toufeng                 # the real drone photo (skips without the data)
+    python benchmarks/verification.py choose --dev 3,4        # thresholds from the development seeds
+    python benchmarks/verification.py report --seeds 0,1,2 [--toufeng]   # before / after on other seeds
+
+``run`` builds, per seed, the demo's city (``scripts/demo.py`` sizes: 2x2 blocks, 20 queries, map
+every 6 m, 256x192 views) and runs the grid (gfr, gfr-lfr, snn-lfr, gfr-snnr-lfr x xfeat-lighterglue,
+xfeat, sift; the demo's localizer settings, 2 rounds) with every verification check *off* but
+the evidence recorded (``funnel_verify_*`` columns of each results.csv): what the inlier gate
+alone answers ("before"). A verification decision is a function of that recorded evidence, so
+``choose`` and ``report`` apply any thresholds offline, exactly as the localizer would
+(:func:`meshloc.localization.verify.verdict` on :func:`~meshloc.localization.verify.evidence_from_funnel`).
+
+``choose`` searches the thresholds on the development seeds only: zero wrong fixes (ok beyond
+(5 m, 10°)) at the highest recall. ``report`` writes benchmarks/results/verification.json:
+per seed, strategy x matcher, recall at (5 m, 10°) and wrong fixes before and after the
+preset's verification (``meshloc.localization.config.PRESETS["city"]``).
+
+Work folders: out/bench_verify/seed<S>/ and out/bench_verify/toufeng/ (reused when present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from meshloc.util.files import write_json_atomic  # noqa: E402
+
+WORK = ROOT / "out" / "bench_verify"
+RESULTS = ROOT / "benchmarks" / "results"
+STRATEGIES = ("gfr", "gfr-lfr", "snn-lfr", "gfr-snnr-lfr")
+MATCHERS = ("xfeat-lighterglue", "xfeat", "sift")
+TOUFENG = ROOT.parent / "shared" / "data" / "odm-toufeng"
+LAST = (5.0, 10.0)
+# every check off, the evidence (re-render included) recorded
+RECORD = {"prior_sigmas": None, "rerender": True, "rerender_min_ratio": None, "min_coverage": None,
+          "min_inlier_ratio": None, "lfr_max_second_ratio": None, "max_round_shift_m": None}
+
+
+def seed_dirs(seed: str) -> tuple[Path, Path, Path]:
+    w = WORK / ("toufeng" if seed == "toufeng" else f"seed{seed}")
+    return w / "city", w / "map", w / "ablation"
+
+
+def record_base(preset: str, **over):
+    from meshloc.localization.config import config_from_preset
+
+    return config_from_preset(preset, **over, verify=RECORD, min_confidence=None)
+
+
+def run_seeds(args) -> None:
+    import torch
+
+    import demo
+    from meshloc.evaluation.ablation import AblationSpec, run_ablation
+    from meshloc.mapping import MapConfig, build_map
+    from meshloc.synth import CityParams, generate_city_dataset
+
+    torch.set_num_threads(1)  # see scripts/demo.py
+    for seed in args.seeds:
+        city, map_dir, abl = seed_dirs(seed)
+        t0 = time.perf_counter()
+        load0 = os.getloadavg()[0]
+        params = CityParams(seed=int(seed), size=demo.CITY["size"], n_queries=demo.CITY["n_queries"])
+        generate_city_dataset(city, params, log=print)
+        m = build_map(city, map_dir, MapConfig(**demo.MAP), resume=True, progress=False, log=print)
+        base = record_base("city", **demo.LOCALIZER)
+        spec = AblationSpec(strategies=STRATEGIES, matchers=MATCHERS, base=base, match_images=False)
+        res = run_ablation(m, city, abl, spec, progress=True, report=False, log=print)
+        print(res.table.to_markdown())
+        print(f"seed {seed}: {time.perf_counter() - t0:.0f} s, load {load0:.1f} -> {os.getloadavg()[0]:.1f}")
+
+
+def toufeng_run(args) -> None:
+    import torch
+
+    from meshloc.datasets import Dataset
+    from meshloc.evaluation.ablation import AblationSpec, run_ablation
+    from meshloc.mapping import MapConfig, build_map
+    from localize import toufeng_roads
+
+    if not (TOUFENG / "dataset.json").is_file():
+        print(f"skipped: {TOUFENG} not found")
+        return
+    torch.set_num_threads(1)
+    _, map_dir, abl = seed_dirs("toufeng")
+    ds = Dataset.load(TOUFENG)
+    prior = ds.priors[ds.queries[0].name]
+    map_dir.parent.mkdir(parents=True, exist_ok=True)
+    roads = toufeng_roads(map_dir.parent / "grid.osm", ds.frame, prior.local_xyz[:2])
+    # benchmarks/localize.py's map (10 m grid around the prior, 80 m up, pitch -60 deg) at the
+    # quarter-resolution camera of scripts/odm_toufeng.sh, to keep the build short
+    cfg = MapConfig(sampler="road", roads=str(roads), spacing=10.0, yaws=8, height=80.0, pitch=-60.0,
+                    camera="PINHOLE 342 228 216.2514065 216.2514065 171.0 114.0", descriptor="vlad-xfeat",
+                    descriptor_options={"n_clusters": 32, "pca_dim": 128, "input_size": [336, 224]}, fit_views=96)
+    m = build_map(TOUFENG, map_dir, cfg, resume=True, progress=False, log=print)
+    for it in (1, 2):
+        spec = AblationSpec(strategies=STRATEGIES, matchers=MATCHERS, base=record_base("city", threads=1,
+                            refine={"iterations": it}), match_images=False)
+        res = run_ablation(m, TOUFENG, abl.parent / f"ablation_it{it}", spec, progress=True, report=False, log=print)
+        print(res.table.to_markdown())
+
+
+# ---------------------------------------------------------------------------------- offline
+def load_rows(seed: str) -> list[dict]:
+    """Every run's results of one seed (or toufeng) with their errors against the ground truth."""
+    from meshloc.datasets import Dataset
+    from meshloc.datasets.results import read_results
+
+    city, _, abl = seed_dirs(seed)
+    ds = Dataset.load(TOUFENG if seed == "toufeng" else city, require_images=False)
+    folders = sorted((abl.parent).glob("ablation*/runs/*")) if seed == "toufeng" else sorted((abl / "runs").glob("*"))
+    rows = []
+    for f in folders:
+        strategy, matcher = f.name.split("__")
+        it = 2 if "-it2" in strategy else 1
+        strategy = strategy.replace("-it2", "")
+        for r in read_results(f):
+            gt = ds.gt.get(r.name)
+            if gt is None:
+                continue
+            err = r.pose.error(gt) if r.pose is not None else (float("inf"), float("inf"))
+            rows.append({"seed": seed, "strategy": strategy, "matcher": matcher, "it": it, "result": r,
+                         "t_m": err[0], "r_deg": err[1]})
+    return rows
+
+
+def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[bool, str | None, float | None]:
+    """(ok after verification, reason, confidence) of one recorded row."""
+    from meshloc.localization.confidence import confidence
+    from meshloc.localization.verify import confidence_features, evidence_from_funnel, verdict
+
+    r = row["result"]
+    if r.status != "ok":
+        return False, r.reason, None
+    ev = evidence_from_funnel(r.n_inliers, r.funnel)
+    if ev is None:
+        return True, None, None
+    if not verify_cfg.rerender:
+        ev.rr_agree = ev.rr_matches = None
+    why = verdict(ev, verify_cfg)
+    conf = confidence(confidence_features(ev), models)
+    if why is None and min_confidence is not None and conf is not None and conf < min_confidence:
+        why = f"low confidence: {conf:.2f} < {min_confidence:g}"
+    return why is None, why, conf
+
+
+def within(row: dict, th=LAST) -> bool:
+    return row["t_m"] <= th[0] and row["r_deg"] <= th[1]
+
+
+def summarize(rows: list[dict], verify_cfg, min_confidence=None) -> dict:
+    """Per (strategy, matcher, it): n, recall and wrong fixes before / after, rejected reasons."""
+    out: dict = {}
+    for row in rows:
+        key = f"{row['strategy']} | {row['matcher']} | it{row['it']}"
+        s = out.setdefault(key, {"n": 0, "ok_before": 0, "within_before": 0, "wrong_before": 0, "ok_after": 0,
+                                 "within_after": 0, "wrong_after": 0, "rejected": {}})
+        s["n"] += 1
+        before = row["result"].status == "ok"
+        after, why, _ = decide(row, verify_cfg, min_confidence)
+        w = within(row)
+        s["ok_before"] += before
+        s["within_before"] += before and w
+        s["wrong_before"] += before and not w
+        s["ok_after"] += after
+        s["within_after"] += after and w
+        s["wrong_after"] += after and not w
+        if before and not after:
+            k = why.split(":")[1].strip() if why.startswith("verification failed") else why.split(":")[0]
+            tag = "right" if w else "wrong"
+            s["rejected"][f"{k} ({tag})"] = s["rejected"].get(f"{k} ({tag})", 0) + 1
+    return out
+
+
+def grid_candidates():
+    """The thresholds searched (each check alone and in the combinations that can pay)."""
+    from meshloc.localization.verify import VerifyConfig
+
+    priors = [(None, 0.0)] + [(k, m) for k in (3.0, 5.0) for m in (10.0, 15.0, 20.0, 30.0)]
+    for (ps, pm), rr, cov, ir, lfr in itertools.product(priors, (None, 0.3, 0.5, 0.7, 0.8, 0.9),
+                                                        (None, 0.1, 0.15, 0.2, 0.25, 0.3),
+                                                        (None, 0.5, 0.6, 0.7),
+                                                        (None, 0.8, 1.0)):
+        yield VerifyConfig(prior_sigmas=ps, prior_min_m=pm, rerender=True, rerender_min_ratio=rr, min_coverage=cov,
+                           min_inlier_ratio=ir, lfr_max_second_ratio=lfr)
+
+
+def choose(args) -> None:
+    """Zero wrong fixes on the development seeds at the highest recall; ties: fewer checks."""
+    rows = [r for s in args.dev for r in load_rows(s)]
+    oks = [r for r in rows if r["result"].status == "ok"]
+    n_wrong0 = sum(not within(r) for r in oks)
+    print(f"development seeds {args.dev}: {len(rows)} run-queries, {len(oks)} ok, {n_wrong0} wrong before")
+    from meshloc.localization.verify import evidence_from_funnel, verdict
+
+    evs = [(evidence_from_funnel(r["result"].n_inliers, r["result"].funnel), within(r)) for r in oks]
+    scored = []
+    for cfg in grid_candidates():
+        kept = [w for ev, w in evs if ev is None or verdict(ev, cfg) is None]
+        wrong = sum(not w for w in kept)
+        right = len(kept) - wrong
+        n_checks = sum(v is not None for v in (cfg.prior_sigmas, cfg.rerender_min_ratio, cfg.min_coverage,
+                                               cfg.min_inlier_ratio, cfg.lfr_max_second_ratio))
+        scored.append((wrong, -right, n_checks, cfg))
+    scored.sort(key=lambda t: t[:3])
+    right0 = len(oks) - n_wrong0
+    doc = {"dev": args.dev, "n_run_queries": len(rows), "ok_before": len(oks), "wrong_before": n_wrong0,
+           "right_before": right0, "best": []}
+    for wrong, neg_right, n_checks, cfg in scored[:15]:
+        d = {k: v for k, v in dataclasses.asdict(cfg).items() if k in RECORD or k == "prior_min_m"}
+        print(f"wrong {wrong} right {-neg_right}/{right0} checks {n_checks}: {d}")
+        doc["best"].append({"wrong": wrong, "right": -neg_right, "checks": n_checks, "verify": d})
+    # each check alone, at the strictest value that still keeps 95 % of the right fixes
+    singles = {}
+    for name, values in (("rerender_min_ratio", (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
+                         ("min_inlier_ratio", (0.5, 0.6, 0.7)), ("lfr_max_second_ratio", (0.8, 1.0)),
+                         ("prior_sigmas", (3.0, 5.0)), ("max_round_shift_m", (0.5, 1.0, 2.0))):
+        from meshloc.localization.verify import VerifyConfig
+
+        for v in values:
+            cfg = VerifyConfig(**{name: v}, prior_min_m=10.0 if name == "prior_sigmas" else 0.0)
+            kept = [r for r in oks if decide(r, cfg)[0]]
+            wrong = sum(not within(r) for r in kept)
+            singles[f"{name}={v:g}"] = {"wrong": wrong, "right": len(kept) - wrong}
+            print(f"  alone {name}={v:g}: wrong {wrong} right {len(kept) - wrong}/{right0}")
+    doc["singles"] = singles
+    write_json_atomic(WORK / "choose.json", doc)
+    print(f"wrote {WORK / 'choose.json'}")
+
+
+def report(args) -> None:
+    from meshloc.localization.config import PRESETS, LocalizerConfig
+
+    cfg = LocalizerConfig.from_dict(PRESETS["city"])
+    seeds = list(args.seeds) + (["toufeng"] if args.toufeng else [])
+    doc = {"command": "python benchmarks/verification.py report --seeds " + ",".join(args.seeds)
+                      + (" --toufeng" if args.toufeng else ""),
+           "verify": dataclasses.asdict(cfg.verify), "min_confidence": cfg.min_confidence,
+           "load_avg": list(os.getloadavg()), "threshold": list(LAST), "seeds": {}}
+    for s in seeds:
+        rows = load_rows(s)
+        summ = summarize(rows, cfg.verify, cfg.min_confidence)
+        doc["seeds"][s] = summ
+        print(f"\n{s}: strategy | matcher | rounds -> recall (5 m, 10°) before / after, wrong before / after")
+        for k, v in summ.items():
+            print(f"  {k:45s} {v['within_before']:2d}/{v['n']} -> {v['within_after']:2d}/{v['n']}   "
+                  f"wrong {v['wrong_before']} -> {v['wrong_after']}   {v['rejected'] or ''}")
+    path = RESULTS / "verification.json"
+    write_json_atomic(path, doc)
+    print(f"wrote {path}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run")
+    p.add_argument("--seeds", default="3,4")
+    sub.add_parser("toufeng")
+    p = sub.add_parser("choose")
+    p.add_argument("--dev", default="3,4")
+    p = sub.add_parser("report")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--toufeng", action="store_true")
+    args = ap.parse_args()
+    for k in ("seeds", "dev"):
+        if hasattr(args, k):
+            setattr(args, k, [s for s in getattr(args, k).split(",") if s])
+    {"run": run_seeds, "toufeng": toufeng_run, "choose": choose, "report": report}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
