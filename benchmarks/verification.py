@@ -18,7 +18,8 @@ alone answers ("before"). A verification decision is a function of that recorded
 per seed, strategy x matcher, recall at (5 m, 10°) and wrong fixes before and after the
 preset's verification (``meshloc.localization.config.PRESETS["city"]``).
 
-Work folders: out/bench_verify/seed<S>/ and out/bench_verify/toufeng/ (reused when present).
+Work folders: out/bench_verify/seed<S>/ and out/bench_verify/toufeng/ (reused when present); seed 0
+is the demo's city and map (out/bench_demo/, as benchmarks/demo.py builds them).
 """
 
 from __future__ import annotations
@@ -49,7 +50,10 @@ RECORD = {"prior_sigmas": None, "rerender": True, "rerender_min_ratio": None, "m
 
 
 def seed_dirs(seed: str) -> tuple[Path, Path, Path]:
+    """(city, map, ablation) folders; seed 0's city and map are the demo's (benchmarks/demo.py reuses them)."""
     w = WORK / ("toufeng" if seed == "toufeng" else f"seed{seed}")
+    if seed == "0":
+        return ROOT / "out" / "bench_demo" / "city", ROOT / "out" / "bench_demo" / "map", w / "ablation"
     return w / "city", w / "map", w / "ablation"
 
 

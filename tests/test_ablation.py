@@ -230,7 +230,7 @@ def test_grid_shape_and_files(grid):
     assert [(r["init"], r["matcher"]) for r in j["rows"]] == [
         ("gfr", "sift"), ("gfr", "orb"), ("gfr-snnr-lfr", "sift"), ("gfr-snnr-lfr", "orb")]
     keys = [c["key"] for c in j["columns"]]
-    assert keys == ["recall_0.5m_2deg", "recall_2m_5deg", "recall_5m_10deg", "outliers", "median_t_m",
+    assert keys == ["recall_0.5m_2deg", "recall_2m_5deg", "recall_5m_10deg", "wrong_fixes", "outliers", "median_t_m",
                     "median_r_deg", "rmse_t_m", "rmse_r_deg", "t_init_s_median", "t_refine_s_median"]
     rows = list(csv.DictReader(io.StringIO((out / "table.csv").read_text())))
     assert len(rows) == 4 and list(rows[0])[:5] == ["init", "matcher", "run", "n_queries", "n_no_fix"]
@@ -263,7 +263,7 @@ def test_table_json_equals_evaluate_on_each_folder(grid):
         assert json.loads((out / r["run"] / "metrics.json").read_text()) == m
         # CSV: the same numbers (a null median is infinite, a null RMSE empty)
         assert [float(c[k]) for k in ("recall_0.5m_2deg", "recall_2m_5deg", "recall_5m_10deg")] == m["recall"]
-        assert float(c["outliers"]) == m["outliers"]
+        assert float(c["outliers"]) == m["outliers"] and float(c["wrong_fixes"]) == m["wrong_fixes"]
         for k in ("median_t_m", "median_r_deg"):
             assert c[k] == ("inf" if m[k] is None else repr(m[k]))
         for k in ("rmse_t_m", "rmse_r_deg", "t_init_s_median", "t_refine_s_median"):
@@ -379,9 +379,9 @@ def test_select_queries():
     assert select_queries(names, 10) == names == select_queries(names, None) == select_queries(names, 99)
 
 
-def _metrics(recall, outliers, me_t, me_r, rmse_t, rmse_r, t_in, t_ref):
+def _metrics(recall, outliers, me_t, me_r, rmse_t, rmse_r, t_in, t_ref, wrong=0):
     return {"n_queries": 10, "n_no_fix": 1, "thresholds": [[0.5, 2.0], [2.0, 5.0], [5.0, 10.0]], "recall": recall,
-            "outliers": outliers, "median_t_m": me_t, "median_r_deg": me_r, "rmse_t_m": rmse_t, "rmse_r_deg": rmse_r,
+            "wrong_fixes": wrong, "outliers": outliers, "median_t_m": me_t, "median_r_deg": me_r, "rmse_t_m": rmse_t, "rmse_r_deg": rmse_r,
             "t_init_s_median": t_in, "t_refine_s_median": t_ref}
 
 
@@ -422,7 +422,7 @@ def test_mark_best_on_hand_made_numbers():
     md = t.to_markdown().splitlines()
     assert md[3].split(" | ")[2:5] == ["**<u>60.0</u>**", "70.0", "80.0"]  # A orb
     assert md[4].split(" | ")[2:4] == ["**<u>60.0</u>**", "**<u>90.0</u>**"]  # B sift
-    assert " inf " in md[2] and md[2].split(" | ")[8] == "n/a"  # a null median is infinite, a null RMSE n/a
+    assert " inf " in md[2] and md[2].split(" | ")[9] == "n/a"  # a null median is infinite, a null RMSE n/a
     rows = list(csv.DictReader(io.StringIO(t.to_csv())))
     assert rows[1]["best_in_init"] == f"{r05};median_t_m;median_r_deg" and rows[1]["best_overall"] == f"{r05};median_t_m;t_init_s_median"
     assert rows[0]["median_t_m"] == "inf" and rows[0]["rmse_t_m"] == ""
@@ -449,7 +449,26 @@ def test_row_values_and_columns():
     v = row_values(_metrics([0.25, 0.75], 0.25, None, 1.5, None, None, 0.1, 0.2) | {"thresholds": [[0.5, 2], [5, 10]]},
                    cols)
     assert v["recall_0.5m_2deg"] == 0.25 and math.isinf(v["median_t_m"]) and v["rmse_t_m"] is None
-    assert cols[0].format(0.25) == "25.0" and cols[3].format(math.inf) == "inf" and cols[5].format(None) == "n/a"
+    assert cols[0].format(0.25) == "25.0" and cols[4].format(math.inf) == "inf" and cols[6].format(None) == "n/a"
+
+
+def test_wrong_fixes_column_sits_next_to_recall_and_counts():
+    """The wrong-fix count of each row (ok answers beyond the last threshold) in every format."""
+    ms = [_metrics([0.5, 0.7, 0.8], 0.2, 0.1, 1.0, 0.2, 1.0, 0.1, 0.5, wrong=2),
+          _metrics([0.5, 0.7, 0.7], 0.3, 0.1, 1.0, 0.2, 1.0, 0.1, 0.5, wrong=0)]
+    t = AblationTable(((0.5, 2.0), (2.0, 5.0), (5.0, 10.0)),
+                      tuple(TableRow("A", m, f"runs/A__{m}", False, met, {}, None) for m, met in zip(("x", "y"), ms)))
+    keys = [c.key for c in t.columns]
+    assert keys[2:5] == ["recall_5m_10deg", "wrong_fixes", "outliers"]
+    head, _, a, b = t.to_markdown().splitlines()[:4]
+    assert head.split(" | ")[5] == "Wrong"
+    assert a.split(" | ")[5] == "2" and b.split(" | ")[5] == "**<u>0</u>**"  # fewer is better
+    rows = list(csv.DictReader(io.StringIO(t.to_csv())))
+    assert [r["wrong_fixes"] for r in rows] == ["2.0", "0.0"]
+    assert "wrong: ok answers beyond (5 m, 10°)" in t.caption()
+    # metrics written before the column existed leave it undefined, not an error
+    old = {k: v for k, v in ms[0].items() if k != "wrong_fixes"}
+    assert row_values(old, t.columns)["wrong_fixes"] is None
 
 
 def test_funnel_sentence_of_a_run():

@@ -502,6 +502,103 @@ def test_match_image_draws_inliers_between_corresponding_pixels():
     assert alone.shape == (80 + TITLE_H, 100, 3)
 
 
+# ------------------------------------------------------------------------------ verification
+def test_verification_keeps_right_fixes_with_a_confidence_and_std(world, map_folder):
+    """The city preset's verification on easy queries: right fixes stay ok and carry their quality."""
+    _, _, data = world
+    cfg = config_from_preset("city", strategy="gfr-snnr-lfr", matcher="xfeat", **BASE)
+    n_ok = 0
+    with Localizer.from_map(map_folder, cfg) as loc:
+        for n in near_names(data)[:3]:
+            img, gt, prior = data[n]
+            r = loc.localize(img, Camera.from_colmap(CAMERA), prior=prior, name=n)
+            if r.status != "ok":
+                assert r.reason.startswith(("too few", "reprojection", "verification failed")), r.reason
+                continue
+            n_ok += 1
+            assert within(r.pose, gt, 0.5, 2.0)
+            assert 0.0 <= r.confidence <= 1.0
+            stds = (r.std_x_m, r.std_y_m, r.std_z_m)
+            assert all(v is not None and 0 < v < 0.5 for v in stds) and 0 < r.std_rot_deg < 2.0, (stds, r.std_rot_deg)
+            assert r.funnel["verify_coverage"] > 0 and "verify_rr_agree" in r.funnel
+            assert "verify" in r.times
+    assert n_ok >= 2
+
+
+def test_verification_rejects_a_fix_far_from_its_prior_and_works_without_one(world, map_folder):
+    """gfr does not use the prior to initialize, so a prior 80 m away is only seen by verification."""
+    _, _, data = world
+    verify = {"prior_sigmas": 3.0, "prior_min_m": 10.0}
+    cfg = config_from_preset("city", strategy="gfr", matcher="xfeat", verify=verify, **BASE)
+    name = next(n for n in near_names(data))
+    img, gt, prior = data[name]
+    cam = Camera.from_colmap(CAMERA)
+    with Localizer.from_map(map_folder, cfg) as loc:
+        right = loc.localize(img, cam, prior=prior, name=name)
+        moved = loc.localize(img, cam, prior=prior + np.array([80.0, 0.0, 0.0]), name=name)
+        none = loc.localize(img, cam, prior=None, name=name)
+    assert right.status == "ok" and within(right.pose, gt, 0.5, 2.0), right.reason
+    assert moved.status == "no_fix" and moved.pose is None
+    assert moved.reason.startswith("verification failed: prior: ") and "\n" not in moved.reason
+    assert moved.funnel["verify_prior_dist_m"] > 70
+    # the same query without a prior: the prior check has nothing to compare, the others pass
+    assert none.status == "ok" and within(none.pose, gt, 0.5, 2.0) and none.confidence is not None
+    assert "verify_prior_dist_m" not in none.funnel
+
+
+def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_folder):
+    """A right refinement whose pose is replaced by one 3 m aside: its inliers are as many as before,
+    but a render at that pose no longer agrees with the query."""
+    import dataclasses
+
+    from meshloc import features
+    from meshloc.localization.verify import VerifyConfig, gather_evidence, verdict
+
+    _, _, data = world
+    name = near_names(data)[0]
+    img, gt, _ = data[name]
+    cam = Camera.from_colmap(CAMERA)
+    m = features.create("xfeat", max_size=1000, max_keypoints=1024)
+    import renderers
+
+    cfg = VerifyConfig(rerender_min_ratio=0.5)
+    with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
+        ref = refine_pose(img, cam, gt, r, m, RefineConfig())
+        assert ref.pose is not None
+        side = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], gt.yaw_pitch_roll[0] + 10, 0).R,
+                                ref.pose.center + [3.0, 0.0, 0.0])
+        kw = dict(scale=1.0, prior_xy=None, prior_acc_m=None, renderer=r, matcher=m, max_rel_jump=0.05)
+        good = gather_evidence(ref, cam, cfg, **kw)
+        bad = gather_evidence(dataclasses.replace(ref, pose=side), cam, cfg, **kw)
+    assert good.n_inliers == bad.n_inliers  # what the inlier gate saw is the same
+    assert verdict(good, cfg) is None and good.rr_ratio > 0.8, good.rr_ratio
+    why = verdict(bad, cfg)
+    assert why is not None and why.startswith("verification failed: re-render: "), (why, bad.rr_ratio)
+
+
+def test_min_confidence_turns_low_confidence_fixes_into_no_fix(world, tmp_path):
+    from meshloc.cli import app
+
+    ds, map_dir, data = world
+    names = ",".join(near_names(data)[:2])
+    args = ["localize", "--map", str(map_dir), "--dataset", str(ds), "--strategy", "gfr-snnr-lfr",
+            "--matcher", "xfeat", "--quiet", "--threads", "1", "--queries", names]
+    free = runner.invoke(app, args + ["--out", str(tmp_path / "free")])
+    gated = runner.invoke(app, args + ["--out", str(tmp_path / "gated"), "--min-confidence", "1"])
+    assert free.exit_code == 0 and gated.exit_code == 0, (free.output, gated.output)
+    ok = [r for r in read_results(tmp_path / "free") if r.status == "ok"]
+    assert ok and all(0 <= r.confidence <= 1 for r in ok)
+    by = {r.name: r for r in read_results(tmp_path / "gated")}
+    for r in ok:  # nothing is certain: every fix falls below 1
+        g = by[r.name]
+        assert g.status == "no_fix" and g.reason == f"low confidence: {r.confidence:.2f} < 1", g.reason
+    # the columns are written and read back
+    header = (tmp_path / "free" / "results.csv").read_text().splitlines()[0].split(",")
+    assert {"confidence", "std_x_m", "std_y_m", "std_z_m", "std_rot_deg"} <= set(header)
+    with pytest.raises(MeshlocError, match="min_confidence"):
+        LocalizerConfig(min_confidence=1.5)
+
+
 # ------------------------------------------------------------------------------ nothing lost
 def _comparable(out: Path) -> tuple[str, list[dict]]:
     """poses.txt, and results.csv rows without the timing columns (they differ run to run)."""

@@ -13,7 +13,8 @@ import pytest
 
 from meshloc.errors import MeshlocError
 from meshloc.geometry.camera import Camera
-from meshloc.geometry.pnp import _rodrigues, pose_covariance, solve_pnp
+from meshloc.geometry.covariance import pose_covariance, rotation_exp
+from meshloc.geometry.pnp import solve_pnp
 from meshloc.geometry.pose import Pose
 from meshloc.localization.confidence import (
     ConfidenceModel, confidence, expected_calibration_error, fit_logistic, model_for, stored_models,
@@ -65,7 +66,7 @@ def test_pose_covariance_agrees_with_monte_carlo():
     assert pose_covariance(truth, clean, X, Camera.equirectangular(512)) is None
     # the rotation parametrisation is the one documented: R = exp([w]x) R0
     w = np.array([0.01, -0.02, 0.005])
-    assert _rotation_vector(_rodrigues(w)) == pytest.approx(w, abs=1e-12)
+    assert _rotation_vector(rotation_exp(w)) == pytest.approx(w, abs=1e-12)
 
 
 def _ev(**kw) -> Evidence:

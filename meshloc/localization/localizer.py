@@ -12,13 +12,17 @@ all from a map folder; an ablation passes caching wrappers of the same parts.
 Pipeline per query (stage names are the keys of ``QueryResult.times``)::
 
     read -> [describe -> retrieve] -> [prior_filter] -> [extract -> lfr]   (t_init_s)
-         -> render -> match -> lift -> pnp  (x iterations)                (t_refine_s)
+         -> render -> match -> lift -> pnp  (x iterations) -> verify      (t_refine_s)
 
 The initialization picks one map view (:mod:`meshloc.localization.strategies`); the
 refinement (:mod:`meshloc.localization.refine`) renders at that view's pose with the query's
 intrinsics and solves the query pose from real<->rendered matches. The retrieved view's pose
 is reported as ``init_pose`` only, never as the estimate: a query that cannot be refined is
-a ``no_fix`` with its reason.
+a ``no_fix`` with its reason. A pose the refinement accepted is then verified with evidence
+the PnP did not optimise (:mod:`meshloc.localization.verify`: prior, re-render, coverage, ...;
+``verification failed: <check>`` when it fails) and given a calibrated ``confidence``
+(:mod:`meshloc.localization.confidence`; below ``min_confidence``: ``low confidence``) and the
+standard deviations of its PnP covariance.
 
 Single queries raise :class:`~meshloc.errors.MeshlocError` on bad input (missing image,
 intrinsics that do not fit the image, a prior-based strategy without a prior).

@@ -39,7 +39,8 @@ from meshloc.errors import MeshlocError
 from meshloc.features import Features, Matcher
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.lifting import lift_keypoints
-from meshloc.geometry.pnp import PoseCovariance, pose_covariance, reprojection_errors
+from meshloc.geometry.covariance import PoseCovariance, pose_covariance
+from meshloc.geometry.pnp import reprojection_errors
 from meshloc.geometry.pose import Pose
 
 VERIFICATION_FAILED = "verification failed"
