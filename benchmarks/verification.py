@@ -201,6 +201,30 @@ def grid_candidates():
                            min_inlier_ratio=ir, lfr_max_second_ratio=lfr)
 
 
+FEATURES = {  # name -> (evidence -> value), for the distributions of right and wrong fixes
+    "n_inliers": lambda e: e.n_inliers, "inlier_ratio": lambda e: e.inlier_ratio, "coverage": lambda e: e.coverage,
+    "reproj_px": lambda e: e.reproj_px, "prior_dist_m": lambda e: e.prior_dist_m, "prior_z": lambda e: e.prior_z,
+    "rr_ratio": lambda e: e.rr_ratio, "rr_agree_share": lambda e: None if not e.rr_matches else e.rr_agree / e.rr_matches,
+    "lfr_second_ratio": lambda e: e.lfr_second_ratio, "round_shift_m": lambda e: e.round_shift_m,
+}
+
+
+def feature_table(oks: list[dict], evs: list) -> dict:
+    """Per feature: every wrong fix's value (with its run) and the right fixes' percentiles."""
+    import numpy as np
+
+    out = {}
+    for name, fn in FEATURES.items():
+        right = [fn(ev) for (ev, w) in evs if w and ev is not None and fn(ev) is not None]
+        wrong = [(round(float(fn(ev)), 3), f"{r['strategy']}/{r['matcher']}/{r['result'].name}")
+                 for r, (ev, w) in zip(oks, evs) if not w and ev is not None and fn(ev) is not None]
+        pct = {f"p{q}": float(np.percentile(right, q)) for q in (1, 5, 10, 50, 90, 95, 99)} if right else {}
+        out[name] = {"right": pct, "n_right": len(right), "wrong": sorted(wrong)}
+        print(f"{name:>16}: right " + " ".join(f"{k} {v:.3g}" for k, v in pct.items())
+              + f" | wrong {[v for v, _ in sorted(wrong)]}")
+    return out
+
+
 def choose(args) -> None:
     """Zero wrong fixes on the development seeds at the highest recall; ties: fewer checks."""
     rows = [r for s in args.dev for r in load_rows(s)]
@@ -210,6 +234,7 @@ def choose(args) -> None:
     from meshloc.localization.verify import evidence_from_funnel, verdict
 
     evs = [(evidence_from_funnel(r["result"].n_inliers, r["result"].funnel), within(r)) for r in oks]
+    doc_features = feature_table(oks, evs)
     scored = []
     for cfg in grid_candidates():
         kept = [w for ev, w in evs if ev is None or verdict(ev, cfg) is None]
@@ -221,7 +246,7 @@ def choose(args) -> None:
     scored.sort(key=lambda t: t[:3])
     right0 = len(oks) - n_wrong0
     doc = {"dev": args.dev, "n_run_queries": len(rows), "ok_before": len(oks), "wrong_before": n_wrong0,
-           "right_before": right0, "best": []}
+           "right_before": right0, "features": doc_features, "best": []}
     for wrong, neg_right, n_checks, cfg in scored[:15]:
         d = {k: v for k, v in dataclasses.asdict(cfg).items() if k in RECORD or k == "prior_min_m"}
         print(f"wrong {wrong} right {-neg_right}/{right0} checks {n_checks}: {d}")

@@ -126,7 +126,7 @@ def test_report_plots_and_match_images(report):
     imgs = _images(page)
     pngs = [im for im in imgs if im.format == "PNG"]
     jpgs = [im for im in imgs if im.format == "JPEG"]
-    assert len(pngs) == 3  # funnel, error CDFs, map
+    assert len(pngs) == 4  # funnel, error CDFs, reliability diagram, map
     for im in pngs:
         a = np.asarray(im.convert("RGB"))
         assert a.shape[0] > 200 and a.shape[1] > 400 and a.std() > 10  # something drawn
@@ -140,6 +140,24 @@ def test_report_plots_and_match_images(report):
     worst = [c.split(" ")[1] for c in caps if c.startswith("Worst")]
     assert worst[0] == next(e.name for e in errors if not math.isfinite(e.t_m))  # a no_fix is the worst
     assert 1 <= len(jpgs) <= 4 and all(im.size[0] > 200 for im in jpgs)
+
+
+def test_report_shows_the_reliability_of_the_confidence(report):
+    """Confidence bins against the share within (2 m, 5°), with each run's ECE, as the results say."""
+    from meshloc.localization.confidence import expected_calibration_error
+
+    res, _, page = report
+    text = "".join(page.text)
+    assert "Confidence" in text and "ECE" in text
+    table = next(t for t in page.tables if t and t[0] and t[0][-1] == "ECE")
+    for o, tr in zip(res.runs, table[1:]):
+        errs = {e.name: e for e in o.metrics.errors}
+        pts = [(r.confidence, errs[r.name].t_m <= 2 and errs[r.name].r_deg <= 5)
+               for r in o.results if r.status == "ok" and r.confidence is not None]
+        assert tr[1] == str(len(pts))
+        if pts:
+            ece = expected_calibration_error(*zip(*pts))[0]
+            assert tr[3] == f"{ece:.3f}" and tr[2] == str(sum(ok for _, ok in pts))
 
 
 def test_report_funnel_matches_results(report):

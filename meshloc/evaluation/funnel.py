@@ -84,6 +84,8 @@ def funnel_sentence(summary: Mapping[str, Mapping], run: FunnelRun | None = None
             m, deg = run.threshold
             parts.append(f"refinement localizes {run.recall:.2f} within ({m:g} m, {deg:g}°)")
         return "; ".join(parts)
+    # the verification's evidence columns describe accepted poses, not where queries are lost
+    summary = {k: v for k, v in summary.items() if not k.startswith("verify_")}
     ns = {s["n"] for s in summary.values()}
     parts = []
     for key, s in summary.items():
