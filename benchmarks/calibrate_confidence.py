@@ -1,6 +1,6 @@
 """Fit the confidence models on development seeds; measure their calibration on held-out ones.
 
-    python benchmarks/calibrate_confidence.py --fit 3,4,5 --test 0,1,2 [--write]
+    python benchmarks/calibrate_confidence.py --fit 3,4 --test 0,1,2 [--l2 1] [--write]
 
 Reads the results that ``benchmarks/verification.py run`` recorded (out/bench_verify/seed<S>/:
 every ok answer of the grid with its ``funnel_verify_*`` evidence) and labels each ok answer by
@@ -61,9 +61,12 @@ def samples(seeds, target):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--fit", default="3,4,5")
+    ap.add_argument("--fit", default="3,4")
     ap.add_argument("--test", default="0,1,2")
     ap.add_argument("--write", action="store_true", help="write meshloc/localization/confidence_model.py")
+    # the development fixes are nearly separable (a handful of wrong ones): a weak penalty fits
+    # confidences of 1.0000 that no sample of this size supports; 1.0 keeps them near the base rate
+    ap.add_argument("--l2", type=float, default=1.0, help="L2 penalty on the standardised coefficients")
     args = ap.parse_args()
     fit_seeds = [s for s in args.fit.split(",") if s]
     test_seeds = [s for s in args.test.split(",") if s]
@@ -79,7 +82,7 @@ def main() -> None:
         names = BASE_FEATURES + extra
         X = np.array([[f[n] for n in names] for f in feats if all(n in f for n in names)])
         yy = np.array([v for f, v in zip(feats, y) if all(n in f for n in names)])
-        m = fit_logistic(X, yy, names)
+        m = fit_logistic(X, yy, names, l2=args.l2)
         models.append(m)
         print(f"  {'+'.join(names)}: coef {np.round(m.coef, 3).tolist()} intercept {m.intercept:.3f}")
     by_key = {"+".join(sorted(m.features)): m for m in models}
@@ -87,8 +90,8 @@ def main() -> None:
     # held-out calibration on what the pipeline answers: the ok rows that pass the preset's verification
     cfg = LocalizerConfig.from_dict(PRESETS["city"])
     doc = {"command": "python benchmarks/calibrate_confidence.py --fit " + ",".join(fit_seeds) + " --test "
-                      + ",".join(test_seeds) + (" --write" if args.write else ""),
-           "version": VERSION, "target": list(TARGET), "fit_seeds": fit_seeds, "test_seeds": test_seeds,
+                      + ",".join(test_seeds) + f" --l2 {args.l2:g}" + (" --write" if args.write else ""),
+           "version": VERSION, "target": list(TARGET), "l2": args.l2, "fit_seeds": fit_seeds, "test_seeds": test_seeds,
            "n_fit": int(len(y)), "n_fit_within": int(y.sum()), "load_avg": list(os.getloadavg()),
            "verify": dataclasses.asdict(cfg.verify), "models": [m.to_dict() for m in models], "held_out": {}}
     all_c, all_ok = [], []

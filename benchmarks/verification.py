@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import json
 import os
 import sys
 import time
@@ -80,10 +81,20 @@ def run_seeds(args) -> None:
         generate_city_dataset(city, params, log=print)
         m = build_map(city, map_dir, MapConfig(**demo.MAP), resume=True, progress=False, log=print)
         base = record_base("city", **demo.LOCALIZER)
-        spec = AblationSpec(strategies=STRATEGIES, matchers=MATCHERS, base=base, match_images=False)
+        spec = AblationSpec(strategies=args.strategies, matchers=args.matchers, base=base, match_images=False)
         res = run_ablation(m, city, abl, spec, progress=True, report=False, log=print)
         print(res.table.to_markdown())
         print(f"seed {seed}: {time.perf_counter() - t0:.0f} s, load {load0:.1f} -> {os.getloadavg()[0]:.1f}")
+        write_run_info(abl.parent, t0, load0, args)
+
+
+def write_run_info(folder: Path, t0: float, load0: float, args) -> None:
+    """What ran and under which load (``report`` copies it into verification.json)."""
+    write_json_atomic(folder / "run_info.json", {
+        "command": " ".join(["python", "benchmarks/verification.py"] + sys.argv[1:]),
+        "wall_s": time.perf_counter() - t0,
+        "load_avg_start": load0, "load_avg_end": os.getloadavg()[0],
+        "strategies": list(args.strategies), "matchers": list(args.matchers)})
 
 
 def toufeng_run(args) -> None:
@@ -98,6 +109,7 @@ def toufeng_run(args) -> None:
         print(f"skipped: {TOUFENG} not found")
         return
     torch.set_num_threads(1)
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
     _, map_dir, abl = seed_dirs("toufeng")
     ds = Dataset.load(TOUFENG)
     prior = ds.priors[ds.queries[0].name]
@@ -110,10 +122,11 @@ def toufeng_run(args) -> None:
                     descriptor_options={"n_clusters": 32, "pca_dim": 128, "input_size": [336, 224]}, fit_views=96)
     m = build_map(TOUFENG, map_dir, cfg, resume=True, progress=False, log=print)
     for it in (1, 2):
-        spec = AblationSpec(strategies=STRATEGIES, matchers=MATCHERS, base=record_base("city", threads=1,
+        spec = AblationSpec(strategies=args.strategies, matchers=args.matchers, base=record_base("city", threads=1,
                             refine={"iterations": it}), match_images=False)
         res = run_ablation(m, TOUFENG, abl.parent / f"ablation_it{it}", spec, progress=True, report=False, log=print)
         print(res.table.to_markdown())
+    write_run_info(abl.parent, t0, load0, args)
 
 
 # ---------------------------------------------------------------------------------- offline
@@ -225,8 +238,50 @@ def feature_table(oks: list[dict], evs: list) -> dict:
     return out
 
 
+def check_values(ev, cfg) -> dict[str, float]:
+    """Per check that is on and measurable: its value over its threshold, oriented so that the
+    check passes at >= 1 (what :func:`~meshloc.localization.verify.verdict` decides, as a ratio)."""
+    u = {}
+    if cfg.prior_sigmas is not None and ev.prior_z is not None:
+        u["prior"] = max(cfg.prior_sigmas * ev.prior_acc_m, cfg.prior_min_m) / max(ev.prior_dist_m, 1e-9)
+    if cfg.min_inlier_ratio is not None:
+        u["inlier ratio"] = ev.inlier_ratio / cfg.min_inlier_ratio
+    if cfg.min_coverage is not None:
+        u["coverage"] = ev.coverage / cfg.min_coverage
+    if cfg.rerender_min_ratio is not None and ev.rr_ratio is not None:
+        u["re-render"] = ev.rr_ratio / cfg.rerender_min_ratio
+    if cfg.lfr_max_second_ratio is not None and ev.lfr_second_ratio is not None:
+        u["lfr margin"] = cfg.lfr_max_second_ratio / max(ev.lfr_second_ratio, 1e-9)
+    return u
+
+
+def robustness(evs, cfg) -> tuple[int, float]:
+    """(redundancy, margin) of a configuration on the development fixes.
+
+    redundancy: over the wrong fixes, how many checks refuse each, counted up to 2 (with 2, one
+    check missing a wrong fix on another seed does not yet let it through). margin: the
+    smallest factor by which a kept right fix clears, or a refused wrong fix misses, a threshold."""
+    red, margin = 0, float("inf")
+    for ev, w in evs:
+        if ev is None:
+            continue
+        u = check_values(ev, cfg)
+        if w and all(v >= 1 for v in u.values()):
+            margin = min([margin] + list(u.values()))
+        elif not w:
+            refused = [v for v in u.values() if v < 1]
+            red += min(len(refused), 2)
+            margin = min([margin] + [1 / max(v, 1e-9) for v in refused])
+    return red, margin
+
+
+MIN_MARGIN = 1.25  # a threshold closer than this factor to a development fix is fitted to it
+
+
 def choose(args) -> None:
-    """Zero wrong fixes on the development seeds at the highest recall; ties: fewer checks."""
+    """Zero wrong fixes on the development seeds at the highest recall; ties: thresholds at least
+    :data:`MIN_MARGIN` from every development fix, then the most wrong fixes refused twice, then
+    the widest margin, then fewer checks."""
     rows = [r for s in args.dev for r in load_rows(s)]
     oks = [r for r in rows if r["result"].status == "ok"]
     n_wrong0 = sum(not within(r) for r in oks)
@@ -242,15 +297,18 @@ def choose(args) -> None:
         right = len(kept) - wrong
         n_checks = sum(v is not None for v in (cfg.prior_sigmas, cfg.rerender_min_ratio, cfg.min_coverage,
                                                cfg.min_inlier_ratio, cfg.lfr_max_second_ratio))
-        scored.append((wrong, -right, n_checks, cfg))
-    scored.sort(key=lambda t: t[:3])
+        red, margin = robustness(evs, cfg) if wrong == 0 else (0, 0.0)
+        scored.append((wrong, -right, margin < MIN_MARGIN, -red, -round(margin, 3), n_checks, cfg))
+    scored.sort(key=lambda t: t[:6])
     right0 = len(oks) - n_wrong0
     doc = {"dev": args.dev, "n_run_queries": len(rows), "ok_before": len(oks), "wrong_before": n_wrong0,
            "right_before": right0, "features": doc_features, "best": []}
-    for wrong, neg_right, n_checks, cfg in scored[:15]:
+    for wrong, neg_right, _, neg_red, neg_margin, n_checks, cfg in scored[:15]:
         d = {k: v for k, v in dataclasses.asdict(cfg).items() if k in RECORD or k == "prior_min_m"}
-        print(f"wrong {wrong} right {-neg_right}/{right0} checks {n_checks}: {d}")
-        doc["best"].append({"wrong": wrong, "right": -neg_right, "checks": n_checks, "verify": d})
+        print(f"wrong {wrong} right {-neg_right}/{right0} redundancy {-neg_red} margin {-neg_margin:.2f} "
+              f"checks {n_checks}: { {k: v for k, v in d.items() if v is not None and k != 'rerender'} }")
+        doc["best"].append({"wrong": wrong, "right": -neg_right, "redundancy": -neg_red, "margin": -neg_margin,
+                            "checks": n_checks, "verify": d})
     # each check alone, at the strictest value that still keeps 95 % of the right fixes
     singles = {}
     for name, values in (("rerender_min_ratio", (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
@@ -282,6 +340,8 @@ def report(args) -> None:
         rows = load_rows(s)
         summ = summarize(rows, cfg.verify, cfg.min_confidence)
         doc["seeds"][s] = summ
+        info = seed_dirs(s)[2].parent / "run_info.json"
+        doc.setdefault("runs", {})[s] = json.loads(info.read_text()) if info.is_file() else None
         print(f"\n{s}: strategy | matcher | rounds -> recall (5 m, 10°) before / after, wrong before / after")
         for k, v in summ.items():
             print(f"  {k:45s} {v['within_before']:2d}/{v['n']} -> {v['within_after']:2d}/{v['n']}   "
@@ -291,19 +351,26 @@ def report(args) -> None:
     print(f"wrote {path}")
 
 
+def grid_args(p) -> None:
+    # a smaller grid keeps one benchmark command short on a small machine (the README says which ran)
+    p.add_argument("--strategies", default=",".join(STRATEGIES))
+    p.add_argument("--matchers", default=",".join(MATCHERS))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("run")
     p.add_argument("--seeds", default="3,4")
-    sub.add_parser("toufeng")
+    grid_args(p)
+    grid_args(sub.add_parser("toufeng"))
     p = sub.add_parser("choose")
     p.add_argument("--dev", default="3,4")
     p = sub.add_parser("report")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--toufeng", action="store_true")
     args = ap.parse_args()
-    for k in ("seeds", "dev"):
+    for k in ("seeds", "dev", "strategies", "matchers"):
         if hasattr(args, k):
             setattr(args, k, [s for s in getattr(args, k).split(",") if s])
     {"run": run_seeds, "toufeng": toufeng_run, "choose": choose, "report": report}[args.cmd](args)

@@ -561,7 +561,8 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
     m = features.create("xfeat", max_size=1000, max_keypoints=1024)
     import renderers
 
-    cfg = VerifyConfig(rerender_min_ratio=0.5)
+    cfg = config_from_preset("city").verify  # the thresholds that ship
+    assert cfg.rerender_min_ratio is not None and cfg != VerifyConfig()  # verification is on by default
     with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
         ref = refine_pose(img, cam, gt, r, m, RefineConfig())
         assert ref.pose is not None
@@ -574,6 +575,7 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
     assert verdict(good, cfg) is None and good.rr_ratio > 0.8, good.rr_ratio
     why = verdict(bad, cfg)
     assert why is not None and why.startswith("verification failed: re-render: "), (why, bad.rr_ratio)
+    assert bad.rr_ratio < cfg.rerender_min_ratio <= good.rr_ratio
 
 
 def test_min_confidence_turns_low_confidence_fixes_into_no_fix(world, tmp_path):

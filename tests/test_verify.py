@@ -163,3 +163,20 @@ def test_fit_logistic_keeps_inliers_monotone_and_ece_on_hand_made_bins():
     # bins: [0, .1) conf .05 acc 0; [.1, .2) conf .15 acc 0; [.9, 1] conf .95 acc .5
     assert ece == pytest.approx(0.25 * 0.05 + 0.25 * 0.15 + 0.5 * 0.45)
     assert [b["n"] for b in bins] == [1, 1, 2]
+
+
+def test_the_shipped_confidence_model_is_fitted_not_the_placeholder():
+    """The package constant must come from benchmarks/calibrate_confidence.py: one model per set of
+    inputs (with / without prior and re-render), fitted on named seeds, never the one-feature stub."""
+    from meshloc.localization.confidence_model import MODELS
+
+    assert MODELS["fitted_on"] != "placeholder" and "seeds" in MODELS["fitted_on"]
+    keys = set(stored_models())
+    base = {"coverage", "inlier_ratio", "log_inliers", "reproj_px"}
+    for extra in (set(), {"prior_z"}, {"rr_ratio"}, {"prior_z", "rr_ratio"}):
+        assert "+".join(sorted(base | extra)) in keys
+    # a fix that verification would refuse (re-render disagrees, far from its prior) is given a
+    # lower confidence than a clean one with the same inlier count
+    clean = confidence(confidence_features(_ev()))
+    bad = confidence(confidence_features(_ev(rr_agree=20, prior_dist_m=40.0, coverage=0.1, n_lifted=600)))
+    assert bad < clean, (bad, clean)

@@ -427,4 +427,3 @@ def gravity_error_deg(pose: Pose, gravity_cam: np.ndarray) -> float:
 def gravity_consistent(pose: Pose, gravity_cam: np.ndarray, tol_deg: float) -> bool:
     """True when the pose's down direction agrees with the measured gravity within ``tol_deg``."""
     return gravity_error_deg(pose, gravity_cam) <= tol_deg
-

@@ -26,6 +26,14 @@ from meshloc.localization.verify import VerifyConfig
 from meshloc.util.presets import build, merge, to_dict
 
 
+# The verification of the presets, chosen by ``benchmarks/verification.py choose --dev 3,4`` on
+# generated cities that no reported figure uses: zero wrong fixes (ok beyond (5 m, 10°)) at the
+# highest recall, thresholds at least 1.25x from every development fix. There, two of the three
+# wrong fixes had re-render ratios 0 and 0.2 (right fixes >= 0.86), the third (re-render 1.05:
+# the render at the wrong pose looked alike) lay 59 m from its prior (right fixes <= 13.6 m, <= 2.8 prior sigmas).
+CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, rerender_min_ratio=0.5)
+
+
 @dataclass(frozen=True)
 class LocalizerConfig:
     """Settings of :class:`~meshloc.localization.localizer.Localizer`; pixel thresholds are at
@@ -44,6 +52,7 @@ class LocalizerConfig:
       (``max_size``); more pixels would be rendered only to be downscaled again.
     - ``refine.iterations=1``; 2 re-renders at the first estimate and fixed both first-round
       poses that were off by 1.7-2.9 m on the generated city (at ~0.8 s more).
+    - ``verify``: :data:`CITY_VERIFY` (``benchmarks/verification.py``).
     """
 
     strategy: str = "gfr-snnr-lfr"
@@ -60,7 +69,7 @@ class LocalizerConfig:
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)
-    verify: VerifyConfig = field(default_factory=VerifyConfig)  # checks on the accepted pose (verify.py)
+    verify: VerifyConfig = field(default_factory=lambda: CITY_VERIFY)  # checks on the accepted pose (verify.py)
     min_confidence: float | None = None  # an ok fix below this calibrated confidence becomes a no_fix
     backend: str | None = None  # None: the renderer the map was built with
     descriptor: str | None = None  # expected global descriptor; None: the map's
