@@ -3,7 +3,7 @@
     python benchmarks/verification.py run --seeds 3,4         # generated cities: city, map, the grid
     python benchmarks/verification.py toufeng                 # the real drone photo (skips without the data)
     python benchmarks/verification.py choose --dev 3,4        # thresholds from the development seeds
-    python benchmarks/verification.py report --seeds 0,1,2 [--toufeng]   # before / after on other seeds
+    python benchmarks/verification.py report --seeds 0,1,2 [--toufeng] [--dev 3,4]   # before / after on other seeds
 
 ``run`` builds, per seed, the demo's city (``scripts/demo.py`` sizes: 2x2 blocks, 20 queries, map
 every 6 m, 256x192 views) and runs the grid (gfr, gfr-lfr, snn-lfr, gfr-snnr-lfr x xfeat-lighterglue,
@@ -205,7 +205,7 @@ def grid_candidates():
     """The thresholds searched (each check alone and in the combinations that can pay)."""
     from meshloc.localization.verify import VerifyConfig
 
-    priors = [(None, 0.0)] + [(k, m) for k in (3.0, 5.0) for m in (10.0, 15.0, 20.0, 30.0)]
+    priors = [(None, 0.0)] + [(k, m) for k in (3.0, 4.0, 5.0) for m in (10.0, 15.0, 20.0, 30.0)]
     for (ps, pm), rr, cov, ir, lfr in itertools.product(priors, (None, 0.3, 0.5, 0.7, 0.8, 0.9),
                                                         (None, 0.1, 0.15, 0.2, 0.25, 0.3),
                                                         (None, 0.5, 0.6, 0.7),
@@ -331,15 +331,24 @@ def report(args) -> None:
     from meshloc.localization.config import PRESETS, LocalizerConfig
 
     cfg = LocalizerConfig.from_dict(PRESETS["city"])
-    seeds = list(args.seeds) + (["toufeng"] if args.toufeng else [])
+    seeds = list(args.dev) + list(args.seeds) + (["toufeng"] if args.toufeng else [])
     doc = {"command": "python benchmarks/verification.py report --seeds " + ",".join(args.seeds)
-                      + (" --toufeng" if args.toufeng else ""),
+                      + (" --toufeng" if args.toufeng else "") + (" --dev " + ",".join(args.dev) if args.dev else ""),
+           # development seeds chose the thresholds: shown for completeness, not as evidence
+           "roles": {**{s: "development" for s in args.dev}, **{s: "reported" for s in seeds if s not in args.dev}},
            "verify": dataclasses.asdict(cfg.verify), "min_confidence": cfg.min_confidence,
            "load_avg": list(os.getloadavg()), "threshold": list(LAST), "seeds": {}}
+    chosen = WORK / "choose.json"
+    if chosen.is_file():  # how the thresholds were chosen (development seeds, not reported below)
+        c = json.loads(chosen.read_text())
+        doc["choose"] = {k: c[k] for k in ("dev", "n_run_queries", "ok_before", "wrong_before", "features", "singles")}
+        doc["choose"]["best"] = c["best"][:5]
     for s in seeds:
         rows = load_rows(s)
         summ = summarize(rows, cfg.verify, cfg.min_confidence)
         doc["seeds"][s] = summ
+        doc.setdefault("totals", {})[s] = {k: sum(v[k] for v in summ.values()) for k in
+                                            ("n", "within_before", "within_after", "wrong_before", "wrong_after")}
         info = seed_dirs(s)[2].parent / "run_info.json"
         doc.setdefault("runs", {})[s] = json.loads(info.read_text()) if info.is_file() else None
         print(f"\n{s}: strategy | matcher | rounds -> recall (5 m, 10°) before / after, wrong before / after")
@@ -369,6 +378,7 @@ def main() -> None:
     p = sub.add_parser("report")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--toufeng", action="store_true")
+    p.add_argument("--dev", default="", help="development seeds to list too (marked as such)")
     args = ap.parse_args()
     for k in ("seeds", "dev", "strategies", "matchers"):
         if hasattr(args, k):
