@@ -22,7 +22,16 @@ from typing import Any, Mapping
 from meshloc.errors import MeshlocError
 from meshloc.localization.refine import RefineConfig
 from meshloc.localization.strategies import STRATEGIES
+from meshloc.localization.verify import VerifyConfig
 from meshloc.util.presets import build, merge, to_dict
+
+
+# The verification of the presets, chosen by ``benchmarks/verification.py choose --dev 3,4`` on
+# generated cities that no reported figure uses: zero wrong fixes (ok beyond (5 m, 10°)) at the
+# highest recall, thresholds at least 1.25x from every development fix. There, two of the three
+# wrong fixes had re-render ratios 0 and 0.2 (right fixes >= 0.86), the third (re-render 1.05:
+# the render at the wrong pose looked alike) lay 59 m from its prior (right fixes <= 13.6 m, <= 2.8 prior sigmas).
+CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, rerender_min_ratio=0.5)
 
 
 @dataclass(frozen=True)
@@ -43,6 +52,7 @@ class LocalizerConfig:
       (``max_size``); more pixels would be rendered only to be downscaled again.
     - ``refine.iterations=1``; 2 re-renders at the first estimate and fixed both first-round
       poses that were off by 1.7-2.9 m on the generated city (at ~0.8 s more).
+    - ``verify``: :data:`CITY_VERIFY` (``benchmarks/verification.py``).
     """
 
     strategy: str = "gfr-snnr-lfr"
@@ -59,6 +69,8 @@ class LocalizerConfig:
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)
+    verify: VerifyConfig = field(default_factory=lambda: CITY_VERIFY)  # checks on the accepted pose (verify.py)
+    min_confidence: float | None = None  # an ok fix below this calibrated confidence becomes a no_fix
     backend: str | None = None  # None: the renderer the map was built with
     descriptor: str | None = None  # expected global descriptor; None: the map's
     weights: str | None = None  # matcher weights for matchers that need them
@@ -83,6 +95,10 @@ class LocalizerConfig:
             raise MeshlocError(f"lfr_min_matches must be >= 0, got {self.lfr_min_matches}")
         if not isinstance(self.refine, RefineConfig):
             raise MeshlocError(f"refine must be a RefineConfig, got {type(self.refine).__name__}")
+        if not isinstance(self.verify, VerifyConfig):
+            raise MeshlocError(f"verify must be a VerifyConfig, got {type(self.verify).__name__}")
+        if self.min_confidence is not None and not 0 <= self.min_confidence <= 1:
+            raise MeshlocError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
         object.__setattr__(self, "snn_radii", tuple(float(r) for r in self.snn_radii))
 
     @property
