@@ -12,8 +12,8 @@ survives this shared machine's noise:
   ``query / extraction`` = median query time / median time of one extraction of the same query
   image by the same matcher (target <= 4); recall and wrong fixes, so speed is never bought
   with accuracy.
-- **build** (generated city, 640x480 views, vlad-xfeat + the xfeat feature store): views/s of
-  the render + describe + extract stage with 0 (this process), 1, 2 and 4 Dask workers (one
+- **build** (generated city, ``--build-views`` 640x480 views spread over its plan, vlad-xfeat +
+  the xfeat feature store): views/s of the render + describe + extract stage with 0 (this process), 1, 2 and 4 Dask workers (one
   torch thread each); ``build / extraction`` = views/s with one process / XFeat extractions/s
   at 640x480 (target >= 0.6); peak memory of the one-process build; bytes per view of the map
   and of its feature store.
@@ -116,11 +116,12 @@ def query_rows(name: str, ds_dir: Path, map_dir: Path, repeats: int) -> dict:
         with Localizer.from_map(map_dir, cfg) as loc:
             if mode == "store" and loc.view_features.__class__.__name__ != "StoredViewFeatures":
                 raise SystemExit(f"{map_dir} has no xfeat feature store")
-            res = []
-            for k in range(repeats):
-                res += localize_dataset(loc, ds_dir, WORK / f"{name}_results_{mode}_{k}", progress=False)
+            passes = [localize_dataset(loc, ds_dir, WORK / f"{name}_results_{mode}_{k}", progress=False)
+                      for k in range(repeats)]
+        res = [r for p in passes for r in p]
         total = [(r.t_init_s or 0.0) + (r.t_refine_s or 0.0) + r.times.get("read", 0.0) for r in res]
-        m = evaluate(res, ds.gt, ((0.5, 2.0), (2.0, 5.0), (5.0, 10.0))).to_json() if ds.gt else None
+        # recall of the first pass (a pass is one result per query); times and wrong fixes over all
+        m = evaluate(passes[0], ds.gt, ((0.5, 2.0), (2.0, 5.0), (5.0, 10.0))).to_json() if ds.gt else None
         wrong = sum(1 for r in res if r.status == "ok" and r.name in ds.gt
                     and not _within(r.pose, ds.gt[r.name], 5.0, 10.0))
         out["modes"][mode] = {
@@ -179,20 +180,20 @@ BUILD_CHILD = """
 import json, resource, sys, time
 from meshloc.mapping import MapConfig, build_map
 t0 = time.perf_counter()
-m = build_map(sys.argv[1], sys.argv[2], MapConfig(workers=int(sys.argv[3])), progress=False, log=lambda s: None)
+m = build_map(sys.argv[1], sys.argv[2], MapConfig(workers=int(sys.argv[3]), max_views=int(sys.argv[4])), progress=False, log=lambda s: None)
 print(json.dumps({"wall_s": time.perf_counter() - t0, "n_views": m.n_views,
                   "views_per_s": m.manifest["views_per_s"], "stage_views_per_s": m.manifest["stage_views_per_s"],
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 
-def build_rows(ds_dir: Path, workers: list[int]) -> list[dict]:
+def build_rows(ds_dir: Path, workers: list[int], n_views: int) -> list[dict]:
     rows = []
     for w in workers:
         out = WORK / f"build_w{w}"
         shutil.rmtree(out, ignore_errors=True)
         l0 = load()
-        proc = subprocess.run([sys.executable, "-c", BUILD_CHILD, str(ds_dir), str(out), str(w)], cwd=ROOT,
+        proc = subprocess.run([sys.executable, "-c", BUILD_CHILD, str(ds_dir), str(out), str(w), str(n_views)], cwd=ROOT,
                               capture_output=True, text=True, env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
         if proc.returncode:
             raise SystemExit(f"build with {w} workers failed:\n{proc.stderr[-3000:]}")
@@ -243,6 +244,7 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=8, help="city queries")
     ap.add_argument("--repeats", type=int, default=3, help="passes over toufeng's single query")
     ap.add_argument("--workers", default="0,1,2,4", help="build scaling; empty to skip")
+    ap.add_argument("--build-views", type=int, default=192, help="views per scaling build (an even subset of the plan)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
@@ -257,6 +259,7 @@ def main() -> None:
         city = city_scene(args.queries)
     if "city" in scenes:
         doc["queries"].append(query_rows("city", *city, repeats=1))
+        write_json_atomic(args.out, doc)  # kept if a later figure fails
     if "toufeng" in scenes:
         tf = toufeng_scene()
         if tf is not None:
@@ -266,7 +269,7 @@ def main() -> None:
         l0 = load()
         rate = extraction_rate(city[1])
         doc["build"] = {"extractions_per_s": rate, "extraction_load": [l0, load()],
-                        "rows": build_rows(city[0], workers)}
+                        "rows": build_rows(city[0], workers, args.build_views)}
     doc["load_avg_end"] = list(os.getloadavg())
     doc["wall_s"] = round(time.perf_counter() - t0, 1)
     doc["peak_rss_mb_this_process"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
