@@ -15,6 +15,8 @@ On disk, ``MAP/features/<family>/``::
     descriptors.npy   (M, D) int8 with scales.npy (M,) float16: row r = descriptors[r] * scales[r] / 127
                       (binary descriptors, e.g. ORB: uint8 as they are, no scales.npy)
     depth.npy         (M,) float16: z-depth of the keypoint in its view (NaN: not lifted)
+    labels.npy        (M,) int16: the mesh label of the keypoint's pixel (-1 unknown); only when the
+                      mesh has labels (a store without it, e.g. an older one, has every label unknown)
 
 Everything is memory-mapped on load. Depth is stored along the view's own ray, so its
 float16 rounding (1 part in 2048) moves a point only along the line of sight of that view:
@@ -37,11 +39,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from meshloc.errors import InputError
+from meshloc.geometry.semantics import UNKNOWN, keypoint_labels
 from meshloc.util.files import save_npy_atomic, sha256_file, write_json_atomic
 
 FEATURES_DIR = "features"  # MAP/features/<family>/
 STORE_JSON = "store.json"
-FILES = ("offsets.npy", "keypoints.npy", "descriptors.npy", "scales.npy", "depth.npy")
+FILES = ("offsets.npy", "keypoints.npy", "descriptors.npy", "scales.npy", "depth.npy", "labels.npy")
 KEYPOINT_STEPS = 16  # keypoints are stored in 1/16 pixel
 MAX_SIDE = 65535 // KEYPOINT_STEPS  # largest image side the uint16 keypoints can hold
 STORE_VERSION = 1
@@ -95,30 +98,37 @@ class ChunkFeatures:
     depth: np.ndarray  # (M,) float16
     extract_s: float = 0.0
     lift_s: float = 0.0
+    labels: np.ndarray | None = None  # (M,) int16 mesh label per keypoint (-1 unknown); None: no labels
 
     @classmethod
-    def of(cls, per_view: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], extract_s: float = 0.0,
-           lift_s: float = 0.0) -> "ChunkFeatures":
-        """From per-view (keypoints (n, 2), descriptors (n, D), z-depth (n,) with NaN)."""
+    def of(cls, per_view: Sequence[tuple], extract_s: float = 0.0, lift_s: float = 0.0) -> "ChunkFeatures":
+        """From per-view (keypoints (n, 2), descriptors (n, D), z-depth (n,) with NaN[, labels (n,) or None])."""
         if not per_view:
             return cls(np.zeros(0, np.int64), np.zeros((0, 2), np.uint16), np.zeros((0, 0), np.int8),
                        np.zeros(0, np.float16), np.zeros(0, np.float16), extract_s, lift_s)
-        kps = [quantize_keypoints(k) for k, _, _ in per_view]
-        codes, scales = quantize_descriptors(np.concatenate([np.asarray(d) for _, d, _ in per_view]))
-        depth = np.concatenate([np.asarray(z, np.float32) for _, _, z in per_view]).astype(np.float16)
+        kps = [quantize_keypoints(v[0]) for v in per_view]
+        codes, scales = quantize_descriptors(np.concatenate([np.asarray(v[1]) for v in per_view]))
+        depth = np.concatenate([np.asarray(v[2], np.float32) for v in per_view]).astype(np.float16)
+        labs = [v[3] if len(v) > 3 else None for v in per_view]
+        labels = None
+        if any(x is not None for x in labs):
+            labels = np.concatenate([np.full(len(k), UNKNOWN, np.int16) if x is None else np.asarray(x, np.int16)
+                                     for k, x in zip(kps, labs)])
         return cls(np.array([len(k) for k in kps], np.int64), np.concatenate(kps), codes, scales, depth,
-                   extract_s, lift_s)
+                   extract_s, lift_s, labels)
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = {"counts": self.counts, "keypoints": self.keypoints, "descriptors": self.descriptors,
                "depth": self.depth}
         if self.scales is not None:
             out["scales"] = self.scales
+        if self.labels is not None:
+            out["labels"] = self.labels
         return out
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "ChunkFeatures":
-        return cls(a["counts"], a["keypoints"], a["descriptors"], a.get("scales"), a["depth"])
+        return cls(a["counts"], a["keypoints"], a["descriptors"], a.get("scales"), a["depth"], labels=a.get("labels"))
 
 
 def lifted_depth(keypoints: np.ndarray, depth: np.ndarray, camera, pose, max_rel_jump: float) -> np.ndarray:
@@ -188,7 +198,8 @@ def chunk_features(feats: list, renders: list, camera, poses: list, max_rel_jump
     per_view = []
     for f, r, pose in zip(feats, renders, poses):
         desc = f.descriptors.cpu().numpy() if hasattr(f.descriptors, "cpu") else np.asarray(f.descriptors)
-        per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, r.depth, camera, pose, max_rel_jump)))
+        labels = None if r.label is None else keypoint_labels(f.keypoints, r.label)
+        per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, r.depth, camera, pose, max_rel_jump), labels))
     return ChunkFeatures.of(per_view, extract_s, time.perf_counter() - t0)
 
 
@@ -207,11 +218,14 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
     m = int(offsets[-1])
     first = get(chunks[0]) if chunks else ChunkFeatures.of([])
     dim, ddtype, with_scales = first.descriptors.shape[1], first.descriptors.dtype, first.scales is not None
+    with_labels = any(_chunk_has_labels(c) for c in chunks)
     save_npy_atomic(folder / "offsets.npy", offsets)
     shapes = {"keypoints.npy": (np.uint16, (m, 2)), "descriptors.npy": (ddtype, (m, dim)),
               "depth.npy": (np.float16, (m,))}
     if with_scales:
         shapes["scales.npy"] = (np.float16, (m,))
+    if with_labels:
+        shapes["labels.npy"] = (np.int16, (m,))
     tmp = {name: folder / f".{name}.tmp" for name in shapes}
     arrays = {name: open_memmap(tmp[name], "w+", dt, shape) for name, (dt, shape) in shapes.items()}
     r = 0
@@ -223,6 +237,8 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
         arrays["depth.npy"][r:r + n] = c.depth
         if with_scales:
             arrays["scales.npy"][r:r + n] = c.scales
+        if with_labels:  # a chunk rendered without labels (e.g. a streamed cell of unlabelled tiles): unknown
+            arrays["labels.npy"][r:r + n] = UNKNOWN if c.labels is None else c.labels
         r += n
     for name in list(arrays):
         arrays[name].flush()
@@ -245,6 +261,13 @@ def _chunk_counts(c: ChunkFeatures | Path) -> np.ndarray:
         with np.load(c) as z:
             return z["f_counts"] if "f_counts" in z.files else z["counts"]
     return c.counts
+
+
+def _chunk_has_labels(c: ChunkFeatures | Path) -> bool:
+    if isinstance(c, Path):
+        with np.load(c) as z:
+            return "f_labels" in z.files or "labels" in z.files
+    return c.labels is not None
 
 
 def _load_chunk(path: Path) -> ChunkFeatures:
@@ -273,16 +296,25 @@ def store_info(family: str, max_keypoints: int, max_size: int = 1000) -> dict[st
 # ---------------------------------------------------------------------------- reader
 @dataclass(frozen=True, eq=False)
 class StoredView:
-    """One view's stored features: keypoints (n, 2) COLMAP px, descriptors (n, D), z-depth (n,) NaN = not lifted."""
+    """One view's stored features: keypoints (n, 2) COLMAP px, descriptors (n, D), z-depth (n,) NaN = not
+    lifted, mesh labels (n,) int16 (-1 unknown; None: the store has no labels)."""
 
     view_id: int
     keypoints: np.ndarray
     descriptors: np.ndarray
     depth: np.ndarray
+    labels: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
         return np.isfinite(self.depth)
+
+    def select(self, keep: np.ndarray | None) -> "StoredView":
+        """The keypoints where ``keep`` (bool) is set; itself for None."""
+        if keep is None:
+            return self
+        return StoredView(self.view_id, self.keypoints[keep], self.descriptors[keep], self.depth[keep],
+                          None if self.labels is None else self.labels[keep])
 
     def points_world(self, camera, pose) -> np.ndarray:
         """(n, 3) world points of the keypoints (NaN rows where not lifted)."""
@@ -321,6 +353,7 @@ class FeatureStore:
         self.offsets = np.asarray(load("offsets.npy"))
         self.keypoints, self.descriptors, self.depth = load("keypoints.npy"), load("descriptors.npy"), load("depth.npy")
         self.scales = load("scales.npy") if (folder / "scales.npy").is_file() else None
+        self.labels = load("labels.npy") if (folder / "labels.npy").is_file() else None  # optional: older stores
         if len(self.offsets) != self.info["n_views"] + 1:
             raise InputError(folder / "offsets.npy", f"{len(self.offsets) - 1} views, the store says {self.info['n_views']}")
 
@@ -333,7 +366,8 @@ class FeatureStore:
         sc = None if self.scales is None else self.scales[a:b]
         return StoredView(int(i), dequantize_keypoints(self.keypoints[a:b]),
                           dequantize_descriptors(self.descriptors[a:b], sc),
-                          np.asarray(self.depth[a:b], np.float32))
+                          np.asarray(self.depth[a:b], np.float32),
+                          None if self.labels is None else np.asarray(self.labels[a:b], np.int16))
 
     def verify(self) -> list[str]:
         """Names of the files whose SHA-256 differs from the store's record."""
@@ -376,6 +410,7 @@ def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, 
     from renderers.raycast import RayCaster
 
     caster = RayCaster(scene)
+    face_labels = scene.face_labels if scene.has_labels else None
     renderer = None
     rays = camera.rays()
     chunks, t0 = [], time.perf_counter()
@@ -399,9 +434,10 @@ def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, 
             t2 = time.perf_counter()
             per_view = []
             for f, p in zip(feats, poses):
-                depth = view_depth(caster, rays, p, camera.is_panorama)
+                depth, label = view_depth_labels(caster, rays, p, camera.is_panorama, face_labels)
                 desc = f.descriptors.cpu().numpy() if hasattr(f.descriptors, "cpu") else np.asarray(f.descriptors)
-                per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, depth, camera, p, 0.05)))
+                labels = None if label is None else keypoint_labels(f.keypoints, label)
+                per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, depth, camera, p, 0.05), labels))
             chunks.append(ChunkFeatures.of(per_view, t2 - t1, time.perf_counter() - t2))
             bar.update(len(ids))
     if renderer is not None:
@@ -426,8 +462,19 @@ def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, 
 
 def view_depth(caster, rays_cam: np.ndarray, pose, panorama: bool) -> np.ndarray:
     """(H, W) float32 depth of a view by ray casting alone (z-depth; ray distance for panoramas), 0 = miss."""
+    return view_depth_labels(caster, rays_cam, pose, panorama, None)[0]
+
+
+def view_depth_labels(caster, rays_cam: np.ndarray, pose, panorama: bool,
+                      face_labels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """(depth as :func:`view_depth`, (H, W) int32 label per pixel (-1 = miss) or None without ``face_labels``)."""
     r = rays_cam / np.linalg.norm(rays_cam, axis=-1, keepdims=True) if panorama else rays_cam
     dirs = r.reshape(-1, 3) @ pose.R  # camera -> world directions
     hits = caster.intersect(pose.center[None], dirs)
-    d = np.where(hits.face_id >= 0, hits.t, 0.0)  # t along z = 1 rays is the z-depth
-    return d.reshape(rays_cam.shape[:2]).astype(np.float32)
+    hit = hits.face_id >= 0
+    d = np.where(hit, hits.t, 0.0)  # t along z = 1 rays is the z-depth
+    shape = rays_cam.shape[:2]
+    label = None
+    if face_labels is not None:
+        label = np.where(hit, face_labels[np.where(hit, hits.face_id, 0)], UNKNOWN).reshape(shape).astype(np.int32)
+    return d.reshape(shape).astype(np.float32), label
