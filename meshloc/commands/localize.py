@@ -79,6 +79,14 @@ def preset_config(preset: str, options: dict):
     return config_from_preset(preset, **top, **({"refine": refine} if refine else {}))
 
 
+def parse_classes(text: str | None) -> tuple[str, ...] | None:
+    """``"vegetation+water"`` (or comma separated) -> ("vegetation", "water"); "none" -> (); None stays None."""
+    if text is None:
+        return None
+    items = tuple(x.strip() for x in text.replace("+", ",").split(",") if x.strip())
+    return () if items == ("none",) else items
+
+
 PRESET_HELP = "Named settings to start from (meshloc.localization.config.PRESETS: city, drone); options override them."
 
 
@@ -119,6 +127,10 @@ def register(app: typer.Typer) -> None:
         weights: Optional[Path] = typer.Option(None, "--weights", help="Matcher weights (loftr, dedode, ...)."),
         gravity_tol: Optional[float] = typer.Option(None, "--gravity-tol",
                                                     help="Degrees (used when gravity is given). [preset: 5]"),
+        drop_classes: Optional[str] = typer.Option(
+            None, "--drop-classes", help="Semantic classes whose map-view keypoints are not matched, '+' or comma "
+                                         "separated (vegetation, water, dynamic; 'none': keep all); needs a mesh "
+                                         "with labels. [preset: none]"),
         viz: bool = typer.Option(False, "--viz", help="Write RESULTS/viz/<query>.png match images."),
         queries: Optional[str] = typer.Option(None, "--queries", help="Only these queries (comma separated)."),
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
@@ -144,7 +156,7 @@ def register(app: typer.Typer) -> None:
             "descriptor": descriptor, "weights": None if weights is None else str(weights), "threads": threads,
             "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
-            "refine.gravity_tol_deg": gravity_tol,
+            "refine.gravity_tol_deg": gravity_tol, "drop_classes": parse_classes(drop_classes),
         })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
                                 workers=workers, scheduler=scheduler, allow_outside_paths=allow_outside_paths,

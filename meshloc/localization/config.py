@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from meshloc.errors import MeshlocError
+from meshloc.geometry.semantics import check_classes
 from meshloc.localization.refine import RefineConfig
 from meshloc.localization.strategies import STRATEGIES
 from meshloc.util.presets import build, merge, to_dict
@@ -66,6 +67,9 @@ class LocalizerConfig:
     # use the map's stored local features (when their family is the matcher's) for LFr and for
     # the first refinement round: no map-view render or extraction at query time
     stored_features: bool = True
+    # map-view keypoints on these semantic classes (meshloc.geometry.semantics: vegetation, water,
+    # dynamic) are not matched, in LFr and in every refinement round; needs a labelled mesh
+    drop_classes: tuple[str, ...] = ()
     threads: int | None = None  # torch threads while localizing (restored after); None: leave as is
 
     def __post_init__(self) -> None:
@@ -84,6 +88,9 @@ class LocalizerConfig:
         if not isinstance(self.refine, RefineConfig):
             raise MeshlocError(f"refine must be a RefineConfig, got {type(self.refine).__name__}")
         object.__setattr__(self, "snn_radii", tuple(float(r) for r in self.snn_radii))
+        if isinstance(self.drop_classes, str):
+            raise MeshlocError(f"drop_classes is a list of class names, got the string {self.drop_classes!r}")
+        object.__setattr__(self, "drop_classes", check_classes(self.drop_classes))
 
     @property
     def retrieval_k(self) -> int:

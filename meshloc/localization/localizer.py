@@ -39,6 +39,7 @@ from meshloc.errors import InputError
 from meshloc.features import Features, Matcher
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
+from meshloc.geometry.semantics import LabelPolicy
 from meshloc.localization.config import LocalizerConfig
 from meshloc.localization.query import (
     LocalizationError, QueryPackage, check_query_image, has_xy, read_query_image,
@@ -96,12 +97,20 @@ class StageTimer:
 
 
 # ---------------------------------------------------------------------------- localizer
+def label_policy(map_folder: Any, config: LocalizerConfig) -> LabelPolicy:
+    """``config.drop_classes`` on the label names of the map's mesh (loaded, and cached by the
+    map folder, only when there are classes to drop)."""
+    if not config.drop_classes:
+        return LabelPolicy()
+    return LabelPolicy.resolve(config.drop_classes, map_folder.load_scene().label_names)
+
+
 class Localizer:
     """Localizes queries against one map with the parts it is given (see the module notes)."""
 
     def __init__(self, map_folder: Any, descriptor: Any, index: Any, renderer: Any, matcher: Matcher,
                  config: LocalizerConfig = LocalizerConfig(), *, view_features: ViewFeatureSource | None = None,
-                 owns_renderer: bool = False) -> None:
+                 policy: LabelPolicy | None = None, owns_renderer: bool = False) -> None:
         s = config.strategy
         if s in NEEDS_RETRIEVAL and (descriptor is None or index is None):
             raise ValueError(f"strategy {s} needs a global descriptor and an index")
@@ -111,7 +120,11 @@ class Localizer:
         self.index = index
         self.renderer = renderer
         self.matcher = matcher
-        self.view_features = view_features or ViewFeatures(map_folder, renderer, matcher, config.feature_cache)
+        # ``policy``: config.drop_classes resolved on the map mesh's label names; a given
+        # ``view_features`` must follow the same policy
+        self.policy = policy if policy is not None else label_policy(map_folder, config)
+        self.view_features = view_features or ViewFeatures(map_folder, renderer, matcher, config.feature_cache,
+                                                           self.policy)
         self.spatial = map_folder.spatial() if s in NEEDS_PRIOR else None
         views = map_folder.views
         self.views_xyz = views[["x", "y", "z"]].to_numpy(np.float64)
@@ -144,10 +157,13 @@ class Localizer:
         renderer = renderers.create(backend, m.load_scene(allow_outside_paths=allow_outside_paths))
         matcher = features.create(config.matcher, max_size=config.max_size, max_keypoints=config.max_keypoints,
                                   weights=config.weights)
+        policy = label_policy(m, config)
         view_features = None
         if config.stored_features and matcher.family in m.feature_families:
-            view_features = StoredViewFeatures(m, m.feature_store(matcher.family), matcher, config.feature_cache)
-        return cls(m, descriptor, index, renderer, matcher, config, view_features=view_features, owns_renderer=True)
+            view_features = StoredViewFeatures(m, m.feature_store(matcher.family), matcher, config.feature_cache,
+                                               policy)
+        return cls(m, descriptor, index, renderer, matcher, config, view_features=view_features, policy=policy,
+                   owns_renderer=True)
 
     @property
     def backend(self) -> str:
@@ -206,7 +222,8 @@ class Localizer:
             if init.view_id is not None and hasattr(self.view_features, "stored"):
                 stored = self.view_features.stored(init.view_id)  # the first round from stored 2D-3D points
             ref = refine_pose(image, camera, init.pose, self.renderer, self.matcher, cfg.refine,
-                              query_features=init.query_features, gravity=q.gravity, stored=stored)
+                              query_features=init.query_features, gravity=q.gravity, stored=stored,
+                              policy=self.policy)
             t_refine = time.perf_counter() - t0
             for k, v in ref.times.items():
                 times[k] = times.get(k, 0.0) + v

@@ -16,6 +16,10 @@ keypoints already have their 3D points (:class:`StoredView2D3D`, lifted at build
 same rules), so the query is matched to them and PnP solved directly; later rounds render
 at the estimate as above.
 
+With a :class:`~meshloc.geometry.semantics.LabelPolicy` (``policy``), a render's keypoints on
+a dropped class (its label image at the keypoint) are left out before matching, as the stored
+round's view features already are (:mod:`meshloc.localization.view_features`).
+
 A round is accepted only when it has at least ``min_inliers`` inliers, a median inlier
 reprojection error of at most ``max_reproj_px`` and, with gravity, a down direction within
 ``gravity_tol_deg``; otherwise the refinement is a ``no_fix`` with the first failing reason.
@@ -35,6 +39,7 @@ from meshloc.features import Features, Matcher, Matches
 from meshloc.geometry.lifting import Lifted, LiftReason, lift_keypoints
 from meshloc.geometry.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
 from meshloc.geometry.pose import Pose
+from meshloc.geometry.semantics import LabelPolicy
 from renderers.base import Renderer, RenderResult
 
 # Canonical no_fix reasons (a detail follows after ": ").
@@ -233,7 +238,7 @@ def stored_round(query_features: Features, query_camera: Camera, stored: StoredV
 def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, renderer: Renderer,
                 matcher: Matcher, config: RefineConfig = RefineConfig(), *,
                 query_features: Features | None = None, gravity: np.ndarray | None = None,
-                stored: StoredView2D3D | None = None) -> Refinement:
+                stored: StoredView2D3D | None = None, policy: LabelPolicy = LabelPolicy()) -> Refinement:
     """Refine ``init_pose`` (world -> camera) of the query by render-and-match rounds.
 
     ``query_image`` is RGB uint8 with the size of ``query_camera`` (a non-panoramic COLMAP
@@ -241,7 +246,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     ``query_features``: the query's features from ``matcher`` if already extracted.
     ``gravity``: the measured down direction (world -z) in the camera frame.
     ``stored``: the initial view's stored 2D-3D points; the first round then uses them instead
-    of a render (``init_pose`` is that view's pose).
+    of a render (``init_pose`` is that view's pose; its features already follow ``policy``).
+    ``policy``: the label classes whose render keypoints are not matched.
     """
     if query_camera.is_panorama:
         raise MeshlocError("refinement needs a perspective query camera, got EQUIRECTANGULAR")
@@ -282,7 +288,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
             rounds.append(Round(pose, rcam, ren, Matches.empty(), None, None,
                                 f"{TOO_FEW_MATCHES}: the render at the initial pose shows no geometry"))
             break
-        matches = matcher.match_features(query_features, matcher.extract(ren.rgb))
+        keep = policy.keep_image(ren.label)  # None: every keypoint (no policy, or an unlabelled mesh)
+        matches = matcher.match_features(query_features, matcher.extract(ren.rgb, keep))
         t2 = time.perf_counter()
         times["match"] += t2 - t1
         if len(matches) < config.min_inliers:

@@ -4,6 +4,12 @@
 re-render at the view's pose, and keeps the last ``cache_size`` in an LRU. Anything with
 the same call signature (``view_id -> Features``) can stand in for it (the ablation shares
 one across its runs).
+
+Both sources take a :class:`~meshloc.geometry.semantics.LabelPolicy`: keypoints on a dropped
+class (e.g. vegetation) are left out of a view's features, so LFr and the refinement never
+match them. The stored path reads each keypoint's label from the store; the render path
+reads the label image of a render at the view (one more render when the RGB came from the
+map's kept renders).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 from typing import Any, Protocol
 
 from meshloc.features import Features, Matcher
+from meshloc.geometry.semantics import LabelPolicy, keypoint_labels
 from renderers import LRUCache
 
 
@@ -21,21 +28,33 @@ class ViewFeatureSource(Protocol):
 class ViewFeatures:
     """Features of map views for one matcher, extracted on demand and kept in a bounded cache."""
 
-    def __init__(self, map_folder: Any, renderer: Any, matcher: Matcher, cache_size: int = 256) -> None:
+    def __init__(self, map_folder: Any, renderer: Any, matcher: Matcher, cache_size: int = 256,
+                 policy: LabelPolicy = LabelPolicy()) -> None:
         self.map = map_folder
         self.renderer = renderer
         self.matcher = matcher
+        self.policy = policy
         self._cache: LRUCache[int, Features] = LRUCache(cache_size)
 
     def image(self, view_id: int):
         """The view's RGB: its kept render, or a render at its pose with the map's camera."""
+        return self._image_and_label(view_id, False)[0]
+
+    def _image_and_label(self, view_id: int, with_label: bool):
         img = self.map.cached_render(view_id)
-        if img is None:
-            img = self.renderer.render(self.map.camera, self.map.view_pose(view_id)).rgb
-        return img
+        if img is not None and not with_label:
+            return img, None
+        res = self.renderer.render(self.map.camera, self.map.view_pose(view_id))
+        return (res.rgb if img is None else img), res.label
+
+    def _features(self, view_id: int) -> Features:
+        img, label = self._image_and_label(view_id, self.policy.active)
+        f = self.matcher.extract(img)
+        keep = self.policy.keep(keypoint_labels(f.keypoints, label)) if label is not None else None
+        return f if keep is None else f.select(keep)
 
     def __call__(self, view_id: int) -> Features:
-        return self._cache.get_or_make(int(view_id), lambda: self.matcher.extract(self.image(int(view_id))))
+        return self._cache.get_or_make(int(view_id), lambda: self._features(int(view_id)))
 
 
 def downscaled_size(width: int, height: int, max_size: int) -> tuple[tuple[int, int], tuple[float, float]]:
@@ -55,18 +74,25 @@ class StoredViewFeatures:
     ``cache_size`` kept. :meth:`stored` gives a view's 2D-3D points for the refinement.
     """
 
-    def __init__(self, map_folder: Any, store: Any, matcher: Matcher, cache_size: int = 256) -> None:
+    def __init__(self, map_folder: Any, store: Any, matcher: Matcher, cache_size: int = 256,
+                 policy: LabelPolicy = LabelPolicy()) -> None:
         if store.family != matcher.family:
             raise ValueError(f"feature store family {store.family!r} is not the matcher's ({matcher.family!r})")
         self.map = map_folder
         self.store = store
         self.matcher = matcher
+        self.policy = policy
         cam = map_folder.camera
         self.net_size, self.scale = downscaled_size(cam.width, cam.height, int(store.info.get("max_size", 1000)))
         self._cache: LRUCache[int, Features] = LRUCache(cache_size)
 
+    def view(self, view_id: int):
+        """The view's stored features, less the keypoints the policy drops (unknown labels are kept)."""
+        v = self.store.view(int(view_id))
+        return v.select(self.policy.keep(v.labels))
+
     def __call__(self, view_id: int) -> Features:
-        return self._cache.get_or_make(int(view_id), lambda: self._features(self.store.view(int(view_id))))
+        return self._cache.get_or_make(int(view_id), lambda: self._features(self.view(int(view_id))))
 
     def _features(self, v) -> Features:
         cam = self.map.camera
@@ -77,7 +103,7 @@ class StoredViewFeatures:
         """The view's :class:`~meshloc.localization.refine.StoredRound` input: features, 3D points, pose."""
         from meshloc.localization.refine import StoredView2D3D
 
-        v = self.store.view(int(view_id))
+        v = self.view(int(view_id))
         pose = self.map.view_pose(int(view_id))
         pts = v.points_world(self.map.camera, pose)
         return StoredView2D3D(int(view_id), self(view_id), pts, v.valid, self.map.camera, pose)
