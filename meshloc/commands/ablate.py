@@ -1,7 +1,8 @@
 """``meshloc ablate``: the initialization x matcher grid -> table.md/csv/json, runs/*, report.html.
 
     meshloc ablate --map MAP --dataset DIR --out OUT --strategies gfr,gfr-lfr,snn-lfr,gfr-snnr-lfr \\
-        --matchers sift,xfeat-lighterglue --oracle --iterations-row 3 --queries 20
+        --matchers sift,xfeat-lighterglue --oracle --iterations-row 3 --queries 20 \\
+        --drop-classes none,vegetation
 """
 
 from __future__ import annotations
@@ -48,6 +49,11 @@ def register(app: typer.Typer) -> None:
         iterations_strategy: Optional[str] = typer.Option(None, "--iterations-strategy",
                                                           help="... of this strategy (default: gfr-snnr-lfr if "
                                                                "listed, else the last)."),
+        drop_classes: Optional[str] = typer.Option(
+            None, "--drop-classes", help="Semantic policies, comma separated, each a row per initialization and "
+                                         "matcher: 'none' keeps every keypoint, 'vegetation' (or 'vegetation+water', "
+                                         "classes: vegetation, water, dynamic) drops map-view keypoints on those "
+                                         "labels. [preset: none]"),
         queries: Optional[int] = typer.Option(None, "--queries", min=1,
                                               help="Use N queries evenly spread over the list (default: all)."),
         thresholds: str = typer.Option("0.5,2;2,5;5,10", "--thresholds", help="'metres,degrees' pairs, ';'-separated."),
@@ -80,6 +86,7 @@ def register(app: typer.Typer) -> None:
         Each finished query is journaled: Ctrl-C or SIGTERM keeps it (exit 130), --resume continues."""
         from meshloc.commands.localize import preset_config
         from meshloc.evaluation.ablation import AblationSpec, run_ablation
+        from meshloc.evaluation.ablation.spec import parse_drop_policies
 
         strats = split_list(strategies, "strategy")
         base = preset_config(preset, {"top_k": top_k, "max_size": max_size, "max_keypoints": max_keypoints,
@@ -88,7 +95,8 @@ def register(app: typer.Typer) -> None:
         spec = AblationSpec(strategies=tuple(s for s in strats if s != "oracle"), matchers=split_list(matchers, "matcher"),
                             oracle=oracle or "oracle" in strats, iterations_row=iterations_row,
                             iterations_strategy=iterations_strategy, n_queries=queries,
-                            thresholds=tuple(parse_thresholds(thresholds)), base=base, cache=not no_cache)
+                            thresholds=tuple(parse_thresholds(thresholds)), base=base, cache=not no_cache,
+                            drop_policies=None if drop_classes is None else parse_drop_policies(drop_classes))
         command = "meshloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
         res = run_ablation(map_dir, dataset, out, spec, progress=not quiet, report=not no_report,
                            log=typer.echo, command=command, workers=workers, scheduler=scheduler,

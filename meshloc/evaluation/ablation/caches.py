@@ -8,8 +8,9 @@ same loaded parts wrapped here: :class:`CachedDescriptor`, :class:`CachedIndex`,
 - per query (until :meth:`SharedWork.start_query`): the global descriptor, the retrieval
   list (searched once at the longest k of the grid), the query's local features per matcher,
   refinement renders (same camera and pose) and matches;
-- across queries, in bounded LRUs: LFr candidate renders (shared by all matchers) and their
-  features per matcher.
+- across queries, in bounded LRUs: LFr candidate renders (shared by all matchers), their
+  label images (for the runs with a semantic policy) and their features per matcher (and per
+  policy: the features less the keypoints on dropped classes).
 
 Timings stay those of a standalone run: a cache hit charges the run (its :class:`Account`)
 the seconds the first computation took, to the stage that would have spent them; a run never
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from meshloc.datasets.results import QueryResult
+from meshloc.geometry.semantics import LabelPolicy, keypoint_labels
 from meshloc.localization.strategies import NEEDS_LFR
 from renderers import LRUCache
 
@@ -86,7 +88,8 @@ class SharedWork:
         self._render_rgbs: list[np.ndarray] = []  # images of this query's refinement renders
         self._view_images: LRUCache[int, np.ndarray] = LRUCache(view_image_cache)
         self._view_render_s: dict[int, float] = {}
-        self._view_feats: dict[str, LRUCache[int, tuple[Any, float]]] = {}
+        self._view_labels: LRUCache[int, tuple[Any, float]] = LRUCache(view_image_cache)
+        self._view_feats: dict[Any, LRUCache[int, tuple[Any, float]]] = {}
 
     # ------------------------------------------------------------------ bookkeeping
     def start_query(self) -> None:
@@ -129,11 +132,46 @@ class SharedWork:
         t0 = time.perf_counter()
         img = self.map.cached_render(view_id)
         if img is None:
-            img = self.renderer.render(self.map.camera, self.map.view_pose(view_id)).rgb
+            res = self.renderer.render(self.map.camera, self.map.view_pose(view_id))
+            img = res.rgb
+            self._view_labels.put(view_id, (res.label, 0.0))  # came with the render: nothing more to charge
         self._view_render_s[view_id] = time.perf_counter() - t0
         self.counts["view_render"] += 1
         self._view_images.put(view_id, img)
         return img, False
+
+    def view_label(self, view_id: int) -> tuple[Any, float]:
+        """(label image of map view ``view_id`` or None, the seconds it cost): from the view's
+        render, or from a render of its own when the RGB was a kept render."""
+        entry = self._view_labels.get_recent(view_id)
+        if entry is not None:
+            self.hits["view_label"] += 1
+            return entry
+        t0 = time.perf_counter()
+        label = self.renderer.render(self.map.camera, self.map.view_pose(view_id)).label
+        entry = (label, time.perf_counter() - t0)
+        self.counts["view_label"] += 1
+        self._view_labels.put(view_id, entry)
+        return entry
+
+    def policy_view_features(self, matcher_name: str, matcher: Any, view_id: int, own_hit: bool, cache_size: int,
+                             policy: LabelPolicy) -> Any:
+        """:meth:`view_features` less the keypoints ``policy`` drops, shared by the runs with that policy."""
+        if not policy.active:
+            return self.view_features(matcher_name, matcher, view_id, own_hit, cache_size)
+        store = self._view_feats.setdefault((matcher_name, policy.drop_ids), LRUCache(cache_size))
+        entry = store.get_recent(view_id)
+        if entry is not None:
+            self.hits["view_select"] += 1
+            if not own_hit:
+                self.charge("lfr", entry[1], "init")
+            return entry[0]
+        f = self.view_features(matcher_name, matcher, view_id, own_hit, cache_size)
+        label, label_s = self.view_label(view_id)
+        sel = f if label is None else f.select(policy.keep(keypoint_labels(f.keypoints, label)))
+        extract_s = self._view_feats[matcher_name].get_recent(view_id)[1]
+        store.put(view_id, (sel, self._view_render_s.get(view_id, 0.0) + extract_s + label_s))
+        return sel
 
     def view_features(self, matcher_name: str, matcher: Any, view_id: int, own_hit: bool, cache_size: int) -> Any:
         """Features of a map view for a matcher, shared by the runs with that matcher; ``own_hit``:
@@ -159,15 +197,18 @@ class SharedViewFeatures:
     """One run's map-view feature source (see :mod:`meshloc.localization.view_features`),
     served by :class:`SharedWork`; remembers which views the run itself asked for."""
 
-    def __init__(self, work: SharedWork, matcher_name: str, matcher: Any, cache_size: int) -> None:
+    def __init__(self, work: SharedWork, matcher_name: str, matcher: Any, cache_size: int,
+                 policy: LabelPolicy = LabelPolicy()) -> None:
         self.work, self.matcher_name, self.matcher, self.cache_size = work, matcher_name, matcher, cache_size
+        self.policy = policy
         self._seen: LRUCache[int, None] = LRUCache(cache_size)  # this run's own LRU, as a standalone one keeps
 
     def __call__(self, view_id: int) -> Any:
         view_id = int(view_id)
         own_hit = view_id in self._seen
         self._seen.put(view_id, None)
-        return self.work.view_features(self.matcher_name, self.matcher, view_id, own_hit, self.cache_size)
+        return self.work.policy_view_features(self.matcher_name, self.matcher, view_id, own_hit, self.cache_size,
+                                              self.policy)
 
 
 # ---------------------------------------------------------------------------- wrappers

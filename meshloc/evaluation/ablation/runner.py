@@ -38,7 +38,7 @@ from meshloc.evaluation.ablation.spec import AblationSpec, RunSpec, select_queri
 from meshloc.evaluation.ablation.table import AblationTable, TableRow
 from meshloc.evaluation.funnel import funnel_sentence, funnel_summary
 from meshloc.evaluation.metrics import evaluate
-from meshloc.localization.localizer import Localization, Localizer
+from meshloc.localization.localizer import Localization, Localizer, label_policy
 from meshloc.localization.query import LocalizationError, QueryPackage, read_query_image
 from meshloc.localization.refine import BAD_INPUT
 from meshloc.localization.run import ERRORS_FILE, check_same_frame, internal_error_result, run_key
@@ -89,15 +89,16 @@ def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[li
     locs = []
     for r in runs:
         matcher = matchers[r.matcher]
+        policy = label_policy(m, r.config)
         if work is None:
-            locs.append(Localizer(m, descriptor, index, renderer, matcher, r.config,
-                                  view_features=ViewFeatures(m, renderer, matcher, r.config.feature_cache)))
+            locs.append(Localizer(m, descriptor, index, renderer, matcher, r.config, policy=policy,
+                                  view_features=ViewFeatures(m, renderer, matcher, r.config.feature_cache, policy)))
             continue
         locs.append(Localizer(
             m, None if descriptor is None else CachedDescriptor(descriptor, work),
             None if index is None else CachedIndex(index, work), CachedRenderer(renderer, work),
-            CachedMatcher(matcher, work, r.config.strategy), r.config,
-            view_features=SharedViewFeatures(work, r.matcher, matcher, r.config.feature_cache)))
+            CachedMatcher(matcher, work, r.config.strategy), r.config, policy=policy,
+            view_features=SharedViewFeatures(work, r.matcher, matcher, r.config.feature_cache, policy)))
     return locs, renderer, work
 
 

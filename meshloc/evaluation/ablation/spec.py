@@ -12,6 +12,7 @@ import numpy as np
 from meshloc.errors import MeshlocError
 from meshloc.evaluation.funnel import FunnelRun
 from meshloc.evaluation.metrics import normalize_thresholds
+from meshloc.geometry.semantics import check_classes
 from meshloc.localization.config import LocalizerConfig
 from meshloc.localization.strategies import NEEDS_LFR, NEEDS_RETRIEVAL, STRATEGIES
 
@@ -25,15 +26,17 @@ ORACLE = "oracle"
 class RunSpec:
     """One row of the table: an initialization label, a matcher and the localizer settings."""
 
-    init: str  # row label, e.g. "gfr-snnr-lfr", "gfr-snnr-lfr (3 it.)", "oracle"
+    init: str  # row label, e.g. "gfr-snnr-lfr", "gfr-snnr-lfr (3 it.)", "gfr-snnr-lfr (drop vegetation)", "oracle"
     matcher: str
     config: LocalizerConfig
 
     @property
     def key(self) -> str:
-        """Folder name under OUT/runs/: ``gfr-snnr-lfr-it3__xfeat-lighterglue``."""
+        """Folder name under OUT/runs/: ``gfr-snnr-lfr-it3__xfeat-lighterglue``,
+        ``gfr-snnr-lfr-drop-vegetation__xfeat``."""
         it = self.config.refine.iterations
-        init = self.config.strategy + (f"-it{it}" if it > 1 else "")
+        drop = self.config.drop_classes
+        init = self.config.strategy + (f"-it{it}" if it > 1 else "") + (f"-drop-{'+'.join(drop)}" if drop else "")
         return f"{init}__{self.matcher}"
 
     def funnel_run(self, recall_last: float | None, last: tuple[float, float]) -> FunnelRun:
@@ -56,7 +59,9 @@ class RunSpec:
 @dataclass(frozen=True)
 class AblationSpec:
     """What to run. ``base`` holds every localizer setting the rows share (top_k, max_size,
-    refine.min_inliers, ...); its ``strategy``, ``matcher`` and ``refine.iterations`` are set per row."""
+    refine.min_inliers, ...); its ``strategy``, ``matcher`` and ``refine.iterations`` are set per row,
+    and ``drop_classes`` too when ``drop_policies`` lists semantic policies (each row then once per
+    policy; ``()`` keeps every keypoint)."""
 
     strategies: tuple[str, ...] = DEFAULT_STRATEGIES
     matchers: tuple[str, ...] = ("xfeat-lighterglue",)
@@ -69,6 +74,7 @@ class AblationSpec:
     cache: bool = True  # share work across runs (results are the same either way)
     view_image_cache: int = 64  # LFr candidate renders kept for the other matchers
     match_images: bool = True  # keep a match image per run and query for the report
+    drop_policies: tuple[tuple[str, ...], ...] | None = None  # None: base.drop_classes for every row
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "strategies", tuple(self.strategies))
@@ -96,29 +102,57 @@ class AblationSpec:
         if self.view_image_cache < 1:
             raise MeshlocError(f"view_image_cache must be >= 1, got {self.view_image_cache}")
         object.__setattr__(self, "thresholds", normalize_thresholds(self.thresholds))
+        if self.drop_policies is not None:
+            if isinstance(self.drop_policies, str) or not self.drop_policies:
+                raise MeshlocError("ablation: drop_policies is a non-empty list of class lists (() keeps all)")
+            pols = tuple(check_classes(p, "drop policies") for p in self.drop_policies)
+            dup = [p for p, n in Counter(pols).items() if n > 1]
+            if dup:
+                raise MeshlocError(f"ablation: drop policy {policy_label(dup[0])!r} is listed twice")
+            object.__setattr__(self, "drop_policies", pols)
 
     def runs(self) -> list[RunSpec]:
-        """Rows in table order: strategies, then the iterations row, then the oracle; matchers inside."""
+        """Rows in table order: strategies, then the iterations row, then the oracle; each once per
+        drop policy; matchers inside."""
         n = self.base.refine.iterations  # the plain rows keep the base's rounds; a label says when they are > 1
-        plain = (lambda s: s if n == 1 else f"{s} ({n} it.)")
-        inits: list[tuple[str, str, int]] = [(plain(s), s, n) for s in self.strategies if s != ORACLE]
+        # (strategy, rounds, whether the label names the rounds)
+        inits: list[tuple[str, int, bool]] = [(s, n, n > 1) for s in self.strategies if s != ORACLE]
         listed = [s for s in self.strategies if s != ORACLE]
         if self.iterations_row is not None:
             s = self.iterations_strategy or ("gfr-snnr-lfr" if "gfr-snnr-lfr" in listed else listed[-1])
-            inits.append((f"{s} ({self.iterations_row} it.)", s, self.iterations_row))
+            inits.append((s, self.iterations_row, True))
         if self.oracle or ORACLE in self.strategies:
-            inits.append((plain(ORACLE), ORACLE, n))
+            inits.append((ORACLE, n, n > 1))
+        policies = self.drop_policies if self.drop_policies is not None else (self.base.drop_classes,)
         out = []
-        for label, strategy, iters in inits:
-            for m in self.matchers:
-                cfg = dataclasses.replace(self.base, strategy=strategy, matcher=m).with_refine(iterations=iters)
-                out.append(RunSpec(label, m, cfg))
+        for strategy, iters, show_it in inits:
+            for drop in policies:
+                notes = ([f"{iters} it."] if show_it else []) + ([policy_label(drop)] if drop else [])
+                label = strategy + (f" ({', '.join(notes)})" if notes else "")
+                for m in self.matchers:
+                    cfg = dataclasses.replace(self.base, strategy=strategy, matcher=m, drop_classes=drop)
+                    out.append(RunSpec(label, m, cfg.with_refine(iterations=iters)))
         dups = [k for k, c in Counter(r.key for r in out).items() if c > 1]
         if dups:
             dup = dups[0]
             raise MeshlocError(f"ablation: two rows would share the folder {dup} (is the iterations row the "
                                f"same as the plain rows' {n} round(s)?)")
         return out
+
+
+def policy_label(drop: Sequence[str]) -> str:
+    """How a row label names a drop policy: "drop vegetation", "drop vegetation+water", "keep all"."""
+    return "drop " + "+".join(drop) if drop else "keep all"
+
+
+def parse_drop_policies(text: str) -> tuple[tuple[str, ...], ...]:
+    """``"none,vegetation,vegetation+water"`` -> ((), ("vegetation",), ("vegetation", "water"))."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            raise MeshlocError(f"drop policies {text!r}: an empty item (write 'none' to keep every keypoint)")
+        out.append(() if item == "none" else check_classes(item.split("+"), "drop policies"))
+    return tuple(out)
 
 
 def select_queries(names: Sequence[str], n: int | None) -> list[str]:
