@@ -57,6 +57,22 @@ def test_keypoint_labels_read_the_pixel_the_keypoint_lies_in():
     assert keypoint_labels(kp, None).tolist() == [UNKNOWN] * 6
 
 
+def test_glb_keeps_any_label_table(scene, tmp_path):
+    """The synthetic city's own names (tree, facade) come back from a GLB with their ids, so a
+    textured map mesh keeps its vegetation; unlabelled parts stay unlabelled."""
+    from meshloc.geometry.scene import MeshPart, MeshScene
+    from meshloc.meshes.io import load_scene, save_scene
+
+    extra = MeshPart("tree_1", scene.parts[0].vertices + 20, scene.parts[0].faces)  # unlabelled, label-like name
+    save_scene(MeshScene([*scene.parts, extra], label_names=scene.label_names), tmp_path / "s.glb")
+    back = load_scene(tmp_path / "s.glb")
+    assert back.label_names[TREE] == "tree" and back.label_names[WALL] == "facade"
+    got = np.unique(back.face_labels, return_counts=True)
+    want = np.unique(np.r_[scene.face_labels, np.full(extra.n_faces, -1)], return_counts=True)
+    assert got[0].tolist() == want[0].tolist() == [-1, WALL, TREE] and got[1].tolist() == want[1].tolist()
+    assert LabelPolicy.resolve(["vegetation"], back.label_names).drop_ids == {TREE}
+
+
 # ---------------------------------------------------------------------------- the store
 def test_store_round_trips_labels_and_old_stores_have_none(tmp_path):
     rng = np.random.default_rng(0)

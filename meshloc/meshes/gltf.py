@@ -4,7 +4,10 @@ Reading is trimesh's; it drops images it cannot decode without a word, so every 
 file holds or names is checked first. GLB has no per-face attributes: semantic labels are
 node or mesh names containing floor / ceiling / wall / door / window / opening ("object" is
 not matched: exporters name nodes "Object_3"), and the writer puts each label's faces in a
-node named after it. The scene origin and CRS travel in the scene extras (``"meshloc"``).
+node named after it. The scene origin and CRS travel in the scene extras (``"meshloc"``), and
+so do the writer's label table (``"labels"``: id -> name) and each labelled node's id
+(``"label_nodes"``), so that any table (the synthetic city's "tree", "facade", ...) reads back
+with its own ids and names; files without them use the names above.
 """
 
 from __future__ import annotations
@@ -172,6 +175,19 @@ def declared_frame(tscene) -> tuple[np.ndarray | None, str | None]:
     return origin, meta.get("crs") or None
 
 
+def declared_labels(tscene) -> tuple[dict[int, str], dict[str, int]] | None:
+    """(label table id -> name, node name -> id) that :func:`glb_bytes` stored in a loaded trimesh
+    scene's extras, else None (a file from another writer: labels come from names)."""
+    meta = (tscene.metadata or {}).get("meshloc") or {}
+    table, nodes = meta.get("labels"), meta.get("label_nodes")
+    if not isinstance(table, dict) or not isinstance(nodes, dict):
+        return None
+    try:
+        return {int(k): str(v) for k, v in table.items()}, {str(k): int(v) for k, v in nodes.items()}
+    except (TypeError, ValueError):
+        return None
+
+
 def label_from_names(*names: str) -> int | None:
     """The semantic label id the first name that holds a label word gives, else None."""
     ids = {v: k for k, v in SEMANTIC_LABELS.items()}
@@ -201,17 +217,23 @@ def glb_bytes(parts: list[MeshPart], label_names: dict[int, str], extras: dict |
 
     out = trimesh.Scene()
     used: set[str] = set()
+    table: dict[str, str] = {}  # the labels written, id -> name, and node -> id (read back by declared_labels)
+    label_nodes: dict[str, int] = {}
     for part in parts:
         # GLB has no per-face attributes: one node per label, named after it (read back by name)
         labels = part.face_labels if part.face_labels is not None else np.full(part.n_faces, -1, np.int32)
         for lab in np.unique(labels):
             sel = np.flatnonzero(labels == lab)
             name = label_names.get(int(lab), f"label{int(lab)}") if lab >= 0 else unlabelled_name(part.name)
+            if lab >= 0:
+                table[str(int(lab))] = name
             node = name
             k = 1
             while node in used:
                 node, k = f"{name}_{k}", k + 1
             used.add(node)
+            if lab >= 0:
+                label_nodes[node] = int(lab)
             sub = MeshPart(part.name, part.vertices, part.faces[sel], uv=part.uv, texture=part.texture,
                            colors=part.colors,
                            face_colors=None if part.face_colors is None else part.face_colors[sel])
@@ -227,8 +249,8 @@ def glb_bytes(parts: list[MeshPart], label_names: dict[int, str], extras: dict |
                 c = sub.colors[keep, :3]
                 mesh.visual = ColorVisuals(mesh, vertex_colors=np.column_stack([c, np.full(len(c), 255, np.uint8)]))
             out.add_geometry(mesh, node_name=node, geom_name=node)
-    if extras is not None:
-        out.metadata["meshloc"] = extras
+    if extras is not None or table:
+        out.metadata["meshloc"] = {**(extras or {}), **({"labels": table, "label_nodes": label_nodes} if table else {})}
     return out.export(file_type="glb", extension_draco=draco)
 
 

@@ -14,7 +14,8 @@ UVs in OpenGL convention as trimesh gives them) or vertex/face colours. Material
 factors are not baked into textures: photogrammetry exports set them inconsistently, and
 trimesh gives PLY textures a default diffuse of 0.4 that is not part of the file.
 
-Semantic labels: a PLY face property ``label`` or ``semantic``, or, in GLB/GLTF, a node or
+Semantic labels: a PLY face property ``label`` or ``semantic``, or, in GLB/GLTF, the label
+table meshloc's writer stores in the extras (node names -> its ids and names), else a node or
 mesh name containing floor / ceiling / wall / door / window / opening ("object" is not
 matched: exporters name nodes "Object_3"); CityJSON semantic surfaces and object types
 (:data:`meshloc.meshes.cityjson.CITYJSON_LABELS`, whose names a scene's ``label_names`` then
@@ -294,8 +295,10 @@ def _load_file(path: Path, opts: dict) -> RawFile:
     except Exception as e:  # trimesh raises many kinds for bad files
         raise InputError(path, f"cannot read {ext[1:].upper()} file: {one_line(e)}") from None
 
+    declared = None
     if ext in (".glb", ".gltf"):
         declared_origin, declared_crs = gltf.declared_frame(tscene)
+        declared = gltf.declared_labels(tscene)  # the meshloc writer's own label table and nodes
 
     parts: list[RawPart] = []
     multi = len(tscene.graph.nodes_geometry) > 1
@@ -318,10 +321,10 @@ def _load_file(path: Path, opts: dict) -> RawFile:
         elif ext == ".ply":
             ply.fill_ply_extras(part, geom, header, path)
         else:
-            label = gltf.label_from_names(node, gname)
+            label = declared[1].get(node) if declared else gltf.label_from_names(node, gname)
             if label is not None:
                 part.face_labels = np.full(len(part.faces), label, np.int32)
         parts.append(part)
     if not parts:
         raise InputError(path, "mesh has no faces")
-    return RawFile(path, parts, declared_origin, declared_crs)
+    return RawFile(path, parts, declared_origin, declared_crs, label_names=declared[0] if declared else None)
