@@ -187,6 +187,22 @@ def test_refinement_does_not_match_render_keypoints_on_vegetation(scene, rendere
     assert runs["keep"].sum() > 20 and not runs["drop"].any()
 
 
+def test_ablation_shares_view_labels_and_policy_features_between_runs(scene, rendered):
+    from meshloc.evaluation.ablation.caches import SharedViewFeatures, SharedWork
+
+    k = rendered
+    fake_map = SimpleNamespace(camera=k.cam, view_pose=lambda i: k.pose, cached_render=lambda i: k.res.rgb)
+    work = SharedWork(fake_map, k.renderer)
+    policy = LabelPolicy.resolve(["vegetation"], scene.label_names)
+    keep = SharedViewFeatures(work, "orb", k.matcher, 8)(0)
+    drop_a = SharedViewFeatures(work, "orb", k.matcher, 8, policy)(0)
+    drop_b = SharedViewFeatures(work, "orb", k.matcher, 8, policy)(0)
+    assert len(keep) == len(k.feats) and drop_a is drop_b and len(drop_a) < len(keep) - 20
+    assert work.counts["view_extract"] == 1 and work.counts["view_label"] == 1 and work.hits["view_select"] == 1
+    labels = keypoint_labels(drop_a.keypoints, k.res.label)
+    assert not (labels == TREE).any()
+
+
 # ---------------------------------------------------------------------------- ablation rows
 def test_ablation_builds_one_row_per_policy():
     from meshloc.evaluation.ablation import AblationSpec
