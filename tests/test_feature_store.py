@@ -127,7 +127,9 @@ def test_store_holds_every_view_lifted_as_the_refinement_would(world):
     st = m.feature_store("xfeat")
     e = m.manifest["local_features"]["xfeat"]
     assert st.n_views == m.n_views and e["n_keypoints"] == int(st.offsets[-1]) > 50 * m.n_views
-    assert e["bytes_per_view"] <= 72 * e["keypoints_per_view"] + 64  # ~70 bytes per keypoint
+    # 72 bytes per keypoint (uint16 xy, int8 x 64 descriptor, float16 scale and depth), + 2 for an int16 label
+    per_kp = 72 + (2 if st.labels is not None else 0)
+    assert e["bytes_per_view"] <= per_kp * e["keypoints_per_view"] + 64
     xf = features.create("xfeat", max_keypoints=1024)
     with renderers.create("embree", m.load_scene()) as r:
         for i in (3, 17, 40):
