@@ -505,8 +505,9 @@ def test_an_interrupted_grid_resumes_to_the_same_table_and_a_bug_costs_one_cell(
     assert len((out / ".journal.jsonl").read_text().splitlines()) == 1 + 2
     monkeypatch.setattr(localizer_mod.Localizer, "run", real_run)
     resumed = run_ablation(map_dir, ds, out, spec, **quiet, resume=True)
-    def untimed(res):  # the table without its timing columns (they differ run to run)
-        return [{**row, "metrics": {k: v for k, v in row["metrics"].items() if not k.startswith("t_")}}
+    def untimed(res):  # the table without its timing columns, nor their "best" marks (they differ run to run)
+        return [{**row, "metrics": {k: v for k, v in row["metrics"].items() if not k.startswith("t_")},
+                 **{b: [k for k in row[b] if not k.startswith("t_")] for b in ("best_in_init", "best_overall")}}
                 for row in res.table.to_json()["rows"]]
 
     for a, b in zip(untimed(resumed), untimed(whole)):

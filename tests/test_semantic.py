@@ -71,6 +71,14 @@ def test_glb_keeps_any_label_table(scene, tmp_path):
     want = np.unique(np.r_[scene.face_labels, np.full(extra.n_faces, -1)], return_counts=True)
     assert got[0].tolist() == want[0].tolist() == [-1, WALL, TREE] and got[1].tolist() == want[1].tolist()
     assert LabelPolicy.resolve(["vegetation"], back.label_names).drop_ids == {TREE}
+    # the map's scene (loaded file by file, as a map folder does) keeps the table too: the policy
+    # resolves there, not only in a plain load
+    from meshloc.geometry.geo import GeoFrame
+    from meshloc.mapping.plan import load_map_scene
+
+    map_scene = load_map_scene([tmp_path / "s.glb"], GeoFrame())[0]
+    assert map_scene.label_names[TREE] == "tree"
+    assert LabelPolicy.resolve(["vegetation"], map_scene.label_names).drop_ids == {TREE}
 
 
 # ---------------------------------------------------------------------------- the store

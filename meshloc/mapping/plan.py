@@ -84,7 +84,7 @@ def load_map_scene(paths: list[str | Path], frame: GeoFrame, root: str | Path | 
     """
     from meshloc.meshes.io import load_scene
 
-    parts, faces, sources = [], [], []
+    parts, faces, sources, label_names = [], [], [], {}
     crs = frame.crs
     for p in paths:
         s = load_scene([p], origin=frame.origin, crs=crs, root=root, allow_outside_paths=allow_outside_paths)
@@ -92,7 +92,8 @@ def load_map_scene(paths: list[str | Path], frame: GeoFrame, root: str | Path | 
         parts += s.parts
         faces.append(s.n_faces)
         sources += s.source
-    return MeshScene(parts=parts, origin=frame.origin, crs=crs, source=sources), faces
+        label_names.update(s.label_names)  # each file's own table (as load_scene merges them): "tree" stays 3
+    return MeshScene(parts=parts, origin=frame.origin, crs=crs, source=sources, label_names=label_names), faces
 
 
 @dataclass(eq=False)
