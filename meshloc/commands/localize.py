@@ -80,6 +80,14 @@ def preset_config(preset: str, options: dict):
     return config_from_preset(preset, **top)
 
 
+def parse_classes(text: str | None) -> tuple[str, ...] | None:
+    """``"vegetation+water"`` (or comma separated) -> ("vegetation", "water"); "none" -> (); None stays None."""
+    if text is None:
+        return None
+    items = tuple(x.strip() for x in text.replace("+", ",").split(",") if x.strip())
+    return () if items == ("none",) else items
+
+
 PRESET_HELP = "Named settings to start from (meshloc.localization.config.PRESETS: city, drone); options override them."
 
 
@@ -126,6 +134,10 @@ def register(app: typer.Typer) -> None:
         no_verify: bool = typer.Option(False, "--no-verify",
                                        help="Skip the verification of accepted poses (and their confidence and "
                                             "standard deviations): the inlier gate only."),
+        drop_classes: Optional[str] = typer.Option(
+            None, "--drop-classes", help="Semantic classes whose map-view keypoints are not matched, '+' or comma "
+                                         "separated (vegetation, water, dynamic; 'none': keep all); needs a mesh "
+                                         "with labels. [preset: none]"),
         viz: bool = typer.Option(False, "--viz", help="Write RESULTS/viz/<query>.png match images."),
         queries: Optional[str] = typer.Option(None, "--queries", help="Only these queries (comma separated)."),
         threads: Optional[int] = typer.Option(None, "--threads", min=1,
@@ -152,7 +164,7 @@ def register(app: typer.Typer) -> None:
             "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,
             "refine.gravity_tol_deg": gravity_tol, "min_confidence": min_confidence,
-            "verify.enabled": False if no_verify else None,
+            "verify.enabled": False if no_verify else None, "drop_classes": parse_classes(drop_classes),
         })
         typer.echo(run_localize(map_dir, dataset, out, config, viz, parse_names(queries), progress=not quiet,
                                 workers=workers, scheduler=scheduler, allow_outside_paths=allow_outside_paths,
