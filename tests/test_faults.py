@@ -298,7 +298,7 @@ def full_map(dataset, tmp_path_factory) -> Path:
 
 FILES = ["views.parquet", "descriptors.npy", "index.faiss", "descriptor/descriptor.json", "descriptor/state.npz",
          "features/orb/store.json", "features/orb/offsets.npy", "features/orb/keypoints.npy",
-         "features/orb/descriptors.npy", "features/orb/depth.npy"]
+         "features/orb/descriptors.npy", "features/orb/depth.npy", "features/orb/labels.npy"]
 
 
 def _truncate(p: Path) -> None:

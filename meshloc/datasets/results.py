@@ -482,12 +482,10 @@ class ResultJournal:
             if self._fresh:
                 with open(self.path, "w", encoding="utf-8") as f:
                     f.write(json.dumps({"key": self.key}) + "\n")
-            else:
+            elif (data := self.path.read_bytes()) and not data.endswith(b"\n"):
                 # a row cut short by a kill (read() dropped it): cut it off, or the next row would join it
-                data = self.path.read_bytes()
-                if data and not data.endswith(b"\n"):
-                    with open(self.path, "r+b") as f:
-                        f.truncate(data.rfind(b"\n") + 1)
+                with open(self.path, "r+b") as f:
+                    f.truncate(data.rfind(b"\n") + 1)
             self._f = open(self.path, "a", encoding="utf-8")
         self._f.write(json.dumps({"name": name, **record}) + "\n")
         self._f.flush()
