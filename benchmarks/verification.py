@@ -149,14 +149,14 @@ def load_rows(seed: str) -> list[dict]:
                 continue
             err = r.pose.error(gt) if r.pose is not None else (float("inf"), float("inf"))
             rows.append({"seed": seed, "strategy": strategy, "matcher": matcher, "it": it, "result": r,
-                         "t_m": err[0], "r_deg": err[1]})
+                         "t_m": err[0], "r_deg": err[1], "prior": ds.priors.get(r.name)})
     return rows
 
 
 def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[bool, str | None, float | None]:
     """(ok after verification, reason, confidence) of one recorded row."""
     from meshloc.localization.confidence import confidence
-    from meshloc.localization.verify import confidence_features, evidence_from_funnel, verdict
+    from meshloc.localization.verify import confidence_features, evidence_from_funnel, heading_difference, verdict
 
     r = row["result"]
     if r.status != "ok":
@@ -166,6 +166,11 @@ def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[boo
         return True, None, None
     if not verify_cfg.rerender:
         ev.rr_agree = ev.rr_matches = None
+    prior = row.get("prior")
+    if ev.heading_diff_deg is None and prior is not None and prior.local_yaw_deg is not None \
+            and prior.heading_acc_deg:  # recorded before the heading evidence: what the localizer computes
+        ev.heading_diff_deg = heading_difference(r.pose, prior.local_yaw_deg, verify_cfg.heading_max_pitch_deg)
+        ev.heading_acc_deg = None if ev.heading_diff_deg is None else float(prior.heading_acc_deg)
     why = verdict(ev, verify_cfg)
     conf = confidence(confidence_features(ev), models)
     if why is None and min_confidence is not None and conf is not None and conf < min_confidence:

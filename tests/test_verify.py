@@ -22,7 +22,7 @@ from meshloc.localization.confidence import (
 from meshloc.localization.strategies import LfrScore
 from meshloc.localization.verify import (
     VERIFICATION_FAILED, Evidence, VerifyConfig, confidence_features, coverage, evidence_from_funnel,
-    lfr_second_ratio, verdict,
+    heading_difference, lfr_second_ratio, verdict,
 )
 
 
@@ -71,17 +71,20 @@ def test_pose_covariance_agrees_with_monte_carlo():
 
 def _ev(**kw) -> Evidence:
     base = dict(n_inliers=200, n_lifted=250, reproj_px=1.2, coverage=0.5, prior_dist_m=3.0, prior_acc_m=3.0,
-                rr_agree=220, rr_matches=260, lfr_second_ratio=0.3, round_shift_m=0.1)
+                heading_diff_deg=10.0, heading_acc_deg=20.0, rr_agree=220, rr_matches=260, lfr_second_ratio=0.3,
+                round_shift_m=0.1)
     base.update(kw)
     return Evidence(**base)
 
 
 def test_each_check_fails_with_a_one_line_reason_and_passes_when_off():
-    on = VerifyConfig(prior_sigmas=3.0, prior_min_m=10.0, rerender_min_ratio=0.5, min_coverage=0.2,
-                      min_inlier_ratio=0.5, lfr_max_second_ratio=0.8, max_round_shift_m=1.0)
+    on = VerifyConfig(prior_sigmas=3.0, prior_min_m=10.0, heading_sigmas=3.0, heading_min_deg=45.0,
+                      rerender_min_ratio=0.5, min_coverage=0.2, min_inlier_ratio=0.5, lfr_max_second_ratio=0.8,
+                      max_round_shift_m=1.0)
     assert verdict(_ev(), on) is None
     cases = {
         "prior": _ev(prior_dist_m=30.0),  # 30 m > max(3 x 3 m, 10 m)
+        "heading": _ev(heading_diff_deg=85.0, heading_acc_deg=20.0),  # 85° > max(3 x 20°, 45°)
         "inlier ratio": _ev(n_inliers=100, n_lifted=250),
         "coverage": _ev(coverage=0.1),
         "re-render": _ev(rr_agree=50),
@@ -95,6 +98,9 @@ def test_each_check_fails_with_a_one_line_reason_and_passes_when_off():
     # the prior check allows prior_min_m however small the claimed accuracy, and needs a prior
     assert verdict(_ev(prior_dist_m=9.0, prior_acc_m=1.0), on) is None
     assert verdict(_ev(prior_dist_m=None, prior_acc_m=None), on) is None
+    # the heading check allows heading_min_deg however small the claimed accuracy
+    assert verdict(_ev(heading_diff_deg=40.0, heading_acc_deg=5.0), on) is None
+    assert verdict(_ev(heading_diff_deg=50.0, heading_acc_deg=5.0), on).startswith(f"{VERIFICATION_FAILED}: heading")
     # measurements that are absent (no LFr, one round, no re-render) never fail
     assert verdict(_ev(lfr_second_ratio=None, round_shift_m=None, rr_agree=None, rr_matches=None), on) is None
     with pytest.raises(MeshlocError, match="min_coverage"):
@@ -103,11 +109,20 @@ def test_each_check_fails_with_a_one_line_reason_and_passes_when_off():
         VerifyConfig(rerender=False, rerender_min_ratio=0.5)
 
 
+def test_heading_difference_wraps_and_skips_steep_cameras():
+    cam = Pose.from_yaw_pitch([0.0, 0.0, 1.6], 350.0, -10.0)
+    assert heading_difference(cam, 10.0, 75.0) == pytest.approx(20.0)  # across north, not 340
+    assert heading_difference(cam, 170.0, 75.0) == pytest.approx(180.0)
+    assert heading_difference(Pose.from_yaw_pitch([0.0, 0.0, 80.0], 90.0, -60.0), 80.0, 75.0) == pytest.approx(10.0)
+    assert heading_difference(Pose.from_yaw_pitch([0.0, 0.0, 80.0], 90.0, -85.0), 80.0, 75.0) is None  # nadir-ish
+
+
 def test_evidence_round_trips_through_the_funnel_columns():
     ev = _ev()
     back = evidence_from_funnel(ev.n_inliers, {"n_lifted": ev.n_lifted, **ev.funnel()})
     assert back is not None
-    for attr in ("n_inliers", "n_lifted", "reproj_px", "coverage", "prior_dist_m", "prior_acc_m", "rr_agree",
+    for attr in ("n_inliers", "n_lifted", "reproj_px", "coverage", "prior_dist_m", "prior_acc_m",
+                 "heading_diff_deg", "heading_acc_deg", "rr_agree",
                  "rr_matches", "lfr_second_ratio", "round_shift_m"):
         assert getattr(back, attr) == pytest.approx(getattr(ev, attr)), attr
     assert evidence_from_funnel(10, {"n_lifted": 20}) is None  # recorded without verification

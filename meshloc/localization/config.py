@@ -32,7 +32,11 @@ from meshloc.util.presets import build, merge, to_dict
 # highest recall, thresholds at least 1.25x from every development fix. There, two of the three
 # wrong fixes had re-render ratios 0 and 0.2 (right fixes >= 0.86), the third (re-render 1.05:
 # the render at the wrong pose looked alike) lay 59 m from its prior (right fixes <= 13.6 m, <= 2.8 prior sigmas).
-CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, rerender_min_ratio=0.5)
+# The heading check was added afterwards with the position check's rule fixed in advance (3 sigmas of
+# the compass's claimed accuracy, at least 45°), not searched: on every seed it refuses no right fix
+# (right fixes <= 58.9° off at 20° claimed) and it refuses seed 0's one surviving wrong fix (85° off).
+CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, heading_sigmas=3.0, heading_min_deg=45.0,
+                           rerender_min_ratio=0.5)
 
 
 @dataclass(frozen=True)

@@ -249,7 +249,9 @@ class Localizer:
         ev = gather_evidence(ref, camera, cfg.verify, scale=ref.threshold_px / cfg.refine.threshold_px,
                              prior_xy=prior_xy, prior_acc_m=None if q.prior is None else q.prior.h_acc_m,
                              renderer=self.renderer, matcher=self.matcher, max_rel_jump=cfg.refine.max_rel_jump,
-                             lfr=init.lfr, chosen_view=init.view_id, views_xyz=self.views_xyz)
+                             lfr=init.lfr, chosen_view=init.view_id, views_xyz=self.views_xyz,
+                             prior_yaw_deg=None if q.prior is None else q.prior.local_yaw_deg,
+                             prior_yaw_acc_deg=None if q.prior is None else q.prior.heading_acc_deg)
         for k, v in ev.times.items():
             times[k] = times.get(k, 0.0) + v
         return ev

@@ -7,6 +7,9 @@ front of the wrong facade. After the refinement has accepted a pose (the inlier 
 
 - ``prior``: the estimate's horizontal distance to the GNSS prior, in metres and in units of
   the prior's claimed accuracy (``h_acc_m``); absent without a prior.
+- ``heading``: the estimate's yaw against the prior's compass heading, in degrees and in units
+  of the heading's claimed accuracy (``heading_acc_deg``); absent without a heading, without its
+  accuracy, or for a camera looking almost straight up or down (its yaw is then ill-defined).
 - ``re-render``: a render *at the estimate*, matched to the query again; the matches whose
   lifted points reproject within the PnP threshold under the estimate are counted, without a
   new solve. A right pose sees its own image again, so most matches agree with it.
@@ -60,6 +63,10 @@ class VerifyConfig:
     prior_sigmas: float | None = None  # ... this many times the prior's claimed accuracy ...
     prior_min_m: float = 0.0  # ... and this many metres (receivers under-claim in street canyons)
     prior_default_acc_m: float = 5.0  # the accuracy of a prior whose h_acc_m is empty
+    # heading: fail when the estimate's yaw is farther from the prior's compass heading than both
+    heading_sigmas: float | None = None  # ... this many times the heading's claimed accuracy ...
+    heading_min_deg: float = 0.0  # ... and this many degrees (compasses under-claim near steel)
+    heading_max_pitch_deg: float = 75.0  # no heading check for a camera pitched more than this
     rerender: bool = True  # compute the re-render evidence (one render + match per ok query)
     rerender_min_ratio: float | None = None  # fail when agreeing matches at the estimate / PnP inliers is below
     min_coverage: float | None = None  # fail when fewer grid cells than this share hold an inlier
@@ -70,7 +77,8 @@ class VerifyConfig:
     max_round_shift_m: float | None = None  # fail when the last two rounds' estimates are farther apart
 
     def __post_init__(self) -> None:
-        for name in ("prior_sigmas", "rerender_min_ratio", "lfr_max_second_ratio", "max_round_shift_m"):
+        for name in ("prior_sigmas", "heading_sigmas", "rerender_min_ratio", "lfr_max_second_ratio",
+                     "max_round_shift_m"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise MeshlocError(f"verify.{name} must be positive or None, got {v}")
@@ -97,6 +105,8 @@ class Evidence:
     coverage: float
     prior_dist_m: float | None = None
     prior_acc_m: float | None = None
+    heading_diff_deg: float | None = None  # |estimate yaw - prior heading|, in [0, 180]
+    heading_acc_deg: float | None = None
     rr_agree: int | None = None  # re-render: matches agreeing with the estimate
     rr_matches: int | None = None
     lfr_second_ratio: float | None = None  # None: no LFr, or no distinct candidate
@@ -127,6 +137,7 @@ class Evidence:
             "verify_coverage": self.coverage, "verify_inlier_ratio": self.inlier_ratio,
             "verify_reproj_px": self.reproj_px,
             "verify_prior_dist_m": self.prior_dist_m, "verify_prior_acc_m": self.prior_acc_m,
+            "verify_heading_diff_deg": self.heading_diff_deg, "verify_heading_acc_deg": self.heading_acc_deg,
             "verify_rr_agree": self.rr_agree, "verify_rr_matches": self.rr_matches,
             "verify_lfr_second_ratio": self.lfr_second_ratio, "verify_round_shift_m": self.round_shift_m,
         }
@@ -181,11 +192,14 @@ def rematch_at(pose: Pose, query_features: Features, query_camera: Camera, rende
 def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale: float, prior_xy: np.ndarray | None,
                     prior_acc_m: float | None, renderer: Any, matcher: Matcher, max_rel_jump: float,
                     lfr: Sequence[Any] = (), chosen_view: int | None = None,
-                    views_xyz: np.ndarray | None = None) -> Evidence:
+                    views_xyz: np.ndarray | None = None, prior_yaw_deg: float | None = None,
+                    prior_yaw_acc_deg: float | None = None) -> Evidence:
     """The evidence about ``ref`` (an accepted :class:`~meshloc.localization.refine.Refinement`).
 
     ``scale``: query pixels per matching pixel; ``prior_xy``: the prior's local position (None:
-    no prior); ``prior_acc_m``: its claimed accuracy (None: ``cfg.prior_default_acc_m``)."""
+    no prior); ``prior_acc_m``: its claimed accuracy (None: ``cfg.prior_default_acc_m``);
+    ``prior_yaw_deg`` / ``prior_yaw_acc_deg``: the prior's compass heading as a grid azimuth and its
+    claimed accuracy (either None: no heading evidence)."""
     best, pose = ref.best, ref.pose
     inl = best.inliers
     p2, p3 = best.matches.kpts0[inl], best.lifted.points3d[inl]
@@ -196,6 +210,9 @@ def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale:
     if prior_xy is not None:
         ev.prior_dist_m = float(np.linalg.norm(pose.center[:2] - np.asarray(prior_xy, np.float64)[:2]))
         ev.prior_acc_m = float(prior_acc_m) if prior_acc_m else cfg.prior_default_acc_m
+    if prior_yaw_deg is not None and prior_yaw_acc_deg:
+        ev.heading_diff_deg = heading_difference(pose, prior_yaw_deg, cfg.heading_max_pitch_deg)
+        ev.heading_acc_deg = None if ev.heading_diff_deg is None else float(prior_yaw_acc_deg)
     if lfr and chosen_view is not None and views_xyz is not None:
         ev.lfr_second_ratio = lfr_second_ratio(lfr, chosen_view, views_xyz, cfg.lfr_distinct_m)
     solved = [r.pnp.pose for r in ref.rounds if r.pnp is not None and r.pnp.pose is not None]
@@ -210,6 +227,15 @@ def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale:
     return ev
 
 
+def heading_difference(pose: Pose, prior_yaw_deg: float, max_pitch_deg: float) -> float | None:
+    """|yaw of ``pose`` - ``prior_yaw_deg``| in [0, 180] degrees (both grid azimuths); None for a
+    camera pitched more than ``max_pitch_deg``, whose yaw a compass does not pin down."""
+    yaw, pitch, _ = pose.yaw_pitch_roll
+    if abs(pitch) > max_pitch_deg:
+        return None
+    return float(abs((yaw - prior_yaw_deg + 180.0) % 360.0 - 180.0))
+
+
 def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:
     """None when ``ev`` passes every check that is on; else the one-line no_fix reason of the first
     failing one, ``verification failed: <check>: <detail>``."""
@@ -219,6 +245,12 @@ def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:
         if ev.prior_dist_m > limit:
             return (f"{VERIFICATION_FAILED}: prior: {ev.prior_dist_m:.1f} m from the prior > {limit:.1f} m "
                     f"({cfg.prior_sigmas:g} x {ev.prior_acc_m:.1f} m, at least {cfg.prior_min_m:g} m)")
+    if cfg.heading_sigmas is not None and ev.heading_diff_deg is not None:
+        limit = max(cfg.heading_sigmas * ev.heading_acc_deg, cfg.heading_min_deg)
+        if ev.heading_diff_deg > limit:
+            return (f"{VERIFICATION_FAILED}: heading: {ev.heading_diff_deg:.0f}° from the prior's heading > "
+                    f"{limit:.0f}° ({cfg.heading_sigmas:g} x {ev.heading_acc_deg:.0f}°, at least "
+                    f"{cfg.heading_min_deg:g}°)")
     if cfg.min_inlier_ratio is not None and ev.inlier_ratio < cfg.min_inlier_ratio:
         return (f"{VERIFICATION_FAILED}: inlier ratio: {ev.n_inliers}/{ev.n_lifted} = {ev.inlier_ratio:.2f} "
                 f"< {cfg.min_inlier_ratio:g}")
@@ -263,6 +295,7 @@ def evidence_from_funnel(n_inliers: int, funnel: dict[str, Any]) -> Evidence | N
         n_lifted = int(round(n_inliers / ratio))
     return Evidence(n_inliers=int(n_inliers), n_lifted=n_lifted, reproj_px=float(g("verify_reproj_px", 0.0)),
                     coverage=float(g("verify_coverage")), prior_dist_m=g("verify_prior_dist_m"),
-                    prior_acc_m=g("verify_prior_acc_m"), rr_agree=g("verify_rr_agree"),
+                    prior_acc_m=g("verify_prior_acc_m"), heading_diff_deg=g("verify_heading_diff_deg"),
+                    heading_acc_deg=g("verify_heading_acc_deg"), rr_agree=g("verify_rr_agree"),
                     rr_matches=g("verify_rr_matches"), lfr_second_ratio=g("verify_lfr_second_ratio"),
                     round_shift_m=g("verify_round_shift_m"))
