@@ -168,7 +168,7 @@ def extraction_rate(map_dir: Path, n: int = 16) -> float:
     cam = Camera.from_colmap(m.manifest["camera"])
     with renderers.create("embree", m.load_scene()) as r:
         images = [r.render(cam, m.view_pose(int(i))).rgb for i in np.linspace(0, m.n_views - 1, n).astype(int)]
-    x = features.create("xfeat", max_size=None, max_keypoints=1024)
+    x = features.create("xfeat", max_size=max(cam.width, cam.height), max_keypoints=1024)  # no resize
     x.extract(images[0])
     t0 = time.perf_counter()
     for im in images:
@@ -264,6 +264,7 @@ def main() -> None:
         tf = toufeng_scene()
         if tf is not None:
             doc["queries"].append(query_rows("toufeng", *tf, repeats=args.repeats))
+            write_json_atomic(args.out, doc)
     workers = [int(w) for w in args.workers.split(",") if w.strip()]
     if workers:
         l0 = load()
