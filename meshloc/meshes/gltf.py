@@ -38,10 +38,11 @@ _NAME_LABEL_RE = re.compile(
 # integer positions (not normalized ones: refused below); the rest change nothing a renderer
 # here draws. 3D Tiles content may also require CESIUM_RTC, which meshloc.meshes.tiles3d applies.
 SUPPORTED_REQUIRED = ("KHR_draco_mesh_compression", "KHR_mesh_quantization", "KHR_materials_unlit",
-                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness")
+                      "KHR_materials_emissive_strength", "KHR_materials_pbrSpecularGlossiness",
+                      "EXT_mesh_features", "EXT_structural_metadata")  # feature ids and classes: face labels
 
 
-def _gltf_json(path: Path) -> tuple[dict, bytes | None]:
+def gltf_json(path: Path) -> tuple[dict, bytes | None]:
     data = path.read_bytes()
     if path.suffix.lower() == ".gltf":
         try:
@@ -110,7 +111,7 @@ def check_gltf_images(path: Path, root: Path | None = None, allow_outside: bool 
     buffers, which trimesh reads next) stays inside ``root`` (default: the file's folder) unless
     ``allow_outside``. ``parsed`` is the file's (JSON, BIN chunk) when already read (GLB inside a
     3D Tiles b3dm)."""
-    js, binary = _gltf_json(path) if parsed is None else parsed
+    js, binary = gltf_json(path) if parsed is None else parsed
     check_gltf_extensions(js, path, also)
     root = path.parent if root is None else root
     for i, buf in enumerate(js.get("buffers") or []):

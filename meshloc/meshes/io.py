@@ -52,7 +52,7 @@ import numpy as np
 
 from meshloc.errors import InputError
 from meshloc.geometry.scene import SEMANTIC_LABELS, MeshPart, MeshScene
-from meshloc.meshes import cityjson, gltf, obj, ply, tiles3d
+from meshloc.meshes import cityjson, feature_classes, gltf, obj, ply, tiles3d
 from meshloc.meshes.raw import RawFile, RawPart, check_image_file, one_line, origin_array, raw_part
 from meshloc.util.paths import resolve_inside
 
@@ -295,10 +295,12 @@ def _load_file(path: Path, opts: dict) -> RawFile:
     except Exception as e:  # trimesh raises many kinds for bad files
         raise InputError(path, f"cannot read {ext[1:].upper()} file: {one_line(e)}") from None
 
-    declared = None
+    declared, classes = None, {}
     if ext in (".glb", ".gltf"):
         declared_origin, declared_crs = gltf.declared_frame(tscene)
         declared = gltf.declared_labels(tscene)  # the meshloc writer's own label table and nodes
+        if declared is None:  # another writer's: EXT_mesh_features classes, else label words in names
+            classes = feature_classes.metadata_classes(*gltf.gltf_json(path), path)
 
     parts: list[RawPart] = []
     multi = len(tscene.graph.nodes_geometry) > 1
@@ -321,10 +323,12 @@ def _load_file(path: Path, opts: dict) -> RawFile:
         elif ext == ".ply":
             ply.fill_ply_extras(part, geom, header, path)
         else:
+            part.face_labels = feature_classes.face_labels(geom, classes)
             label = declared[1].get(node) if declared else gltf.label_from_names(node, gname)
-            if label is not None:
+            if label is not None and part.face_labels is None:
                 part.face_labels = np.full(len(part.faces), label, np.int32)
         parts.append(part)
     if not parts:
         raise InputError(path, "mesh has no faces")
-    return RawFile(path, parts, declared_origin, declared_crs, label_names=declared[0] if declared else None)
+    names = declared[0] if declared else (tiles3d.TILESET_LABELS if classes else None)
+    return RawFile(path, parts, declared_origin, declared_crs, label_names=names)

@@ -113,7 +113,7 @@ def open_tiles(paths: PathLike | Iterable[PathLike], frame: GeoFrame, root: Path
         if mesh_format(f) == "3dtiles":
             index = tiles3d.read_tile_index(f, root, allow_outside_paths)
             roots.append(_add_tileset(tiles, index, frame))
-            labels.update(SEMANTIC_LABELS)
+            labels.update(tiles3d.TILESET_LABELS)
         else:
             plain.append(f)
     for f, box in zip(plain, _file_boxes(plain, frame, root, allow_outside_paths, cache_index)):

@@ -44,7 +44,8 @@ import numpy as np
 
 from meshloc.errors import InputError
 from meshloc.geometry.geo import GeoFrame, enu_to_ecef
-from meshloc.meshes import gltf
+from meshloc.geometry.scene import SEMANTIC_LABELS
+from meshloc.meshes import feature_classes, gltf
 from meshloc.meshes.raw import RawFile, RawPart, one_line, raw_part
 
 PathLike = str | Path
@@ -55,6 +56,8 @@ UP_AXES = {"Y": Y_UP_TO_Z_UP, "Z": np.eye(4), "X": X_UP_TO_Z_UP}
 SUPPORTED_EXTENSIONS = ("3DTILES_content_gltf",)  # required tileset extensions read here
 MESH_MAGICS = (b"glTF", b"b3dm", b"cmpt")
 ECEF_HEIGHTS = (-1000.0, 10000.0)  # ellipsoidal heights (m) that mark earth-centred vertices
+# label names of every tileset: node-name labels (indoor words) and feature classes, disjoint ids
+TILESET_LABELS: dict[int, str] = SEMANTIC_LABELS | feature_classes.TILE_LABELS
 _LEGACY = 570425344  # a b3dm length this large is JSON text: one of Cesium's legacy headers
 
 
@@ -305,8 +308,8 @@ def load_tile(index: TileIndex, tile: Tile) -> list[RawPart]:
             _check_gltf_uris(f, index)
             parts += _gltf_parts(f, None, tile, None, name)
         else:
-            for glb, rtc in _glbs(f.read_bytes(), f):
-                parts += _gltf_parts(f, glb, tile, rtc, name)
+            for glb, rtc, batch in _glbs(f.read_bytes(), f):
+                parts += _gltf_parts(f, glb, tile, rtc, name, batch)
     return parts
 
 
@@ -322,11 +325,11 @@ def _translation(t) -> np.ndarray:
     return T
 
 
-def _glbs(data: bytes, path: Path) -> list[tuple[bytes, np.ndarray | None]]:
-    """The GLBs of a content file with their RTC_CENTER: GLB, b3dm, or cmpt of those."""
+def _glbs(data: bytes, path: Path) -> list[tuple[bytes, np.ndarray | None, dict | None]]:
+    """The GLBs of a content file with their RTC_CENTER and batch table JSON: GLB, b3dm, or cmpt of those."""
     magic = data[:4]
     if magic == b"glTF":
-        return [(data, None)]
+        return [(data, None, None)]
     if magic == b"b3dm":
         return [_b3dm(data, path)]
     if magic == b"cmpt":
@@ -346,7 +349,7 @@ def _glbs(data: bytes, path: Path) -> list[tuple[bytes, np.ndarray | None]]:
     raise InputError(path, f"tile content is {what}; only meshes (glb, gltf, b3dm, cmpt) are read")
 
 
-def _b3dm(data: bytes, path: Path) -> tuple[bytes, np.ndarray | None]:
+def _b3dm(data: bytes, path: Path) -> tuple[bytes, np.ndarray | None, dict | None]:
     if len(data) < 28:
         raise InputError(path, "b3dm: truncated header")
     _, version, length, ft_json, ft_bin, bt_json, bt_bin = struct.unpack_from("<4s6I", data, 0)
@@ -373,8 +376,15 @@ def _b3dm(data: bytes, path: Path) -> tuple[bytes, np.ndarray | None]:
             rtc = np.asarray(c, np.float64)
         if rtc is not None and (rtc.shape != (3,) or not np.all(np.isfinite(rtc))):
             raise InputError(path, f"b3dm: RTC_CENTER must be 3 numbers, got {c!r}")
+    batch = None
+    if bt_json:  # per-feature properties; a class property labels the faces (meshloc.meshes.feature_classes)
+        start = header + ft_json + ft_bin
+        try:
+            batch = json.loads(data[start: start + bt_json])
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(path, f"b3dm: batch table is not valid JSON: {one_line(e)}") from None
     start = header + ft_json + ft_bin + bt_json + bt_bin
-    return data[start:length], rtc
+    return data[start:length], rtc, batch
 
 
 def _check_gltf_uris(f: Path, index: TileIndex) -> None:
@@ -387,7 +397,8 @@ def _check_gltf_uris(f: Path, index: TileIndex) -> None:
                 _inside(f.parent / unquote(uri), f, index.root, index.allow_outside, f"{kind[:-1]} '{uri}'")
 
 
-def _gltf_parts(f: Path, glb: bytes | None, tile: Tile, rtc: np.ndarray | None, name: str) -> list[RawPart]:
+def _gltf_parts(f: Path, glb: bytes | None, tile: Tile, rtc: np.ndarray | None, name: str,
+                batch: dict | None = None) -> list[RawPart]:
     import trimesh
 
     parsed = gltf.parse_glb(glb, f) if glb is not None else (_read_json(f), None)
@@ -404,6 +415,10 @@ def _gltf_parts(f: Path, glb: bytes | None, tile: Tile, rtc: np.ndarray | None, 
             ts = trimesh.load_scene(str(f), file_type="gltf", process=False)
     except Exception as e:  # trimesh raises many kinds for bad files
         raise InputError(f, f"cannot read the tile's glTF: {one_line(e)}") from None
+    classes = feature_classes.metadata_classes(*parsed, f)
+    batch_labels = feature_classes.batch_table_classes(batch)
+    if batch_labels is not None:
+        classes.setdefault("_BATCHID", batch_labels)
     parts = []
     for node in ts.graph.nodes_geometry:
         T_node, gname = ts.graph[node]
@@ -411,7 +426,8 @@ def _gltf_parts(f: Path, glb: bytes | None, tile: Tile, rtc: np.ndarray | None, 
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
         part = raw_part(geom, T @ np.asarray(T_node, np.float64), f"{name}/{node}", f)
-        label = gltf.label_from_names(node, gname)
+        part.face_labels = feature_classes.face_labels(geom, classes)
+        label = gltf.label_from_names(node, gname) if part.face_labels is None else None
         if label is not None:
             part.face_labels = np.full(len(part.faces), label, np.int32)
         parts.append(part)
@@ -434,14 +450,14 @@ def load_tileset(path: PathLike, crs: str | None = None, max_error: float | None
     if ecef is None:
         ecef = _looks_earth_centred(parts)
     if not ecef:
-        return RawFile(index.path, parts)
+        return RawFile(index.path, parts, label_names=TILESET_LABELS)
     if crs is None:
         raise InputError(index.path, "tiles are earth-centred (ECEF); a CRS is needed to bring them into a local "
                                      "frame (give crs, or load the tileset through a dataset with a crs)")
     frame = GeoFrame(crs)  # origin 0: local == CRS coordinates
     for p in parts:
         p.vertices = frame.ecef_to_local(p.vertices)
-    return RawFile(index.path, parts, crs=crs, in_crs=True)
+    return RawFile(index.path, parts, crs=crs, in_crs=True, label_names=TILESET_LABELS)
 
 
 def _looks_earth_centred(parts: list[RawPart]) -> bool:

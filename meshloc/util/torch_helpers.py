@@ -191,9 +191,13 @@ def mutual_nn(d0: torch.Tensor, d1: torch.Tensor, min_cossim: float) -> tuple[np
     """Mutual nearest neighbours of L2-normalised descriptors with cosine similarity > ``min_cossim``."""
     if len(d0) == 0 or len(d1) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
-    sim = d0.float() @ d1.float().T
-    best01, nn01 = sim.max(dim=1)
-    nn10 = sim.argmax(dim=0)
-    i0 = torch.arange(len(d0), device=d0.device)
+    a, b = d0.float(), d1.float()
+    # On a CPU, torch's row max and column argmax of a 2048 x 1024 matrix take 10 and 30 ms, numpy's
+    # row argmax 1 ms: the column direction is a second matmul (9 ms) read row-wise.
+    s01 = (a @ b.T).cpu().numpy()
+    nn01 = s01.argmax(axis=1)
+    i0 = np.arange(len(s01))
+    best01 = s01[i0, nn01]
+    nn10 = (b @ a.T).cpu().numpy().argmax(axis=1)
     keep = (nn10[nn01] == i0) & (best01 > min_cossim)
-    return i0[keep].cpu().numpy(), nn01[keep].cpu().numpy(), best01[keep].cpu().numpy().astype(np.float32)
+    return i0[keep], nn01[keep].astype(np.int64), best01[keep].astype(np.float32)
