@@ -281,3 +281,34 @@ def test_dask_localization_equals_single_process(world, tmp_path):
     # the folders say the same, but for the times and who ran them
     assert (tmp_path / "one" / "poses.txt").read_text() == (tmp_path / "two" / "poses.txt").read_text()
     assert [r.name for r in read_results(tmp_path / "two")] == [r.name for r in one]
+
+
+def test_the_first_round_reuses_lfr_matches_with_identical_results(world, tmp_path, monkeypatch):
+    """LFr's full-matcher matches of the chosen view are the stored round's: passing them on
+    saves one match per query and changes nothing."""
+    from meshloc.localization import localizer as localizer_mod
+    from meshloc.localization.config import config_from_preset
+    from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
+
+    ds, map_dir, _ = world
+    cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})
+    got, calls = {}, {}
+    real_refine = localizer_mod.refine_pose
+    for reuse in (True, False):
+        if not reuse:
+            monkeypatch.setattr(localizer_mod, "refine_pose",
+                                lambda *a, **k: real_refine(*a, **{**k, "stored_matches": None}))
+        with Localizer.from_map(map_dir, cfg) as loc:
+            n = [0]
+            full = loc.matcher.match_features
+            loc.matcher.match_features = lambda *a, **k: (n.__setitem__(0, n[0] + 1), full(*a, **k))[1]
+            res = localize_dataset(loc, ds, tmp_path / str(reuse), progress=False)
+        got[reuse], calls[reuse] = res, n[0]
+    refined = sum(r.status == "ok" or (r.reason or "").startswith(("too few inliers", "reprojection")) for r in got[True])
+    assert refined >= 5
+    assert [(r.name, r.status, r.n_inliers) for r in got[True]] == [(r.name, r.status, r.n_inliers) for r in got[False]]
+    for a, b in zip(got[True], got[False]):
+        if a.pose is not None:
+            assert np.allclose(a.pose.matrix, b.pose.matrix)
+    assert calls[False] - calls[True] >= refined  # one match fewer per query whose first round ran

@@ -732,3 +732,31 @@ def test_an_internal_error_costs_one_query_and_its_traceback_goes_to_errors_log(
     assert f"--- query {names[1]}" in log and "Traceback" in log and "ZeroDivisionError" in log
     assert names[0] not in log
     assert read_results(out)[1].reason == by[names[1]].reason
+
+
+def test_cheap_lfr_confirms_the_best_of_its_ranking_with_the_full_matcher():
+    """Cheap counts rank, the ``confirm`` best are counted again by the full matcher, and the
+    best full count wins even where an unconfirmed cheap count is higher."""
+    from types import SimpleNamespace
+
+    from meshloc.features import Matches
+    from meshloc.localization.strategies import lfr_scores
+
+    def matches(n: int) -> Matches:
+        k = np.zeros((n, 2))
+        return Matches(k, k, np.ones(n, np.float32), np.arange(n), np.arange(n))
+
+    cheap = {0: 30, 1: 50, 2: 45, 3: 10}
+    full = {0: 400, 1: 20, 2: 200, 3: 500}
+    feats = {i: SimpleNamespace(view=i, extra={}) for i in cheap}
+    calls = []
+    m = SimpleNamespace(match_cheap=lambda q, f: matches(cheap[f.view]),
+                        match_features=lambda q, f: (calls.append(f.view), matches(full[f.view]))[1])
+    q = SimpleNamespace(extra={})
+    s = lfr_scores(q, [0, 1, 2, 3], feats.__getitem__, m, verify=False, cheap=True, confirm=2)
+    assert sorted(calls) == [1, 2]  # the cheap ranking's two best
+    assert [x.full for x in s] == [False, True, True, False]
+    assert best_lfr(s).view_id == 2 and best_lfr(s).matches is not None and len(best_lfr(s).matches) == 200
+    calls.clear()
+    s = lfr_scores(q, [0, 1, 2, 3], feats.__getitem__, m, verify=False)  # full on every candidate
+    assert calls == [0, 1, 2, 3] and best_lfr(s).view_id == 3

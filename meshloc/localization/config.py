@@ -70,7 +70,8 @@ class LocalizerConfig:
     prior_max_dist_m: float = 50.0  # gfr-snnr-lfr: a view farther than this from the prior is no candidate
     lfr_verify: bool = True  # LFr counts fundamental-matrix (MAGSAC++) inliers, not raw matches
     lfr_min_matches: int = 15  # below this for the best LFr candidate: no_fix "too few matches"
-    lfr_cheap: bool = False  # rank LFr candidates with the matcher's cheap match (XFeat-LighterGlue: mutual NN)
+    lfr_cheap: bool = False  # rank LFr candidates with the matcher's cheap match (XFeat-LighterGlue: mutual NN) ...
+    lfr_confirm: int = 2  # ... and count this many of that ranking's best again with the full matcher
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -91,7 +92,8 @@ class LocalizerConfig:
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
             raise MeshlocError(f"unknown strategy {self.strategy!r}; expected one of {', '.join(STRATEGIES)}")
-        for name in ("top_k", "snn_max_candidates", "snnr_retrieve", "snnr_keep", "max_keypoints", "feature_cache"):
+        for name in ("top_k", "snn_max_candidates", "snnr_retrieve", "snnr_keep", "max_keypoints", "feature_cache",
+                     "lfr_confirm"):
             if getattr(self, name) < 1:
                 raise MeshlocError(f"{name} must be >= 1, got {getattr(self, name)}")
         radii = list(self.snn_radii)

@@ -227,12 +227,14 @@ class Localizer:
         t_refine = None
         if init.reason is None:
             t0 = time.perf_counter()
-            stored = None
+            stored, stored_matches = None, None
             if init.view_id is not None and hasattr(self.view_features, "stored"):
                 stored = self.view_features.stored(init.view_id)  # the first round from stored 2D-3D points
+                # LFr's full-matcher matches of the chosen view are those the first round would compute
+                stored_matches = next((s.matches for s in init.lfr or () if s.view_id == init.view_id), None)
             ref = refine_pose(image, camera, init.pose, self.renderer, self.matcher, cfg.refine,
                               query_features=init.query_features, gravity=q.gravity, stored=stored,
-                              policy=self.policy)
+                              policy=self.policy, stored_matches=stored_matches)
             for k, v in ref.times.items():
                 times[k] = times.get(k, 0.0) + v
             if ref.pose is not None and cfg.verify.enabled:
@@ -314,7 +316,7 @@ class Localizer:
             with StageTimer(times, "lfr"):
                 init.lfr = lfr_scores(init.query_features, init.candidates, self.view_features, self.matcher,
                                       verify=cfg.lfr_verify, threshold_px=cfg.refine.threshold_px,
-                                      cheap=cfg.lfr_cheap)
+                                      cheap=cfg.lfr_cheap, confirm=cfg.lfr_confirm)
             best = best_lfr(init.lfr)
             view = best.view_id
             if best.n_verified < cfg.lfr_min_matches:

@@ -209,12 +209,15 @@ def _round_key(r: Round) -> tuple:
 
 
 def stored_round(query_features: Features, query_camera: Camera, stored: StoredView2D3D, matcher: Matcher,
-                 config: RefineConfig, gravity: np.ndarray | None, times: dict[str, float]) -> Round:
-    """The first round from a map view's stored 2D-3D points: match, PnP, gate."""
+                 config: RefineConfig, gravity: np.ndarray | None, times: dict[str, float],
+                 matches: Matches | None = None) -> Round:
+    """The first round from a map view's stored 2D-3D points: match (unless ``matches`` of the
+    query against ``stored.features`` are given), PnP, gate."""
     scale = query_pixel_scale(query_camera, stored.camera, matcher.max_size)
     threshold = config.threshold_px * scale
     t0 = time.perf_counter()
-    matches = matcher.match_features(query_features, stored.features)
+    if matches is None:
+        matches = matcher.match_features(query_features, stored.features)
     t1 = time.perf_counter()
     times["match"] += t1 - t0
     common = dict(view_id=stored.view_id, threshold_px=threshold)
@@ -240,7 +243,8 @@ def stored_round(query_features: Features, query_camera: Camera, stored: StoredV
 def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, renderer: Renderer,
                 matcher: Matcher, config: RefineConfig = RefineConfig(), *,
                 query_features: Features | None = None, gravity: np.ndarray | None = None,
-                stored: StoredView2D3D | None = None, policy: LabelPolicy = LabelPolicy()) -> Refinement:
+                stored: StoredView2D3D | None = None, policy: LabelPolicy = LabelPolicy(),
+                stored_matches: Matches | None = None) -> Refinement:
     """Refine ``init_pose`` (world -> camera) of the query by render-and-match rounds.
 
     ``query_image`` is RGB uint8 with the size of ``query_camera`` (a non-panoramic COLMAP
@@ -248,7 +252,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     ``query_features``: the query's features from ``matcher`` if already extracted.
     ``gravity``: the measured down direction (world -z) in the camera frame.
     ``stored``: the initial view's stored 2D-3D points; the first round then uses them instead
-    of a render (``init_pose`` is that view's pose; its features already follow ``policy``).
+    of a render (``init_pose`` is that view's pose; its features already follow ``policy``);
+    ``stored_matches``: the query's full-matcher matches against them, when LFr computed them.
     ``policy``: the label classes whose render keypoints are not matched.
     """
     if query_camera.is_panorama:
@@ -273,7 +278,7 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     pose = init_pose
     n_render = config.iterations
     if stored is not None:
-        first = stored_round(query_features, query_camera, stored, matcher, config, gravity, times)
+        first = stored_round(query_features, query_camera, stored, matcher, config, gravity, times, stored_matches)
         rounds.append(first)
         n_render -= 1
         if first.pnp is None or first.pnp.pose is None or \

@@ -15,12 +15,12 @@ Functions here are plain array code so they can be tested without a map.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 
-from meshloc.features import Features, Matcher
+from meshloc.features import Features, Matcher, Matches
 
 STRATEGIES = ("gfr", "gfr-lfr", "snn-lfr", "gfr-snnr-lfr", "oracle")
 NEEDS_PRIOR = frozenset({"snn-lfr", "gfr-snnr-lfr"})
@@ -63,6 +63,8 @@ class LfrScore:
     view_id: int
     n_matches: int  # matches of the matcher
     n_verified: int  # of those, inliers of a fundamental matrix (== n_matches without verification)
+    full: bool = True  # counted with the full matcher (False: the cheap ranking match)
+    matches: Matches | None = field(default=None, compare=False, repr=False)  # the full matcher's, kept for refinement
 
 
 def verified_count(kpts0: np.ndarray, kpts1: np.ndarray, threshold_px: float, seed: int = 0) -> int:
@@ -93,32 +95,42 @@ def verified_count(kpts0: np.ndarray, kpts1: np.ndarray, threshold_px: float, se
 
 
 def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Callable[[int], Features],
-               matcher: Matcher, verify: bool = True, threshold_px: float = 3.0, cheap: bool = False) -> list[LfrScore]:
+               matcher: Matcher, verify: bool = True, threshold_px: float = 3.0, cheap: bool = False,
+               confirm: int = 2) -> list[LfrScore]:
     """Match the query against each candidate view and count the (verified) matches.
 
     ``threshold_px`` is the epipolar threshold at matching resolution; it is scaled to the
-    coarser original image of each pair. ``cheap``: rank with :meth:`Matcher.match_cheap`
-    (the refinement then matches the chosen view with the full matcher).
+    coarser original image of each pair. ``cheap``: rank every candidate with
+    :meth:`Matcher.match_cheap`, then count the ``confirm`` best of that ranking again with the
+    full matcher (:func:`best_lfr` prefers those). The full matcher's matches are kept on their
+    scores, so the refinement's first round need not match the chosen view again.
     """
-    match = matcher.match_cheap if cheap else matcher.match_features
-    out = []
-    for i in ids:
+    def score(i: int, full: bool) -> LfrScore:
         f = view_features(int(i))
-        m = match(query_features, f)
+        m = (matcher.match_features if full else matcher.match_cheap)(query_features, f)
         n_ver = len(m)
         if verify:
             s = max(max(query_features.extra.get("scale", (1.0, 1.0))), max(f.extra.get("scale", (1.0, 1.0))))
             n_ver = verified_count(m.kpts0, m.kpts1, threshold_px * s)
-        out.append(LfrScore(int(i), len(m), n_ver))
+        return LfrScore(int(i), len(m), n_ver, full, m if full else None)
+
+    out = [score(i, not cheap) for i in ids]
+    if cheap:
+        for j in sorted(range(len(out)), key=lambda j: _rank_key(out, j), reverse=True)[:max(confirm, 1)]:
+            out[j] = score(out[j].view_id, True)
     return out
 
 
+def _rank_key(scores: Sequence[LfrScore], j: int) -> tuple:
+    return scores[j].full, scores[j].n_verified, scores[j].n_matches, -j
+
+
 def best_lfr(scores: Sequence[LfrScore]) -> LfrScore | None:
-    """The candidate with the most verified matches (the earlier in the list on ties)."""
+    """The candidate with the most verified matches (those of the full matcher before cheap
+    counts, then more raw matches, then the earlier in the list)."""
     if not scores:
         return None
-    k = max(range(len(scores)), key=lambda j: (scores[j].n_verified, scores[j].n_matches, -j))
-    return scores[k]
+    return scores[max(range(len(scores)), key=lambda j: _rank_key(scores, j))]
 
 
 def yaw_difference_deg(a, b) -> np.ndarray:

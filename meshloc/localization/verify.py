@@ -165,7 +165,8 @@ def lfr_second_ratio(lfr: Sequence[Any], chosen: int, views_xyz: np.ndarray, dis
     if best is None or best.n_verified <= 0:
         return None
     c = views_xyz[chosen, :2]
-    others = [s.n_verified for s in lfr if np.linalg.norm(views_xyz[s.view_id, :2] - c) > distinct_m]
+    others = [s.n_verified for s in lfr  # counts of one matcher only (cheap LFr confirms a few)
+              if s.full == best.full and np.linalg.norm(views_xyz[s.view_id, :2] - c) > distinct_m]
     return max(others) / best.n_verified if others else None
 
 
