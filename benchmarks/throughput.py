@@ -49,7 +49,8 @@ from meshloc.util.files import write_json_atomic  # noqa: E402
 WORK = ROOT / "out" / "bench_throughput"
 OUT = ROOT / "benchmarks" / "results" / "throughput.json"
 TOUFENG = ROOT.parent / "shared" / "data" / "odm-toufeng"
-STAGES = ("read", "describe", "retrieve", "prior_filter", "extract", "lfr", "render", "match", "lift", "pnp")
+STAGES = ("read", "describe", "retrieve", "prior_filter", "extract", "lfr", "render", "match", "lift", "pnp", "verify",
+          "verify_render")
 MATCHER = "xfeat-lighterglue"
 STRATEGY = "gfr-snnr-lfr"
 
@@ -217,13 +218,14 @@ def fmt(x, nd=2) -> str:
 
 def tables(doc: dict) -> str:
     lines = ["| scene | mode | query s (median / p90) | extraction s | query / extraction | lfr s | refine s | "
-             "ok | wrong | recall (5 m, 10°) | load |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "of which verify s | ok | wrong | recall (5 m, 10°) | load |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for q in doc["queries"]:
         for mode, r in q["modes"].items():
             lines.append(f"| {q['scene']} | {mode} | {fmt(r['total_s']['median'])} / {fmt(r['total_s']['p90'])} | "
                          f"{fmt(q['extraction_s']['median'], 3)} | {fmt(r['query_over_extraction'], 1)} | "
                          f"{fmt(r['stages']['lfr']['median'])} | {fmt(r['t_refine_s']['median'])} | "
-                         f"{r['n_ok']}/{r['n']} | {r['wrong_fixes']} | "
+                         f"{fmt(r['stages']['verify_render']['median'])} | {r['n_ok']}/{r['n']} | {r['wrong_fixes']} | "
                          f"{fmt(None if r['recall'] is None else r['recall'][-1])} | {q['load_start']} → {r['load_end']} |")
     if doc.get("build"):
         b = doc["build"]

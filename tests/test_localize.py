@@ -325,7 +325,7 @@ def test_gfr_snnr_lfr_xfeat_lighterglue_localizes_most_and_never_the_far_ones(wo
             for stage in ("describe", "retrieve", "prior_filter", "extract", "lfr", "render", "match", "lift", "pnp"):
                 assert stage in r.times
             assert r.t_init_s >= r.times["lfr"] and r.t_refine_s >= r.times["pnp"]
-            assert r.funnel["n_candidates"] == 5
+            assert r.funnel["n_candidates"] == LocalizerConfig().snnr_keep
             assert isinstance(r.funnel["gt_in_topk_25m"], bool) and "gt_chosen_10m" in r.funnel
     # the folder round trips and `meshloc evaluate` scores it the same way
     back = {r.name: r for r in read_results(out)}
@@ -750,7 +750,7 @@ def test_cheap_lfr_confirms_the_best_of_its_ranking_with_the_full_matcher():
     full = {0: 400, 1: 20, 2: 200, 3: 500}
     feats = {i: SimpleNamespace(view=i, extra={}) for i in cheap}
     calls = []
-    m = SimpleNamespace(match_cheap=lambda q, f: matches(cheap[f.view]),
+    m = SimpleNamespace(match_cheap=lambda q, f: matches(cheap[f.view]), has_cheap_match=True,
                         match_features=lambda q, f: (calls.append(f.view), matches(full[f.view]))[1])
     q = SimpleNamespace(extra={})
     s = lfr_scores(q, [0, 1, 2, 3], feats.__getitem__, m, verify=False, cheap=True, confirm=2)
@@ -760,3 +760,7 @@ def test_cheap_lfr_confirms_the_best_of_its_ranking_with_the_full_matcher():
     calls.clear()
     s = lfr_scores(q, [0, 1, 2, 3], feats.__getitem__, m, verify=False)  # full on every candidate
     assert calls == [0, 1, 2, 3] and best_lfr(s).view_id == 3
+    calls.clear()
+    m.has_cheap_match = False  # a matcher whose cheap match is its full one: each candidate matched once
+    s = lfr_scores(q, [0, 1, 2, 3], feats.__getitem__, m, verify=False, cheap=True, confirm=3)
+    assert calls == [0, 1, 2, 3] and all(x.full for x in s)

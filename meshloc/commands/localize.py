@@ -102,11 +102,18 @@ def register(app: typer.Typer) -> None:
         strategy: Optional[Strategy] = typer.Option(None, "--strategy",
                                                     help="Initialization: gfr (retrieval top-1), gfr-lfr (top-k "
                                                          "re-ranked by local matches), snn-lfr (views near the "
-                                                         "prior), gfr-snnr-lfr (top-50, 5 nearest the prior, "
+                                                         "prior), gfr-snnr-lfr (top-50, 10 nearest the prior, "
                                                          "re-ranked), oracle (GT pose). [preset: gfr-snnr-lfr]"),
         matcher: Optional[str] = typer.Option(None, "--matcher", help="Local feature matcher. [preset]"),
         top_k: Optional[int] = typer.Option(None, "--top-k", min=1, help="gfr-lfr: retrieval candidates re-ranked "
                                                                            "by LFr. [preset: 10]"),
+        snnr_keep: Optional[int] = typer.Option(None, "--snnr-keep", min=1,
+                                                help="gfr-snnr-lfr: retrieved views nearest the prior kept for LFr. "
+                                                     "[preset: 10]"),
+        lfr_confirm: Optional[int] = typer.Option(None, "--lfr-confirm", min=1,
+                                                  help="LFr ranks by the cheap match (mutual NN) and counts this many "
+                                                       "of its best with the full matcher. [preset: 3]"),
+        lfr_full: bool = typer.Option(False, "--lfr-full", help="LFr: the full matcher on every candidate."),
         min_inliers: Optional[int] = typer.Option(None, "--min-inliers", min=4,
                                                   help="Accept a pose only with this many PnP inliers. [preset: 30]"),
         max_reproj_px: Optional[float] = typer.Option(None, "--max-reproj-px",
@@ -160,6 +167,7 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter("give --workers or --scheduler, not both", param_hint="--workers/--scheduler")
         config = preset_config(preset, {
             "strategy": strategy, "matcher": matcher, "top_k": top_k, "max_size": max_size, "backend": backend,
+            "snnr_keep": snnr_keep, "lfr_confirm": lfr_confirm, "lfr_cheap": False if lfr_full else None,
             "descriptor": descriptor, "weights": None if weights is None else str(weights), "threads": threads,
             "refine.min_inliers": min_inliers, "refine.max_reproj_px": max_reproj_px,
             "refine.iterations": iterations, "refine.solver": solver, "refine.render_scale": render_scale,

@@ -184,6 +184,8 @@ class Matcher(abc.ABC):
     def match_features(self, f0: Features, f1: Features) -> Matches:
         """Match two feature sets extracted by this matcher."""
 
+    has_cheap_match = False  # whether match_cheap is cheaper than match_features (LFr then ranks by it)
+
     def match_cheap(self, f0: Features, f1: Features) -> Matches:
         """A fast match for ranking many candidates (LFr); the full matcher unless a subclass has a
         cheaper one of the same features (e.g. mutual nearest neighbours instead of LightGlue)."""

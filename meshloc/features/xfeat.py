@@ -117,6 +117,7 @@ class XFeatMatcher(Matcher):
 class XFeatLighterGlue(XFeatMatcher):
     name = "xfeat-lighterglue"
     files = ("xfeat.pt", "xfeat-lighterglue.pt")
+    has_cheap_match = True
 
     @cached_property
     def matcher(self) -> LightGlue:

@@ -58,6 +58,11 @@ class LocalizerConfig:
     - ``refine.iterations=1``; 2 re-renders at the first estimate and fixed both first-round
       poses that were off by 1.7-2.9 m on the generated city (at ~0.8 s more).
     - ``verify``: :data:`CITY_VERIFY` (``benchmarks/verification.py``).
+    - ``snnr_keep=10``, ``lfr_cheap=True``, ``lfr_confirm=3`` (``benchmarks/lfr_curve.py``, generated
+      cities seeds 0 + 1, 40 queries): LighterGlue on the 5 nearest (the old default) gave 0.80 within
+      (5 m, 10°) and 1 wrong fix; on 10 or 20, 0.85 and none, at 1.7x / 3.4x the query time. Mutual-NN
+      ranking of 10 with LighterGlue counting its 3 best gives the same 0.85 and 0 wrong at 0.8x the
+      old time (the ranking alone, ``lfr_confirm=1``: 0.775); 20 or 50 candidates add nothing there.
     """
 
     strategy: str = "gfr-snnr-lfr"
@@ -66,12 +71,12 @@ class LocalizerConfig:
     snn_radii: tuple[float, ...] = (5.0, 10.0, 20.0)  # snn-lfr: widened while no view is found
     snn_max_candidates: int = 64  # snn-lfr: the nearest views kept for LFr (bounds its cost)
     snnr_retrieve: int = 50  # gfr-snnr-lfr: retrieval list ...
-    snnr_keep: int = 5  # ... of which the nearest to the prior are kept
+    snnr_keep: int = 10  # ... of which the nearest to the prior are kept
     prior_max_dist_m: float = 50.0  # gfr-snnr-lfr: a view farther than this from the prior is no candidate
     lfr_verify: bool = True  # LFr counts fundamental-matrix (MAGSAC++) inliers, not raw matches
     lfr_min_matches: int = 15  # below this for the best LFr candidate: no_fix "too few matches"
-    lfr_cheap: bool = False  # rank LFr candidates with the matcher's cheap match (XFeat-LighterGlue: mutual NN) ...
-    lfr_confirm: int = 2  # ... and count this many of that ranking's best again with the full matcher
+    lfr_cheap: bool = True  # rank LFr candidates with the matcher's cheap match (XFeat-LighterGlue: mutual NN) ...
+    lfr_confirm: int = 3  # ... and count this many of that ranking's best again with the full matcher
     max_size: int = 1000  # images are downscaled to this longest side for matching
     max_keypoints: int = 2048
     refine: RefineConfig = field(default_factory=RefineConfig)

@@ -6,7 +6,11 @@ The four strategies of the localizer chain them (see :data:`STRATEGIES`):
 - ``gfr``: retrieval top-1.
 - ``gfr-lfr``: retrieval top-k, re-ranked by LFr.
 - ``snn-lfr``: every view within 5 m of the prior (10 m, then 20 m while none is found), LFr.
-- ``gfr-snnr-lfr``: retrieval top-50, the 5 nearest to the prior kept, LFr.
+- ``gfr-snnr-lfr``: retrieval top-50, the 10 nearest to the prior kept, LFr.
+
+LFr ranks by the matcher's full match (e.g. LighterGlue) on every candidate, or (``lfr_cheap``,
+the default) by its cheap match (mutual nearest neighbours) with the full match counting only
+the ``lfr_confirm`` best of that ranking.
 - ``oracle``: no initialization search, the refinement starts at the ground-truth pose
   (ablations: an upper bound of what refinement can do).
 
@@ -100,8 +104,8 @@ def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Call
     """Match the query against each candidate view and count the (verified) matches.
 
     ``threshold_px`` is the epipolar threshold at matching resolution; it is scaled to the
-    coarser original image of each pair. ``cheap``: rank every candidate with
-    :meth:`Matcher.match_cheap`, then count the ``confirm`` best of that ranking again with the
+    coarser original image of each pair. ``cheap`` (for a matcher that ``has_cheap_match``): rank
+    every candidate with :meth:`Matcher.match_cheap`, then count the ``confirm`` best of that ranking again with the
     full matcher (:func:`best_lfr` prefers those). The full matcher's matches are kept on their
     scores, so the refinement's first round need not match the chosen view again.
     """
@@ -114,6 +118,7 @@ def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Call
             n_ver = verified_count(m.kpts0, m.kpts1, threshold_px * s)
         return LfrScore(int(i), len(m), n_ver, full, m if full else None)
 
+    cheap = cheap and getattr(matcher, "has_cheap_match", False)  # else the full match on every candidate
     out = [score(i, not cheap) for i in ids]
     if cheap:
         for j in sorted(range(len(out)), key=lambda j: _rank_key(out, j), reverse=True)[:max(confirm, 1)]:
