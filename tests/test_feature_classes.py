@@ -144,3 +144,22 @@ def test_a_missing_property_table_is_one_line(tmp_path):
 
     with pytest.raises(InputError, match=r"t.glb: EXT_mesh_features names property table 3"):
         load_scene(tmp_path / "t.glb")
+
+
+def test_malformed_class_tables_are_one_line_and_external_schemas_are_skipped(tmp_path):
+    from meshloc.errors import InputError
+
+    prim, root, blob, views = structural_metadata("STRING")
+    del root["EXT_structural_metadata"]["propertyTables"][0]["properties"]["category"]["stringOffsets"]
+    (tmp_path / "t.glb").write_bytes(glb_with_ids("_FEATURE_ID_0", prim, root, blob, views))
+    with pytest.raises(InputError, match=r"t.glb: EXT_structural_metadata: property 'category' of table 0 is malformed"):
+        load_scene(tmp_path / "t.glb")
+    prim, root, blob, views = structural_metadata("STRING")
+    root["EXT_structural_metadata"] = {"schemaUri": "schema.json", **{k: v for k, v in root["EXT_structural_metadata"]
+                                                                      .items() if k != "schema"}}
+    (tmp_path / "t.glb").write_bytes(glb_with_ids("_FEATURE_ID_0", prim, root, blob, views))
+    assert load_scene(tmp_path / "t.glb").parts[0].face_labels is None  # an external schema is not read: no labels
+    bad = b3dm(glb_with_ids("_BATCHID"), {"class": ["a", "b"]}).replace(b'{"class"', b'{"class"'[:-1] + b"!")
+    (tmp_path / "b.b3dm").write_bytes(bad)
+    with pytest.raises(InputError, match=r"b.b3dm: b3dm: batch table is not valid JSON"):
+        load_scene(tileset(tmp_path, "b.b3dm"))

@@ -79,27 +79,34 @@ def _view(js: dict, binary: bytes | None, i: int, path: Path) -> bytes:
 
 def _table_classes(js: dict, binary: bytes | None, k: int, path: Path) -> list[int] | None:
     meta = (js.get("extensions") or {}).get("EXT_structural_metadata") or {}
+    tables, schema = meta.get("propertyTables"), meta.get("schema")
+    if not tables or not isinstance(schema, dict):  # no tables, or an external schema (schemaUri): not read
+        return None
     try:
-        table = meta["propertyTables"][int(k)]
-        schema_class = meta["schema"]["classes"][table["class"]]
+        table = tables[int(k)]
+        schema_class = schema["classes"][table["class"]]
     except (KeyError, IndexError, TypeError, ValueError):
         raise InputError(path, f"EXT_mesh_features names property table {k!r}, which EXT_structural_metadata "
-                               f"does not hold (an external schema is not read)") from None
+                               f"does not hold with a class of its schema") from None
     key = _class_key(table.get("properties") or {})
     if key is None or binary is None:  # tables in a .gltf's external buffers are not read (names label)
         return None
-    prop, spec, n = table["properties"][key], (schema_class.get("properties") or {}).get(key) or {}, int(table["count"])
-    kind = spec.get("type")
-    if kind == "STRING":
-        offsets = np.frombuffer(_view(js, binary, prop["stringOffsets"], path),
-                                _COMPONENT[prop.get("stringOffsetType", "UINT32")])
-        raw = _view(js, binary, prop["values"], path)
-        return [class_label(raw[offsets[j]: offsets[j + 1]].decode("utf-8", "replace")) for j in range(n)]
-    if kind == "ENUM":
-        enum = meta["schema"].get("enums", {}).get(spec.get("enumType"), {})
-        names = {int(e["value"]): e["name"] for e in enum.get("values", [])}
-        codes = np.frombuffer(_view(js, binary, prop["values"], path), _COMPONENT[enum.get("valueType", "UINT16")])
-        return [class_label(names.get(int(c), "other")) for c in codes[:n]]
+    try:
+        prop, spec, n = table["properties"][key], (schema_class.get("properties") or {}).get(key) or {}, int(table["count"])
+        kind = spec.get("type")
+        if kind == "STRING":
+            offsets = np.frombuffer(_view(js, binary, prop["stringOffsets"], path),
+                                    _COMPONENT[prop.get("stringOffsetType", "UINT32")])
+            raw = _view(js, binary, prop["values"], path)
+            return [class_label(raw[offsets[j]: offsets[j + 1]].decode("utf-8", "replace")) for j in range(n)]
+        if kind == "ENUM":
+            enum = meta["schema"].get("enums", {}).get(spec.get("enumType"), {})
+            names = {int(e["value"]): e["name"] for e in enum.get("values", [])}
+            codes = np.frombuffer(_view(js, binary, prop["values"], path), _COMPONENT[enum.get("valueType", "UINT16")])
+            return [class_label(names.get(int(c), "other")) for c in codes[:n]]
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise InputError(path, f"EXT_structural_metadata: property '{key}' of table {k!r} is malformed "
+                               f"({type(e).__name__}: {e})") from None
     return None  # a numeric class code has no names to map
 
 
