@@ -4,6 +4,7 @@
     python benchmarks/indoor.py --quick         # fewer queries, coarser database
     python benchmarks/indoor.py --synthetic     # generated box rooms (no shared data needed)
     python benchmarks/indoor.py --correlation query-ncc --rerank none   # the fast retrieval path
+    python benchmarks/indoor.py --views render  # re-render every hypothesis per query (no stored views)
 
 Rows: every stage's seconds per query and queries per second, plus "retrieve + re-rank"
 (describe + correlate + re-render + re-rank: what comes before refinement) and the total;
@@ -89,6 +90,8 @@ def main() -> None:
     ap.add_argument("--refine", default="verify", choices=("none", "search", "pnp", "pnp+search", "verify"))
     ap.add_argument("--correlation", default="ncc", choices=("ncc", "query-ncc", "cosine"))
     ap.add_argument("--rerank", default="circular", choices=("circular", "none"))
+    ap.add_argument("--views", default="stored", choices=("stored", "render"),
+                    help="re-rank from view descriptors stored at build time, or render per query")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
@@ -98,12 +101,17 @@ def main() -> None:
     import os
     from dataclasses import replace
 
-    from meshloc.indoor.rerank import RerankConfig
+    from meshloc.indoor.database import PlaceViews
+    from meshloc.indoor.rerank import RerankConfig, render_camera
     from meshloc.util.torch_helpers import torch_threads
 
     load0 = os.getloadavg()
     scene, regions, db_cfg, queries, info = (zind_setup if use_zind else synthetic_setup)(n_q, spacing, args.seed)
     db_cfg = replace(db_cfg, ring=replace(db_cfg.ring, correlation=args.correlation))
+    if args.views == "stored" and args.rerank == "circular":
+        # the re-rank camera of these queries (RerankConfig.render_width of the query camera)
+        rcam = render_camera(queries[0][1], RerankConfig().render_width)
+        db_cfg = replace(db_cfg, views=PlaceViews(rcam.width, rcam.height, rcam.hfov_deg))
 
     renderer = renderers.create(db_cfg.backend, scene)
     t0 = time.perf_counter()
@@ -136,10 +144,13 @@ def main() -> None:
         **info, "machine": platform.platform(), "python": platform.python_version(),
         "n_queries": len(queries), "query_camera": queries[0][1].to_colmap(), "refine": args.refine,
         "correlation": args.correlation, "rerank": args.rerank,
+        "rerank_views": "stored" if db.view_descriptors is not None else "render",
         "load_average": {"start": [round(v, 2) for v in load0], "end": [round(v, 2) for v in os.getloadavg()]},
         "database": {"views": len(db), "spacing_m": spacing, "width": db.spec.width, "columns": db.spec.columns,
                      "bands": db.spec.bands, "ring_dim": db.spec.dim, "build_s": round(t_build, 2),
                      "render_s": round(db.manifest["timings_s"]["render"], 2),
+                     "views_s": round(db.manifest["timings_s"]["views"], 2),
+                     "view_yaws": None if db_cfg.views is None else db_cfg.views.yaws,
                      "s_per_view": round(t_build / len(db), 4), "index_s": round(t_index, 3)},
         "stages": rows,
         "median_error": {s: {"t_m": round(float(np.median([e[0] for e in v])), 3),
@@ -149,7 +160,7 @@ def main() -> None:
     report["refine_ok"], report["refine_beyond_1m"] = len(ok), sum(e[0] > 1.0 for e in ok)
     write_json_atomic(args.out, report)
     print(f"load average {load0[0]:.2f} -> {os.getloadavg()[0]:.2f}; correlation {args.correlation}, re-rank "
-          f"{args.rerank}, refine {args.refine}")
+          f"{args.rerank} ({report['rerank_views']} views), refine {args.refine}")
     print(f"{info['data']}: database {len(db)} views in {t_build:.1f} s ({t_build / len(db) * 1000:.0f} ms/view), "
           f"{len(queries)} queries")
     print("| stage | s / query | queries / s |")

@@ -4,8 +4,11 @@ Three similarities, all over every cyclic column shift s at once (real FFTs alon
 
 - ``"ncc"``: the masked, zero-mean normalised cross-correlation (Padfield, "Masked object
   registration in the Fourier domain", 2012): query and database cells centred over the
-  columns the query sees, at every shift. Exact, but the database's windowed means need one
-  inverse FFT per (panorama, cell row): the slow one.
+  columns the query sees, at every shift. Exact. The numerator is one complex matrix
+  product per frequency (the query's zero mean cancels the database's windowed mean); the
+  database's windowed sums, which centre it, are differences of its circular prefix sums
+  at the ends of the runs of columns the query sees (a perspective query sees one run per
+  cell row), taken for all panoramas at once per group of cell rows with the same mask.
 - ``"query-ncc"``: the query centred over what it sees, the database not. The numerator is
   the exact NCC's (the query's zero mean cancels the database's windowed mean); the
   denominator uses the database's uncentred energy under the mask. Rings are normalised by
@@ -58,21 +61,54 @@ def _mode(centered: bool | str) -> str:
     return mode
 
 
-class RingIndex:
-    """Database rings (P, W, D), normalised, with their column FFTs precomputed once."""
+def mask_groups(m: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
+    """(d0, d1, runs) for every block of consecutive cell rows d0..d1-1 with the same
+    non-empty column mask; ``runs``: (R, 2) circular [start, end) column runs (start < 2W, end <= start + W)."""
+    W, D = m.shape
+    new_block = np.ones(D, bool)
+    new_block[1:] = (m[:, 1:] != m[:, :-1]).any(axis=0)
+    starts = np.flatnonzero(new_block)
+    out = []
+    for d0, d1 in zip(starts, np.append(starts[1:], D)):
+        col = m[:, d0]
+        if not col.any():
+            continue
+        if col.all():
+            out.append((int(d0), int(d1), np.array([[0, W]])))
+            continue
+        # rotate so that column 0 is unseen: every run then starts and ends inside [0, W)
+        r = int(np.argmin(col))
+        c = np.roll(col, -r).astype(np.int8)
+        e = np.diff(np.concatenate([[0], c, [0]]))
+        runs = np.stack([np.flatnonzero(e == 1), np.flatnonzero(e == -1)], axis=1) + r
+        out.append((int(d0), int(d1), runs))
+    return out
 
-    def __init__(self, rings: np.ndarray, centered: bool | str = True, chunk: int = 64) -> None:
+
+class RingIndex:
+    """Database rings (P, W, D), normalised, with their column FFTs (and, for the exact NCC,
+    circular prefix sums) precomputed once."""
+
+    def __init__(self, rings: np.ndarray, centered: bool | str = True) -> None:
         rings = np.asarray(rings, np.float32)
         if rings.ndim != 3:
             raise ValueError(f"rings must be (P, columns, D), got shape {rings.shape}")
         self.n, self.columns, self.dim = rings.shape
         self.mode = _mode(centered)
-        self.chunk = int(chunk)
         if self.mode == "ncc":
-            # float64: varg = sum m g^2 - (sum m g)^2 / N cancels, float32 would not survive it
-            r64 = rings.astype(np.float64)
-            self._G = np.fft.rfft(r64, axis=1)  # (P, F, D)
-            self._G2 = np.fft.rfft(r64 ** 2, axis=1)
+            # The NCC does not change when a constant is added to one database cell row (its
+            # windowed mean is removed), so every (panorama, cell row) is centred over its own
+            # columns first: the prefix sums then end at 0 (no wrap term), and the float32
+            # sums stay small, so varg = S2 - S1^2 / N loses little to cancellation.
+            g = rings.astype(np.float64)
+            g -= g.mean(axis=1, keepdims=True)
+            gt = np.ascontiguousarray(g.transpose(2, 1, 0))  # (D, W, P): one cell row is one block
+            self._Gt = np.ascontiguousarray(np.fft.rfft(g, axis=1).transpose(1, 2, 0)).astype(np.complex64)  # (F, D, P)
+            zero = np.zeros((self.dim, 1, self.n))
+            self._C = np.concatenate([zero, np.cumsum(gt, axis=1)[:, :-1]], axis=1).astype(np.float32)  # exclusive
+            c2 = np.cumsum(gt * gt, axis=1)
+            self._C2 = np.concatenate([zero, c2[:, :-1]], axis=1).astype(np.float32)
+            self._T2 = c2[:, -1].astype(np.float32)  # (D, P) total energy
         else:
             # (F, D, P): per frequency one (1, D) @ (D, P) product; no cancellation, complex64 is enough
             self._Gt = np.ascontiguousarray(np.fft.rfft(rings, axis=1).transpose(1, 2, 0)).astype(np.complex64)
@@ -93,7 +129,7 @@ class RingIndex:
         if not (N > 0).any():
             return np.zeros((self.n, self.columns), np.float32)
         if self.mode == "ncc":
-            return self._correlate_ncc(q, mf, N)
+            return self._correlate_ncc(q, m, N)
         q = q * mf
         if self.mode == "query-ncc":
             q = (q - (q.sum(axis=0) / np.maximum(N, 1))[None, :]) * mf
@@ -108,29 +144,38 @@ class RingIndex:
         out = np.clip(np.where(den > eps, num / np.maximum(den, eps), 0.0), -1.0, 1.0)
         return np.ascontiguousarray(out.T, dtype=np.float32)
 
-    def _correlate_ncc(self, q: np.ndarray, mf: np.ndarray, N: np.ndarray) -> np.ndarray:
-        act = N > 0
-        q, mf, N = q[:, act], mf[:, act], N[act]
-        qm = q * mf
-        A = qm.sum(axis=0)
-        FQ = np.fft.rfft(qm, axis=0)  # (F, d)
-        FM = np.fft.rfft(mf, axis=0)
-        varq = float((qm * q).sum() - (A * A / N).sum())
-        Fnum = np.conj(FQ - (A / N)[None, :] * FM)
-        FMc = np.conj(FM)
-        out = np.zeros((self.n, self.columns), np.float32)
-        W = self.columns
-        for s in range(0, self.n, self.chunk):
-            G = self._G[s:s + self.chunk][:, :, act]
-            G2 = self._G2[s:s + self.chunk][:, :, act]
-            num = np.fft.irfft(np.einsum("fd,pfd->pf", Fnum, G), n=W, axis=1)
-            varg = np.fft.irfft(np.einsum("fd,pfd->pf", FMc, G2), n=W, axis=1)
-            Gm = np.fft.irfft(FMc[None] * G, n=W, axis=1)  # (p, W, d): sum_w m g(w + s)
-            varg = varg - np.einsum("pwd,d->pw", Gm * Gm, 1.0 / N)
-            eps = 1e-9 * float(N.sum())
-            den = np.sqrt(max(varq, 0.0) * np.maximum(varg, 0.0))
-            out[s:s + self.chunk] = np.clip(np.where(den > eps, num / np.maximum(den, eps), 0.0), -1.0, 1.0)
-        return out
+    def _correlate_ncc(self, q: np.ndarray, m: np.ndarray, N: np.ndarray) -> np.ndarray:
+        W, P = self.columns, self.n
+        mf = m.astype(np.float64)
+        qc = (q - (q * mf).sum(axis=0) / np.maximum(N, 1)) * mf  # the query centred over what it sees
+        varq = float((qc * qc).sum())
+        FQ = np.conj(np.fft.rfft(qc, axis=0)).astype(np.complex64)  # (F, D)
+        num_f = np.zeros((W // 2 + 1, P), np.complex64)
+        varg = np.zeros((W, P))
+        s = np.arange(W)
+        groups = mask_groups(m)
+        nd = max(d1 - d0 for d0, d1, _ in groups)
+        S1, tmp = np.empty((nd, W, P), np.float32), np.empty((nd, W, P), np.float32)  # reused: no page faults
+        for d0, d1, runs in groups:
+            # sum_d sum_w qc g(w + s): per frequency a (1, d) @ (d, P) product
+            num_f += np.matmul(FQ[:, None, d0:d1], self._Gt[:, d0:d1])[:, 0]
+            C, S1g, tg = self._C[d0:d1], S1[:d1 - d0], tmp[:d1 - d0]
+            C2g, T2g = self._C2[d0:d1].sum(axis=0, dtype=np.float64), self._T2[d0:d1].sum(axis=0, dtype=np.float64)
+            for k, (a, b) in enumerate(runs):  # S1 = sum_w m g(w + s), every cell row and shift
+                # mode="wrap": circular indices, and no buffered copy of ``out`` (mode="raise" makes one)
+                C.take(b + s, axis=1, out=S1g if k == 0 else tg, mode="wrap")
+                if k:
+                    S1g += tg
+                C.take(a + s, axis=1, out=tg, mode="wrap")
+                S1g -= tg
+                wraps = (b + s) // W - (a + s) // W  # the prefix sums of g^2 do not end at 0
+                varg += C2g[(b + s) % W] - C2g[(a + s) % W] + wraps[:, None] * T2g[None]  # sum_d sum_w m g^2(w + s)
+            varg -= np.einsum("dsp,dsp->sp", S1g, S1g).astype(np.float64) / N[d0]
+        num = np.fft.irfft(num_f, n=W, axis=0)  # (W, P)
+        eps = 1e-9 * float(N.sum())
+        den = np.sqrt(max(varq, 0.0) * np.maximum(varg, 0.0))
+        out = np.clip(np.where(den > eps, num / np.maximum(den, eps), 0.0), -1.0, 1.0)
+        return np.ascontiguousarray(out.T, dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -168,11 +213,11 @@ def find_peaks(scores: np.ndarray, per_row: int = 2, min_sep: int = 8, top_k: in
         order = order[:top_k]
     else:
         order = np.lexsort((-scores[p, c], p))  # row order, best first within a row
-    out: list[Peak] = []
-    for i in order:
-        pi, ci = int(p[i]), int(c[i])
-        a, b, d = scores[pi, (ci - 1) % W], scores[pi, ci], scores[pi, (ci + 1) % W]
-        den = a - 2 * b + d
-        off = 0.5 * (a - d) / den if den < -1e-12 else 0.0
-        out.append(Peak(pi, float((ci + np.clip(off, -0.5, 0.5)) % W), float(b)))
-    return out
+    # parabola through the peak and its neighbours, vectorised; float32 like the scores
+    p, c = p[order], c[order]
+    a, b, d = scores[p, (c - 1) % W], scores[p, c], scores[p, (c + 1) % W]
+    den = a - 2 * b + d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < -1e-12, 0.5 * (a - d) / den, 0)
+    shift = (c.astype(scores.dtype) + np.clip(off, -0.5, 0.5).astype(scores.dtype)) % W
+    return [Peak(int(pi), float(si), float(bi)) for pi, si, bi in zip(p, shift, b)]

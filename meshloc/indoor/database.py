@@ -13,6 +13,8 @@ On disk, like the outdoor map folder (:mod:`meshloc.mapping.map_folder`)::
       views.parquet     one row per panorama: id (== row of rings.npy), x, y, z, yaw, pitch, room_id
       rings.npy         (P, columns, bands * channels) float32 raw rings (before normalisation)
       dense_pca.npz     with XFeat ring channels: the principal axes the database's cells were projected on
+      view_descriptors.npy  with ``DatabaseConfig.views``: (P, yaws, dim) float32 circular descriptors of
+                        perspective views at every place (the re-rank reads them instead of rendering)
       panoramas/        only with keep_panoramas: {id:07d}.jpg RGB, {id:07d}_label.png (label + 1)
 """
 
@@ -29,6 +31,7 @@ import numpy as np
 
 from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
+from meshloc.indoor.circular import CircularSpec, circular_descriptor
 from meshloc.indoor.dense import DenseDescriber, DensePCA, panorama_channels
 from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, channel_validity, pixel_features, pool_ring, \
     smooth_circular, structure_image
@@ -42,8 +45,42 @@ FORMAT_VERSION = 1
 VIEWS = "views.parquet"
 RINGS = "rings.npy"
 DENSE_PCA = "dense_pca.npz"
+VIEW_DESCRIPTORS = "view_descriptors.npy"
 PCA_PANORAMAS = 24  # database panoramas (evenly spaced) the XFeat principal axes are fitted on
 PANORAMAS = "panoramas"
+
+
+@dataclass(frozen=True)
+class PlaceViews:
+    """Perspective views rendered at every place at build time, ``yaws`` evenly spaced yaws,
+    pitch and roll 0, for the re-rank's circular descriptors.
+
+    The re-rank compares the query with a view at a hypothesis (a place and a yaw): with
+    these stored, a query whose re-rank camera (``RerankConfig.render_width``) is this one
+    reads the descriptors of the two stored yaws around the hypothesis' yaw instead of
+    rendering. Roll does not matter (the descriptor is roll invariant); the query's pitch is
+    not rendered (within the +-10 deg of a hand-held camera it changes the descriptor little).
+    """
+
+    width: int = 160
+    height: int = 120
+    fov_deg: float = 90.0
+    yaws: int = 16
+    circular: CircularSpec = field(default_factory=CircularSpec)
+
+    def __post_init__(self) -> None:
+        if self.width < 16 or self.height < 16 or not 1 <= self.fov_deg < 179 or self.yaws < 1:
+            raise ValueError(f"PlaceViews: need width, height >= 16, fov in [1, 179), yaws >= 1; got {self}")
+
+    @property
+    def camera(self) -> Camera:
+        return Camera.from_fov(self.width, self.height, self.fov_deg)
+
+    def matches(self, camera: Camera, circular: CircularSpec) -> bool:
+        """Whether descriptors of views with ``camera`` and ``circular`` are the stored ones."""
+        c = self.camera
+        return (camera.model == c.model and (camera.width, camera.height) == (c.width, c.height)
+                and np.allclose(camera.params, c.params, rtol=1e-9, atol=1e-9) and circular == self.circular)
 
 
 @dataclass(frozen=True)
@@ -54,6 +91,7 @@ class DatabaseConfig:
     ring: RingSpec = field(default_factory=RingSpec)
     backend: str = "embree"
     keep_panoramas: bool = False
+    views: PlaceViews | None = None  # None: the re-rank renders every hypothesis per query
 
     def __post_init__(self) -> None:
         if not self.spacing > 0:
@@ -64,14 +102,15 @@ class DatabaseConfig:
             raise ValueError(f"DatabaseConfig: height must be positive, got {self.height}")
 
     def to_json(self) -> dict:
-        d = asdict(self)
-        d["ring"] = self.ring.to_json()
-        return d
+        return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict) -> "DatabaseConfig":
         d = dict(d)
         d["ring"] = RingSpec(**d.get("ring", {}))
+        v = d.get("views")  # absent in databases built before views were stored
+        if isinstance(v, dict):
+            d["views"] = PlaceViews(**{**v, "circular": CircularSpec(**v.get("circular", {}))})
         return cls(**d)
 
 
@@ -182,6 +221,11 @@ class PanoDatabase:
     manifest: dict = field(default_factory=dict)
     panoramas: list | None = None  # RenderResults when kept (build only)
     pca: DensePCA | None = None  # XFeat principal axes (when the ring spec uses XFeat channels)
+    view_descriptors: np.ndarray | None = None  # (P, yaws, dim) with config.views
+
+    def __post_init__(self) -> None:
+        if (self.config.views is None) != (self.view_descriptors is None):
+            raise ValueError("PanoDatabase: view_descriptors must be given exactly when config.views is set")
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -235,6 +279,8 @@ class PanoDatabase:
             with atomic_path(out / DENSE_PCA) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, **self.pca.to_arrays())
+        if self.view_descriptors is not None:
+            save_npy_atomic(out / VIEW_DESCRIPTORS, self.view_descriptors.astype(np.float32))
         if self.panoramas is not None:
             import cv2
 
@@ -272,9 +318,17 @@ class PanoDatabase:
                 raise InputError(root / DENSE_PCA, "missing: the ring spec uses XFeat channels")
             with np.load(root / DENSE_PCA) as z:
                 pca = DensePCA.from_arrays(z)
+        vd = None
+        if config.views is not None:
+            if not (root / VIEW_DESCRIPTORS).is_file():
+                raise InputError(root / VIEW_DESCRIPTORS, "missing: the database config has place views")
+            vd = np.load(root / VIEW_DESCRIPTORS)
+            if vd.ndim != 3 or vd.shape[:2] != (len(views), config.views.yaws):
+                raise InputError(root / VIEW_DESCRIPTORS, f"shape {vd.shape} disagrees with {len(views)} views x "
+                                                          f"{config.views.yaws} yaws")
         extra = {k: v for k, v in man.items() if k not in ("format", "format_version", "status", "n_views",
                                                              "ring_shape", "config")}
-        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca)
+        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca, view_descriptors=vd)
 
 
 def camera_height_from_poses(poses: Sequence[Pose]) -> float:
@@ -332,7 +386,8 @@ def build_database(scene: MeshScene, regions: Sequence[Room], config: DatabaseCo
         cells_of = {int(i): describe(render_at(int(i))) for i in fit_ids}
         sample = np.concatenate([c[np.isfinite(c[..., 0])] for c in cells_of.values()])
         pca = DensePCA.fit(sample, spec.xfeat_dim)
-    rings, kept = [], []
+    rings, kept, view_desc = [], [], []
+    t_views = 0.0
     for i in range(len(pos)):
         big = render_at(i)
         r = downsample_render(big, factor)
@@ -343,9 +398,21 @@ def build_database(scene: MeshScene, regions: Sequence[Room], config: DatabaseCo
         rings.append(panorama_ring(spec, r, normals, xfeat).values)
         if config.keep_panoramas:
             kept.append(r)
+        if config.views is not None:
+            t1 = time.perf_counter()
+            view_desc.append(place_view_descriptors(renderer, pos[i], config.views))
+            t_views += time.perf_counter() - t1
         if progress is not None:
             progress(i + 1, len(pos))
-    man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render, "dense": t_dense},
-           "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
+    man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render, "dense": t_dense,
+                         "views": t_views}, "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
     return PanoDatabase(config, pos, ids, np.stack(rings).astype(np.float32), man,
-                        kept if config.keep_panoramas else None, pca)
+                        kept if config.keep_panoramas else None, pca,
+                        np.stack(view_desc).astype(np.float32) if config.views is not None else None)
+
+
+def place_view_descriptors(renderer, position: np.ndarray, views: PlaceViews) -> np.ndarray:
+    """(yaws, dim) circular descriptors of the views at one place (yaw k * 360 / yaws, level)."""
+    cam = views.camera
+    return np.stack([circular_descriptor(renderer.render(cam, Pose.from_yaw_pitch(position, k * 360.0 / views.yaws)).rgb,
+                                         cam, views.circular) for k in range(views.yaws)])

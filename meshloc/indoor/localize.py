@@ -24,7 +24,7 @@ from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
 from meshloc.indoor.verify import verify
-from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, rerank
+from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, render_camera, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
 from meshloc.geometry.pose import Pose
 from meshloc.datasets.results import QueryResult
@@ -122,6 +122,14 @@ class IndoorLocalizer:
         self.normals = scene.normals
         self._matcher = None
 
+    def _stored_views(self, camera: Camera) -> np.ndarray | None:
+        """The database's view descriptors when they are this query's re-rank views (else None: render)."""
+        views = self.db.config.views
+        if views is None or self.db.view_descriptors is None:
+            return None
+        rr = self.config.rerank
+        return self.db.view_descriptors if views.matches(render_camera(camera, rr.render_width), rr.circular) else None
+
     def _render_rgb(self, camera: Camera, pose: Pose) -> np.ndarray:
         return self.renderer.render(camera, pose).rgb
 
@@ -155,7 +163,8 @@ class IndoorLocalizer:
         hyps, times = self.retrieve(image, camera, pitch, roll, label)
         if camera.is_panorama:
             return IndoorResult(name, hyps, None, None, pitch, roll, times)
-        rr = rerank(image, camera, hyps, self._render_rgb, self.config.rerank, pitch_deg=pitch, roll_deg=roll)
+        rr = rerank(image, camera, hyps, self._render_rgb, self.config.rerank, pitch_deg=pitch, roll_deg=roll,
+                    stored=self._stored_views(camera))
         times.update(rr.times)
         init = rr.best.pose(pitch, roll)
         if self.config.refine.mode == "verify":

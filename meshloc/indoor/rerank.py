@@ -111,15 +111,30 @@ def render_camera(query_camera: Camera, width: int) -> Camera:
     return cam.scaled(width, max(8, int(round(cam.height * width / cam.width))))
 
 
+def stored_similarity(qd: np.ndarray, descriptors: np.ndarray, index: np.ndarray, yaw_deg: np.ndarray) -> np.ndarray:
+    """Similarity of the query descriptor ``qd`` with stored view descriptors (P, Y, dim) of
+    places ``index`` at ``yaw_deg``: linear in yaw between the two stored yaws around it."""
+    Y = descriptors.shape[1]
+    t = np.asarray(yaw_deg, np.float64) % 360.0 * Y / 360.0
+    k0 = np.floor(t).astype(int)
+    w = t - k0
+    k0 %= Y
+    s = descriptors[np.asarray(index)[:, None], np.stack([k0, (k0 + 1) % Y], axis=1)] @ qd  # (K, 2)
+    return (1 - w) * s[:, 0] + w * s[:, 1]
+
+
 def rerank(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis],
            render_fn: Callable[[Camera, Pose], np.ndarray], config: RerankConfig = RerankConfig(), *,
-           pitch_deg: float = 0.0, roll_deg: float = 0.0) -> Reranked:
+           pitch_deg: float = 0.0, roll_deg: float = 0.0, stored: np.ndarray | None = None) -> Reranked:
     """Re-rank retrieval hypotheses by the posterior (see the module notes).
 
     ``render_fn(camera, pose) -> rgb`` renders the map. Hypotheses are rendered with the
     query's camera (scaled to ``config.render_width``) at their position and yaw and the
     query's ``pitch_deg`` / ``roll_deg`` (0 when gravity is unknown: the descriptor is roll
-    invariant, and pitch changes it only a little).
+    invariant, and pitch changes it only a little). ``stored``: (P, yaws, dim) descriptors of
+    level views at every database place (:class:`~meshloc.indoor.database.PlaceViews`, whose
+    camera the caller checked is this re-rank camera): read by :func:`stored_similarity`
+    instead of rendering.
     """
     if not hypotheses:
         raise ValueError("rerank needs at least one hypothesis")
@@ -138,14 +153,18 @@ def rerank(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
         q = cv2.resize(q, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
     qd = circular_descriptor(q, cam, config.circular)
     t_render = t_desc = 0.0
-    sims = np.zeros(len(hypotheses))
-    for i, h in enumerate(hypotheses):
-        t1 = time.perf_counter()
-        rgb = render_fn(cam, h.pose(pitch_deg, roll_deg))
-        t2 = time.perf_counter()
-        sims[i] = float(qd @ circular_descriptor(rgb, cam, config.circular))
-        t_render += t2 - t1
-        t_desc += time.perf_counter() - t2
+    if stored is not None:
+        sims = stored_similarity(qd, stored, np.array([h.index for h in hypotheses]),
+                                 np.array([h.yaw_deg for h in hypotheses]))
+    else:
+        sims = np.zeros(len(hypotheses))
+        for i, h in enumerate(hypotheses):
+            t1 = time.perf_counter()
+            rgb = render_fn(cam, h.pose(pitch_deg, roll_deg))
+            t2 = time.perf_counter()
+            sims[i] = float(qd @ circular_descriptor(rgb, cam, config.circular))
+            t_render += t2 - t1
+            t_desc += time.perf_counter() - t2
     scores = np.array([h.score for h in hypotheses])
     prior = np.exp(log_softmax(scores / config.tau))
     post = posterior(scores, sims, config.tau, config.tau_prime)

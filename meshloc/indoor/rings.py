@@ -296,16 +296,23 @@ def upright_map(camera: Camera, width: int, pitch_deg: float = 0.0,
     """For every pixel of the upright equirectangular image ``width`` wide centred on the
     query's yaw: its position in the query image (mx, my: OpenCV pixel coordinates, -10 where
     unseen) and whether the query sees it (ok), each (width/2, width)."""
-    eq = Camera.equirectangular(width, width // 2)
-    rays_up = eq.rays().reshape(-1, 3)
+    H = width // 2
+    # Camera.equirectangular(width).rays(), from one trigonometric call per row and per column
+    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+    lat = (0.5 - (np.arange(H) + 0.5) / H) * np.pi
+    c = np.cos(lat)[:, None]
+    rays_up = np.stack([c * np.sin(lon)[None, :], np.broadcast_to(-np.sin(lat)[:, None], (H, width)),
+                        c * np.cos(lon)[None, :]], axis=-1).reshape(-1, 3)
     rays_q = rays_up @ relative_rotation(pitch_deg, roll_deg).T
-    uv, ok = camera.project(rays_q)
-    if not camera.is_panorama:
-        ok &= rays_q[:, 2] > 0
-    shape = (width // 2, width)
-    mx = np.where(ok, uv[:, 0] - 0.5, -10).astype(np.float32).reshape(shape)
-    my = np.where(ok, uv[:, 1] - 0.5, -10).astype(np.float32).reshape(shape)
-    return mx, my, ok.reshape(shape)
+    # a perspective query sees only rays in front of it: project those alone
+    seen = np.ones(len(rays_q), bool) if camera.is_panorama else rays_q[:, 2] > 0
+    uv, ok_seen = camera.project(rays_q[seen])
+    ok = np.zeros(len(rays_q), bool)
+    ok[seen] = ok_seen
+    mx, my = np.full(len(rays_q), -10, np.float32), np.full(len(rays_q), -10, np.float32)
+    mx[ok], my[ok] = uv[ok_seen, 0] - 0.5, uv[ok_seen, 1] - 0.5
+    shape = (H, width)
+    return mx.reshape(shape), my.reshape(shape), ok.reshape(shape)
 
 
 def upright_equirect(image: np.ndarray, camera: Camera, width: int, pitch_deg: float = 0.0,
