@@ -98,17 +98,18 @@ class RingIndex:
         if self.mode == "ncc":
             # The NCC does not change when a constant is added to one database cell row (its
             # windowed mean is removed), so every (panorama, cell row) is centred over its own
-            # columns first: the prefix sums then end at 0 (no wrap term), and the float32
-            # sums stay small, so varg = S2 - S1^2 / N loses little to cancellation.
+            # columns first: the prefix sums then end at 0 (no wrap term). They stay float64:
+            # varg = S2 - S1^2 / N cancels where a panorama is flat under the query's mask, and
+            # float32 prefix sums there gave scores 0.2 off, a complex64 numerator 2e-3 (ZInD rooms).
             g = rings.astype(np.float64)
             g -= g.mean(axis=1, keepdims=True)
             gt = np.ascontiguousarray(g.transpose(2, 1, 0))  # (D, W, P): one cell row is one block
-            self._Gt = np.ascontiguousarray(np.fft.rfft(g, axis=1).transpose(1, 2, 0)).astype(np.complex64)  # (F, D, P)
+            self._Gt = np.ascontiguousarray(np.fft.rfft(g, axis=1).transpose(1, 2, 0))  # (F, D, P)
             zero = np.zeros((self.dim, 1, self.n))
-            self._C = np.concatenate([zero, np.cumsum(gt, axis=1)[:, :-1]], axis=1).astype(np.float32)  # exclusive
+            self._C = np.concatenate([zero, np.cumsum(gt, axis=1)[:, :-1]], axis=1)  # exclusive
             c2 = np.cumsum(gt * gt, axis=1)
-            self._C2 = np.concatenate([zero, c2[:, :-1]], axis=1).astype(np.float32)
-            self._T2 = c2[:, -1].astype(np.float32)  # (D, P) total energy
+            self._C2 = np.concatenate([zero, c2[:, :-1]], axis=1)
+            self._T2 = c2[:, -1]  # (D, P) total energy
         else:
             # (F, D, P): per frequency one (1, D) @ (D, P) product; no cancellation, complex64 is enough
             self._Gt = np.ascontiguousarray(np.fft.rfft(rings, axis=1).transpose(1, 2, 0)).astype(np.complex64)
@@ -149,18 +150,18 @@ class RingIndex:
         mf = m.astype(np.float64)
         qc = (q - (q * mf).sum(axis=0) / np.maximum(N, 1)) * mf  # the query centred over what it sees
         varq = float((qc * qc).sum())
-        FQ = np.conj(np.fft.rfft(qc, axis=0)).astype(np.complex64)  # (F, D)
-        num_f = np.zeros((W // 2 + 1, P), np.complex64)
+        FQ = np.conj(np.fft.rfft(qc, axis=0))  # (F, D)
+        num_f = np.zeros((W // 2 + 1, P), complex)
         varg = np.zeros((W, P))
         s = np.arange(W)
         groups = mask_groups(m)
         nd = max(d1 - d0 for d0, d1, _ in groups)
-        S1, tmp = np.empty((nd, W, P), np.float32), np.empty((nd, W, P), np.float32)  # reused: no page faults
+        S1, tmp = np.empty((nd, W, P)), np.empty((nd, W, P))  # reused: no page faults
         for d0, d1, runs in groups:
             # sum_d sum_w qc g(w + s): per frequency a (1, d) @ (d, P) product
             num_f += np.matmul(FQ[:, None, d0:d1], self._Gt[:, d0:d1])[:, 0]
             C, S1g, tg = self._C[d0:d1], S1[:d1 - d0], tmp[:d1 - d0]
-            C2g, T2g = self._C2[d0:d1].sum(axis=0, dtype=np.float64), self._T2[d0:d1].sum(axis=0, dtype=np.float64)
+            C2g, T2g = self._C2[d0:d1].sum(axis=0), self._T2[d0:d1].sum(axis=0)
             for k, (a, b) in enumerate(runs):  # S1 = sum_w m g(w + s), every cell row and shift
                 # mode="wrap": circular indices, and no buffered copy of ``out`` (mode="raise" makes one)
                 C.take(b + s, axis=1, out=S1g if k == 0 else tg, mode="wrap")
@@ -170,7 +171,7 @@ class RingIndex:
                 S1g -= tg
                 wraps = (b + s) // W - (a + s) // W  # the prefix sums of g^2 do not end at 0
                 varg += C2g[(b + s) % W] - C2g[(a + s) % W] + wraps[:, None] * T2g[None]  # sum_d sum_w m g^2(w + s)
-            varg -= np.einsum("dsp,dsp->sp", S1g, S1g).astype(np.float64) / N[d0]
+            varg -= np.einsum("dsp,dsp->sp", S1g, S1g) / N[d0]
         num = np.fft.irfft(num_f, n=W, axis=0)  # (W, P)
         eps = 1e-9 * float(N.sum())
         den = np.sqrt(max(varq, 0.0) * np.maximum(varg, 0.0))

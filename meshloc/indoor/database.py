@@ -100,6 +100,8 @@ class DatabaseConfig:
             raise ValueError(f"DatabaseConfig: margin must be >= 0, got {self.margin}")
         if self.height is not None and not self.height > 0:
             raise ValueError(f"DatabaseConfig: height must be positive, got {self.height}")
+        if self.views is not None and not isinstance(self.views, PlaceViews):
+            raise ValueError(f"DatabaseConfig: views must be a PlaceViews or None, got {type(self.views).__name__}")
 
     def to_json(self) -> dict:
         return asdict(self)
