@@ -303,7 +303,8 @@ def upright_map(camera: Camera, width: int, pitch_deg: float = 0.0,
     c = np.cos(lat)[:, None]
     rays_up = np.stack([c * np.sin(lon)[None, :], np.broadcast_to(-np.sin(lat)[:, None], (H, width)),
                         c * np.cos(lon)[None, :]], axis=-1).reshape(-1, 3)
-    rays_q = rays_up @ relative_rotation(pitch_deg, roll_deg).T
+    # a contiguous right operand: matmul uses BLAS (same values; with R.T it loops, ~6x slower)
+    rays_q = rays_up @ np.ascontiguousarray(relative_rotation(pitch_deg, roll_deg).T)
     # a perspective query sees only rays in front of it: project those alone
     seen = np.ones(len(rays_q), bool) if camera.is_panorama else rays_q[:, 2] > 0
     uv, ok_seen = camera.project(rays_q[seen])
