@@ -13,7 +13,7 @@ Three similarities, all over every cyclic column shift s at once (real FFTs alon
   the exact NCC's (the query's zero mean cancels the database's windowed mean); the
   denominator uses the database's uncentred energy under the mask. Rings are normalised by
   the database mean first, so the two differ little, and the sums over cells happen in the
-  frequency domain: one complex matrix product per frequency, ~20x faster.
+  frequency domain: one complex matrix product per frequency, no windowed sums.
 - ``"cosine"``: nothing centred (masked cosine similarity), as fast.
 
 ``score[p, s]`` compares query column w with database column w + s (cyclic).
