@@ -75,6 +75,23 @@ def test_exact_ncc_ranking_and_yaw_peaks_equal_the_direct_sum(rooms):
     assert len({tuple(np.flatnonzero(rq.mask.any(axis=0))) for rq in queries}) == 3  # three kinds of mask
 
 
+def test_exact_ncc_where_a_panorama_is_flat_under_the_mask():
+    """A database ring that is nearly constant (and large) where the query looks, with spikes
+    elsewhere: varg = S2 - S1^2 / N cancels there (float32 prefix sums were 0.2 off on ZInD)."""
+    rng = np.random.default_rng(7)
+    W, D = 64, 6
+    g = rng.normal(size=(3, W, D)) * 5
+    g[0] = 10 + 1e-3 * rng.normal(size=(W, D))
+    g[0, 40:44] += 50
+    g = g.astype(np.float32).astype(np.float64)  # the index keeps float32 rings
+    m = np.zeros((W, D), bool)
+    m[:20] = True
+    q = rng.normal(size=(W, D)) * m
+    fast = RingIndex(g).correlate(q, m)
+    ref = np.stack([masked_ncc_direct(q, m, g[p]) for p in range(3)])
+    np.testing.assert_allclose(fast, ref, atol=1e-5)
+
+
 # ---------------------------------------------------------------------------- stored view descriptors
 VIEWS = PlaceViews(width=64, height=48, fov_deg=90.0, yaws=8)
 

@@ -65,7 +65,9 @@ class PlaceViews:
     width: int = 160
     height: int = 120
     fov_deg: float = 90.0
-    yaws: int = 16
+    # 16 yaws (22.5 deg apart) put the re-rank median at 2.7 m on ZInD fold 0, 64 at 0.83 m (every
+    # hypothesis rendered at its own yaw: 0.73 m; at pitch 0: 0.70 m, so pitch does not matter)
+    yaws: int = 64
     circular: CircularSpec = field(default_factory=CircularSpec)
 
     def __post_init__(self) -> None:
