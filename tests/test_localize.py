@@ -277,9 +277,15 @@ def test_config_validation_and_cli_lists():
     assert set(SOLVER_NAMES) == set(SOLVERS)
     for bad in (dict(strategy="nope"), dict(top_k=0), dict(snn_radii=(10, 5)), dict(refine={"min_inliers": 3}),
                 dict(refine={"iterations": 0}), dict(refine={"solver": "x"}), dict(threads=0), dict(nope=1),
-                dict(refine={"nope": 1})):
+                dict(refine={"nope": 1}), dict(lfr_confirm=0), dict(snnr_keep=0)):
         with pytest.raises(MeshlocError):
             config_from_preset("city", **bad)
+    from meshloc.commands.localize import preset_config
+
+    c = preset_config("city", {"snnr_keep": 20, "lfr_confirm": 2, "lfr_cheap": False})  # --snnr-keep/--lfr-confirm/--lfr-full
+    assert (c.snnr_keep, c.lfr_confirm, c.lfr_cheap) == (20, 2, False)
+    c = preset_config("city", {"snnr_keep": None, "lfr_confirm": None, "lfr_cheap": None})
+    assert (c.snnr_keep, c.lfr_confirm, c.lfr_cheap) == (10, 3, True)  # the defaults lfr_curve.py chose
 
 
 def test_presets_are_plain_dicts_that_build_configs():
