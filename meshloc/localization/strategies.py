@@ -7,12 +7,12 @@ The four strategies of the localizer chain them (see :data:`STRATEGIES`):
 - ``gfr-lfr``: retrieval top-k, re-ranked by LFr.
 - ``snn-lfr``: every view within 5 m of the prior (10 m, then 20 m while none is found), LFr.
 - ``gfr-snnr-lfr``: retrieval top-50, the 10 nearest to the prior kept, LFr.
+- ``oracle``: no initialization search, the refinement starts at the ground-truth pose
+  (ablations: an upper bound of what refinement can do).
 
 LFr ranks by the matcher's full match (e.g. LighterGlue) on every candidate, or (``lfr_cheap``,
 the default) by its cheap match (mutual nearest neighbours) with the full match counting only
 the ``lfr_confirm`` best of that ranking.
-- ``oracle``: no initialization search, the refinement starts at the ground-truth pose
-  (ablations: an upper bound of what refinement can do).
 
 Functions here are plain array code so they can be tested without a map.
 """
@@ -100,7 +100,7 @@ def verified_count(kpts0: np.ndarray, kpts1: np.ndarray, threshold_px: float, se
 
 def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Callable[[int], Features],
                matcher: Matcher, verify: bool = True, threshold_px: float = 3.0, cheap: bool = False,
-               confirm: int = 2) -> list[LfrScore]:
+               confirm: int = 3) -> list[LfrScore]:
     """Match the query against each candidate view and count the (verified) matches.
 
     ``threshold_px`` is the epipolar threshold at matching resolution; it is scaled to the
