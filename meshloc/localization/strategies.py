@@ -118,7 +118,7 @@ def lfr_scores(query_features: Features, ids: Sequence[int], view_features: Call
             n_ver = verified_count(m.kpts0, m.kpts1, threshold_px * s)
         return LfrScore(int(i), len(m), n_ver, full, m if full else None)
 
-    cheap = cheap and getattr(matcher, "has_cheap_match", False)  # else the full match on every candidate
+    cheap = cheap and matcher.has_cheap_match  # else the full match on every candidate
     out = [score(i, not cheap) for i in ids]
     if cheap:
         for j in sorted(range(len(out)), key=lambda j: _rank_key(out, j), reverse=True)[:max(confirm, 1)]:

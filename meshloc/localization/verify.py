@@ -45,6 +45,7 @@ from meshloc.geometry.lifting import lift_keypoints
 from meshloc.geometry.covariance import PoseCovariance, pose_covariance
 from meshloc.geometry.pnp import reprojection_errors
 from meshloc.geometry.pose import Pose
+from meshloc.localization.strategies import yaw_difference_deg
 
 VERIFICATION_FAILED = "verification failed"
 LOW_CONFIDENCE = "low confidence"
@@ -234,7 +235,7 @@ def heading_difference(pose: Pose, prior_yaw_deg: float, max_pitch_deg: float) -
     yaw, pitch, _ = pose.yaw_pitch_roll
     if abs(pitch) > max_pitch_deg:
         return None
-    return float(abs((yaw - prior_yaw_deg + 180.0) % 360.0 - 180.0))
+    return float(yaw_difference_deg(yaw, prior_yaw_deg))
 
 
 def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:

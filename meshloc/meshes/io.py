@@ -272,7 +272,7 @@ def _load_file(path: Path, opts: dict) -> RawFile:
         return cityjson.read_cityjson(path)
     ext = path.suffix.lower()
     load_kwargs: dict = {}
-    declared_origin, declared_crs, header = None, None, None
+    declared_origin, declared_crs, header, parsed = None, None, None, None
     if ext == ".ply":
         header = ply.read_ply_header(path)
         declared_origin, declared_crs = header.origin, header.crs
@@ -286,7 +286,8 @@ def _load_file(path: Path, opts: dict) -> RawFile:
     elif ext == ".obj":
         obj_textures = obj.check_obj_materials(path, root, allow_outside)
     else:
-        gltf.check_gltf_images(path, root, allow_outside)
+        parsed = gltf.gltf_json(path)  # read once: the checks here and the feature classes below
+        gltf.check_gltf_images(path, root, allow_outside, parsed)
 
     import trimesh
 
@@ -300,7 +301,7 @@ def _load_file(path: Path, opts: dict) -> RawFile:
         declared_origin, declared_crs = gltf.declared_frame(tscene)
         declared = gltf.declared_labels(tscene)  # the meshloc writer's own label table and nodes
         if declared is None:  # another writer's: EXT_mesh_features classes, else label words in names
-            classes = feature_classes.metadata_classes(*gltf.gltf_json(path), path)
+            classes = feature_classes.metadata_classes(*parsed, path)
 
     parts: list[RawPart] = []
     multi = len(tscene.graph.nodes_geometry) > 1
