@@ -218,6 +218,13 @@ class CameraModel:
 
     def rays(self) -> np.ndarray:
         """(H, W, 3) camera-frame ray per pixel centre (see :meth:`unproject`)."""
+        if self.is_panorama:  # separable: one sin / cos per column and per row, the values unproject gives
+            W, H = self.width, self.height
+            lon = ((np.arange(W) + 0.5) / W - 0.5) * 2 * np.pi
+            lat = (0.5 - (np.arange(H) + 0.5) / H) * np.pi
+            c = np.cos(lat)[:, None]
+            return np.stack([c * np.sin(lon)[None, :], np.broadcast_to(-np.sin(lat)[:, None], (H, W)),
+                             c * np.cos(lon)[None, :]], axis=-1)
         return self.unproject(self.pixel_grid().reshape(-1, 2)).reshape(self.height, self.width, 3)
 
 

@@ -115,3 +115,16 @@ def test_size_limit_is_checked_before_any_allocation():
     for w, h in ((16385, 10), (10, 16385), (16384, 16384), (100000, 100000)):
         with pytest.raises(CameraError, match=f"{w}x{h} is above the limit of 16384 pixels a side and 128 Mpx"):
             Camera.pinhole(w, h, 1000.0)
+
+
+@pytest.mark.parametrize("size", [(360, 180), (37, 19), (1024, 512)])
+def test_rays_are_unproject_at_every_pixel_centre(size):
+    """rays() of a panorama is computed separably (per row and column): the same values as
+    unproject at the pixel centres, and they project back to those centres."""
+    cam = Camera.equirectangular(*size)
+    grid = cam.pixel_grid().reshape(-1, 2)
+    rays = cam.rays()
+    assert rays.shape == (size[1], size[0], 3)
+    assert np.array_equal(rays.reshape(-1, 3), cam.unproject(grid))
+    uv, ok = cam.project(rays.reshape(-1, 3))
+    assert ok.all() and np.abs(uv - grid).max() < 1e-9

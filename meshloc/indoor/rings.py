@@ -297,12 +297,7 @@ def upright_map(camera: Camera, width: int, pitch_deg: float = 0.0,
     query's yaw: its position in the query image (mx, my: OpenCV pixel coordinates, -10 where
     unseen) and whether the query sees it (ok), each (width/2, width)."""
     H = width // 2
-    # Camera.equirectangular(width).rays(), from one trigonometric call per row and per column
-    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
-    lat = (0.5 - (np.arange(H) + 0.5) / H) * np.pi
-    c = np.cos(lat)[:, None]
-    rays_up = np.stack([c * np.sin(lon)[None, :], np.broadcast_to(-np.sin(lat)[:, None], (H, width)),
-                        c * np.cos(lon)[None, :]], axis=-1).reshape(-1, 3)
+    rays_up = Camera.equirectangular(width, H).rays().reshape(-1, 3)
     # a contiguous right operand: matmul uses BLAS (same values; with R.T it loops, ~6x slower)
     rays_q = rays_up @ np.ascontiguousarray(relative_rotation(pitch_deg, roll_deg).T)
     # a perspective query sees only rays in front of it: project those alone
