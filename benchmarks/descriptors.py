@@ -61,6 +61,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     names = [n for n in (args.only.split(",") if args.only else CASES) if n]
+    load_start = os.getloadavg()
     rng = np.random.default_rng(0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -90,8 +91,8 @@ def main() -> None:
                                  if fit_s is not None else None})
                     print(f"{name} {opts} {size}: {single:.0f} ms single, {batch:.0f} ms/img batched", flush=True)
                     del d
-    meta = {"threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_average": os.getloadavg(),
-            "torch": torch.__version__, "device": "cpu"}
+    meta = {"threads": torch.get_num_threads(), "cpus": os.cpu_count(), "load_avg_start": load_start,
+            "load_avg_end": os.getloadavg(), "torch": torch.__version__, "device": "cpu"}
     if args.only and args.out.exists():  # --only refreshes those rows and keeps the others
         old = json.loads(args.out.read_text()).get("results", [])
         rows = [r for r in old if r["name"] not in names] + rows
@@ -102,7 +103,7 @@ def main() -> None:
         o = ", ".join(f"{k}={v}" for k, v in r["options"].items()) or "-"
         print(f"| {r['name']} | {o} | {r['input_size'][0]}x{r['input_size'][1]} | {r['dim']} | "
               f"{r['ms_per_image_single']:.0f} | {r['ms_per_image_batch']:.0f} |")
-    print(f"\nwritten {args.out} ({meta['threads']} torch threads, load {meta['load_average'][0]:.1f})")
+    print(f"\nwritten {args.out} ({meta['threads']} torch threads, load {meta['load_avg_start'][0]:.1f} -> {meta['load_avg_end'][0]:.1f})")
 
 
 if __name__ == "__main__":
