@@ -9,8 +9,8 @@ reject are kept for the fit: the model's inputs include what verification looks 
 P(right | inputs) is the same on the rows it keeps, and the rejected ones are where the model
 learns what a wrong fix looks like.
 
-One logistic model per set of inputs (with / without the prior distance, with / without the
-re-render agreement). Writes benchmarks/results/confidence_calibration.json (coefficients, the
+One logistic model per set of inputs (with / without the prior distance; without a re-render
+agreement, with the full match's, or with the cheap match's). Writes benchmarks/results/confidence_calibration.json (coefficients, the
 reliability bins and the ECE on the held-out seeds, on the ok answers that pass the preset's
 verification) and, with ``--write``, the package constant meshloc/localization/confidence_model.py.
 """
@@ -35,7 +35,7 @@ from meshloc.util.files import write_json_atomic, write_text_atomic  # noqa: E40
 OUT = ROOT / "benchmarks" / "results" / "confidence_calibration.json"
 MODULE = ROOT / "meshloc" / "localization" / "confidence_model.py"
 BASE_FEATURES = ("log_inliers", "inlier_ratio", "reproj_px", "coverage")
-OPTIONAL = ("prior_z", "rr_ratio")
+OPTIONAL = ("prior_z", "rr_ratio", "rr_cheap_ratio")  # one re-render input at most (confidence_features)
 VERSION = "1"
 
 
@@ -53,7 +53,10 @@ def samples(seeds, target):
             ev = evidence_from_funnel(r.n_inliers, r.funnel)
             if ev is None:
                 continue
-            feats.append(confidence_features(ev))
+            f = confidence_features(ev)
+            if ev.rr_cheap_ratio is not None:  # recorded with both re-render matches: fit the cheap one's model too
+                f["rr_cheap_ratio"] = min(ev.rr_cheap_ratio, 2.0)
+            feats.append(f)
             labels.append(row["t_m"] <= target[0] and row["r_deg"] <= target[1])
             rows.append(row)
     return feats, np.asarray(labels, bool), rows
@@ -78,7 +81,8 @@ def main() -> None:
     feats, y, _ = samples(fit_seeds, TARGET)
     print(f"fit on seeds {fit_seeds}: {len(y)} ok answers, {int(y.sum())} within {TARGET}")
     models = []
-    for extra in ((), ("prior_z",), ("rr_ratio",), ("prior_z", "rr_ratio")):
+    for extra in ((), ("prior_z",), ("rr_ratio",), ("prior_z", "rr_ratio"), ("rr_cheap_ratio",),
+                  ("prior_z", "rr_cheap_ratio")):
         names = BASE_FEATURES + extra
         X = np.array([[f[n] for n in names] for f in feats if all(n in f for n in names)])
         yy = np.array([v for f, v in zip(feats, y) if all(n in f for n in names)])

@@ -2,6 +2,7 @@
 
     python benchmarks/city_scale.py                      # sizes 1, 4, 14 at 0.5 m detail (~1e5, 1e6, 1e7)
     python benchmarks/city_scale.py --sizes 1 4 --quick  # smaller runs
+    python benchmarks/city_scale.py --sizes 4 --update   # rerun size 4 only (e.g. after a noisy run), keep the others
 
 For each size, ``meshloc synth city`` parameters with ``detail_m`` and ``artefacts`` give a
 district whose map mesh is written as 3D Tiles (64 m tiles). Every phase runs in its own
@@ -220,7 +221,7 @@ PHASES = {"gen": phase_gen, "streamed": phase_streamed, "full": phase_full, "bui
 def run_phase(name: str, a, size: int) -> dict:
     cmd = [sys.executable, __file__, "--phase", name, "--size", str(size)] + [
         f"--{k.replace('_', '-')}={v}" for k, v in vars(a).items()
-        if k not in ("phase", "size", "sizes", "quick", "skip_full", "skip_build") and v is not None]
+        if k not in ("phase", "size", "sizes", "quick", "skip_full", "skip_build", "update") and v is not None]
     t0 = time.perf_counter()
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
@@ -248,6 +249,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="2 runs of 16 views")
     ap.add_argument("--skip-full", action="store_true")
     ap.add_argument("--skip-build", action="store_true")
+    ap.add_argument("--update", action="store_true",
+                    help="replace only these sizes' rows in the existing JSON (each row keeps its own load averages)")
     ap.add_argument("--phase", choices=list(PHASES))
     ap.add_argument("--size", type=int)
     a = ap.parse_args()
@@ -272,6 +275,12 @@ def main() -> None:
 
     info = {"cpus": os.cpu_count(), "load_avg_start": start, "load_avg_end": list(os.getloadavg()),
             "camera": CAMERA, "radius_m": a.radius, "cap_bytes": a.cap, "runs": a.runs, "run_views": a.run_views}
+    if a.update and OUT.is_file():  # the other sizes' rows as they were, this run's rows in size order
+        old = json.loads(OUT.read_text())
+        for r in rows:
+            r["rerun"] = {"load_avg_start": start, "load_avg_end": info["load_avg_end"]}
+        rows = sorted([r for r in old["sizes"] if r["size"] not in a.sizes] + rows, key=lambda r: r["size"])
+        info = {**old["machine"], "updated_sizes": sorted(set(old["machine"].get("updated_sizes", [])) | set(a.sizes))}
     write_json_atomic(OUT, {"machine": info, "sizes": rows})
     g = lambda r, ph, k: r.get(ph, {}).get(k, "-")  # noqa: E731
     print(f"\ncity scale ({a.runs} runs x {a.run_views} views at 640x480, radius {a.radius:g} m, cap "

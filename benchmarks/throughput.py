@@ -132,16 +132,20 @@ def query_rows(name: str, ds_dir: Path, map_dir: Path, repeats: int) -> dict:
             "recall": None if m is None else m["recall"], "n_ok": sum(r.status == "ok" for r in res),
             "wrong_fixes": wrong, "n": len(res), "load_end": load(),
         }
-    # one extraction of each query image by the same matcher, same settings, this process
+    # one extraction of each query image by the same matcher, same settings (torch threads included:
+    # the localizer ran with cfg.threads), this process
+    from meshloc.util.torch_helpers import torch_threads
+
     matcher = features.create(MATCHER, max_size=cfg.max_size, max_keypoints=cfg.max_keypoints)
     images = [read_query_image(q.image_path) for q in ds.queries]
-    matcher.extract(images[0])  # warm: model load
     ext = []
-    for _ in range(max(1, repeats)):
-        for im in images:
-            t0 = time.perf_counter()
-            matcher.extract(im)
-            ext.append(time.perf_counter() - t0)
+    with torch_threads(cfg.threads):
+        matcher.extract(images[0])  # warm: model load
+        for _ in range(max(1, repeats)):
+            for im in images:
+                t0 = time.perf_counter()
+                matcher.extract(im)
+                ext.append(time.perf_counter() - t0)
     out["extraction_s"] = stats(ext)
     for mode, row in out["modes"].items():
         row["query_over_extraction"] = row["total_s"]["median"] / out["extraction_s"]["median"]

@@ -2,7 +2,7 @@
 
     python benchmarks/verification.py run --seeds 3,4         # generated cities: city, map, the grid
     python benchmarks/verification.py toufeng                 # the real drone photo (skips without the data)
-    python benchmarks/verification.py choose --dev 3,4        # thresholds from the development seeds
+    python benchmarks/verification.py choose --dev 3,4 [--rerender cheap]   # thresholds from the development seeds
     python benchmarks/verification.py report --seeds 0,1,2 [--toufeng] [--dev 3,4]   # before / after on other seeds
 
 ``run`` builds, per seed, the demo's city (``scripts/demo.py`` sizes: 2x2 blocks, 20 queries, map
@@ -46,8 +46,10 @@ MATCHERS = ("xfeat-lighterglue", "xfeat", "sift")
 TOUFENG = ROOT.parent / "shared" / "data" / "odm-toufeng"
 LAST = (5.0, 10.0)
 # every check off, the evidence (re-render included) recorded
-RECORD = {"prior_sigmas": None, "rerender": True, "rerender_min_ratio": None, "min_coverage": None,
-          "min_inlier_ratio": None, "lfr_max_second_ratio": None, "max_round_shift_m": None}
+# (both re-render matches: the full one and the cheap one, from one render and one extraction)
+RECORD = {"prior_sigmas": None, "rerender": True, "rerender_match": "both", "rerender_min_ratio": None,
+          "rerender_cheap_min_ratio": None, "min_coverage": None, "min_inlier_ratio": None,
+          "lfr_max_second_ratio": None, "max_round_shift_m": None}
 
 
 def seed_dirs(seed: str) -> tuple[Path, Path, Path]:
@@ -164,8 +166,11 @@ def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[boo
     ev = evidence_from_funnel(r.n_inliers, r.funnel)
     if ev is None:
         return True, None, None
-    if not verify_cfg.rerender:
+    # what a localizer with verify_cfg would have measured (a row may hold both re-render matches)
+    if not verify_cfg.rerender or verify_cfg.rerender_match == "cheap":
         ev.rr_agree = ev.rr_matches = None
+    if not verify_cfg.rerender or verify_cfg.rerender_match == "full":
+        ev.rr_cheap_agree = ev.rr_cheap_matches = None
     prior = row.get("prior")
     if ev.heading_diff_deg is None and prior is not None and prior.local_yaw_deg is not None \
             and prior.heading_acc_deg:  # recorded before the heading evidence: what the localizer computes
@@ -206,23 +211,28 @@ def summarize(rows: list[dict], verify_cfg, min_confidence=None) -> dict:
     return out
 
 
-def grid_candidates():
-    """The thresholds searched (each check alone and in the combinations that can pay)."""
+def grid_candidates(rerender: str = "full"):
+    """The thresholds searched (each check alone and in the combinations that can pay); the
+    re-render check counts the ``rerender`` ("full" or "cheap") match."""
     from meshloc.localization.verify import VerifyConfig
+
+    rr_key = "rerender_min_ratio" if rerender == "full" else "rerender_cheap_min_ratio"
 
     priors = [(None, 0.0)] + [(k, m) for k in (3.0, 4.0, 5.0) for m in (10.0, 15.0, 20.0, 30.0)]
     for (ps, pm), rr, cov, ir, lfr in itertools.product(priors, (None, 0.3, 0.5, 0.7, 0.8, 0.9),
                                                         (None, 0.1, 0.15, 0.2, 0.25, 0.3),
                                                         (None, 0.5, 0.6, 0.7),
                                                         (None, 0.8, 1.0)):
-        yield VerifyConfig(prior_sigmas=ps, prior_min_m=pm, rerender=True, rerender_min_ratio=rr, min_coverage=cov,
-                           min_inlier_ratio=ir, lfr_max_second_ratio=lfr)
+        yield VerifyConfig(prior_sigmas=ps, prior_min_m=pm, rerender=True, rerender_match=rerender, **{rr_key: rr},
+                           min_coverage=cov, min_inlier_ratio=ir, lfr_max_second_ratio=lfr)
 
 
 FEATURES = {  # name -> (evidence -> value), for the distributions of right and wrong fixes
     "n_inliers": lambda e: e.n_inliers, "inlier_ratio": lambda e: e.inlier_ratio, "coverage": lambda e: e.coverage,
     "reproj_px": lambda e: e.reproj_px, "prior_dist_m": lambda e: e.prior_dist_m, "prior_z": lambda e: e.prior_z,
     "rr_ratio": lambda e: e.rr_ratio, "rr_agree_share": lambda e: None if not e.rr_matches else e.rr_agree / e.rr_matches,
+    "rr_cheap_ratio": lambda e: e.rr_cheap_ratio,
+    "rr_cheap_agree_share": lambda e: None if not e.rr_cheap_matches else e.rr_cheap_agree / e.rr_cheap_matches,
     "lfr_second_ratio": lambda e: e.lfr_second_ratio, "round_shift_m": lambda e: e.round_shift_m,
 }
 
@@ -255,6 +265,8 @@ def check_values(ev, cfg) -> dict[str, float]:
         u["coverage"] = ev.coverage / cfg.min_coverage
     if cfg.rerender_min_ratio is not None and ev.rr_ratio is not None:
         u["re-render"] = ev.rr_ratio / cfg.rerender_min_ratio
+    if cfg.rerender_cheap_min_ratio is not None and ev.rr_cheap_ratio is not None:
+        u["re-render (cheap)"] = ev.rr_cheap_ratio / cfg.rerender_cheap_min_ratio
     if cfg.lfr_max_second_ratio is not None and ev.lfr_second_ratio is not None:
         u["lfr margin"] = cfg.lfr_max_second_ratio / max(ev.lfr_second_ratio, 1e-9)
     return u
@@ -290,23 +302,24 @@ def choose(args) -> None:
     rows = [r for s in args.dev for r in load_rows(s)]
     oks = [r for r in rows if r["result"].status == "ok"]
     n_wrong0 = sum(not within(r) for r in oks)
-    print(f"development seeds {args.dev}: {len(rows)} run-queries, {len(oks)} ok, {n_wrong0} wrong before")
+    print(f"development seeds {args.dev}: {len(rows)} run-queries, {len(oks)} ok, {n_wrong0} wrong before; "
+          f"re-render match: {args.rerender}")
     from meshloc.localization.verify import evidence_from_funnel, verdict
 
     evs = [(evidence_from_funnel(r["result"].n_inliers, r["result"].funnel), within(r)) for r in oks]
     doc_features = feature_table(oks, evs)
     scored = []
-    for cfg in grid_candidates():
+    for cfg in grid_candidates(args.rerender):
         kept = [w for ev, w in evs if ev is None or verdict(ev, cfg) is None]
         wrong = sum(not w for w in kept)
         right = len(kept) - wrong
-        n_checks = sum(v is not None for v in (cfg.prior_sigmas, cfg.rerender_min_ratio, cfg.min_coverage,
-                                               cfg.min_inlier_ratio, cfg.lfr_max_second_ratio))
+        n_checks = sum(v is not None for v in (cfg.prior_sigmas, cfg.rerender_min_ratio, cfg.rerender_cheap_min_ratio,
+                                               cfg.min_coverage, cfg.min_inlier_ratio, cfg.lfr_max_second_ratio))
         red, margin = robustness(evs, cfg) if wrong == 0 else (0, 0.0)
         scored.append((wrong, -right, margin < MIN_MARGIN, -red, -round(margin, 3), n_checks, cfg))
     scored.sort(key=lambda t: t[:6])
     right0 = len(oks) - n_wrong0
-    doc = {"dev": args.dev, "n_run_queries": len(rows), "ok_before": len(oks), "wrong_before": n_wrong0,
+    doc = {"dev": args.dev, "rerender_match": args.rerender, "n_run_queries": len(rows), "ok_before": len(oks), "wrong_before": n_wrong0,
            "right_before": right0, "features": doc_features, "best": []}
     for wrong, neg_right, _, neg_red, neg_margin, n_checks, cfg in scored[:15]:
         d = {k: v for k, v in dataclasses.asdict(cfg).items() if k in RECORD or k == "prior_min_m"}
@@ -316,20 +329,23 @@ def choose(args) -> None:
                             "checks": n_checks, "verify": d})
     # each check alone, at the strictest value that still keeps 95 % of the right fixes
     singles = {}
-    for name, values in (("rerender_min_ratio", (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
+    rr_key = "rerender_min_ratio" if args.rerender == "full" else "rerender_cheap_min_ratio"
+    for name, values in ((rr_key, (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
                          ("min_inlier_ratio", (0.5, 0.6, 0.7)), ("lfr_max_second_ratio", (0.8, 1.0)),
                          ("prior_sigmas", (3.0, 5.0)), ("max_round_shift_m", (0.5, 1.0, 2.0))):
         from meshloc.localization.verify import VerifyConfig
 
         for v in values:
-            cfg = VerifyConfig(**{name: v}, prior_min_m=10.0 if name == "prior_sigmas" else 0.0)
+            cfg = VerifyConfig(**{name: v}, prior_min_m=10.0 if name == "prior_sigmas" else 0.0,
+                               rerender_match=args.rerender)
             kept = [r for r in oks if decide(r, cfg)[0]]
             wrong = sum(not within(r) for r in kept)
             singles[f"{name}={v:g}"] = {"wrong": wrong, "right": len(kept) - wrong}
             print(f"  alone {name}={v:g}: wrong {wrong} right {len(kept) - wrong}/{right0}")
     doc["singles"] = singles
-    write_json_atomic(WORK / "choose.json", doc)
-    print(f"wrote {WORK / 'choose.json'}")
+    path = WORK / f"choose_{args.rerender}.json"
+    write_json_atomic(path, doc)
+    print(f"wrote {path}")
 
 
 def report(args) -> None:
@@ -343,10 +359,11 @@ def report(args) -> None:
            "roles": {**{s: "development" for s in args.dev}, **{s: "reported" for s in seeds if s not in args.dev}},
            "verify": dataclasses.asdict(cfg.verify), "min_confidence": cfg.min_confidence,
            "load_avg": list(os.getloadavg()), "threshold": list(LAST), "seeds": {}}
-    chosen = WORK / "choose.json"
+    chosen = WORK / f"choose_{'full' if cfg.verify.rerender_match == 'both' else cfg.verify.rerender_match}.json"
     if chosen.is_file():  # how the thresholds were chosen (development seeds, not reported below)
         c = json.loads(chosen.read_text())
-        doc["choose"] = {k: c[k] for k in ("dev", "n_run_queries", "ok_before", "wrong_before", "features", "singles")}
+        doc["choose"] = {k: c.get(k) for k in ("dev", "rerender_match", "n_run_queries", "ok_before", "wrong_before",
+                                               "features", "singles")}
         doc["choose"]["best"] = c["best"][:5]
     for s in seeds:
         rows = load_rows(s)
@@ -380,6 +397,8 @@ def main() -> None:
     grid_args(sub.add_parser("toufeng"))
     p = sub.add_parser("choose")
     p.add_argument("--dev", default="3,4")
+    p.add_argument("--rerender", choices=("full", "cheap"), default="full",
+                   help="which recorded re-render match the re-render check counts")
     p = sub.add_parser("report")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--toufeng", action="store_true")

@@ -584,6 +584,37 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
     assert bad.rr_ratio < cfg.rerender_min_ratio <= good.rr_ratio
 
 
+def test_cheap_rerender_match_separates_the_right_pose_from_a_wrong_one(world, map_folder):
+    """XFeat-LighterGlue's cheap re-render match (mutual NN on the render's XFeat features) tells the
+    right pose from one 3 m aside, like the full match, from the same render ("both")."""
+    import dataclasses
+
+    from meshloc import features
+    from meshloc.localization.verify import VerifyConfig, gather_evidence
+
+    _, _, data = world
+    img, gt, _ = data[near_names(data)[0]]
+    cam = Camera.from_colmap(CAMERA)
+    m = features.create("xfeat-lighterglue", max_size=1000, max_keypoints=1024)
+    import renderers
+
+    both, cheap = VerifyConfig(rerender_match="both"), VerifyConfig(rerender_match="cheap")
+    with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
+        ref = refine_pose(img, cam, gt, r, m, RefineConfig())
+        assert ref.pose is not None
+        side = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], gt.yaw_pitch_roll[0] + 10, 0).R,
+                                ref.pose.center + [3.0, 0.0, 0.0])
+        kw = dict(scale=1.0, prior_xy=None, prior_acc_m=None, renderer=r, matcher=m, max_rel_jump=0.05)
+        good, bad = gather_evidence(ref, cam, both, **kw), gather_evidence(dataclasses.replace(ref, pose=side), cam,
+                                                                           both, **kw)
+        alone = gather_evidence(ref, cam, cheap, **kw)
+    assert good.rr_cheap_matches > 0 and good.rr_cheap_matches != good.rr_matches  # two different matches
+    assert good.rr_cheap_ratio > 3 * bad.rr_cheap_ratio and good.rr_ratio > 3 * bad.rr_ratio
+    # the cheap mode computes the same cheap count, and no full one
+    assert (alone.rr_cheap_agree, alone.rr_cheap_matches) == (good.rr_cheap_agree, good.rr_cheap_matches)
+    assert alone.rr_agree is None and alone.rr_ratio is None
+
+
 def test_min_confidence_turns_low_confidence_fixes_into_no_fix(world, tmp_path):
     from meshloc.cli import app
 

@@ -109,6 +109,35 @@ def test_each_check_fails_with_a_one_line_reason_and_passes_when_off():
         VerifyConfig(rerender=False, rerender_min_ratio=0.5)
 
 
+def test_cheap_rerender_check_has_its_own_count_and_threshold():
+    cheap = VerifyConfig(rerender_match="cheap", rerender_cheap_min_ratio=0.3)
+    # the cheap count is judged alone: a low full count (not measured in this mode) is not its business
+    assert verdict(_ev(rr_agree=None, rr_matches=None, rr_cheap_agree=80, rr_cheap_matches=300), cheap) is None
+    why = verdict(_ev(rr_agree=None, rr_matches=None, rr_cheap_agree=40, rr_cheap_matches=300), cheap)
+    assert why is not None and why.startswith(f"{VERIFICATION_FAILED}: re-render (cheap match): 40 matches"), why
+    assert _ev(rr_cheap_agree=40).rr_cheap_ratio == pytest.approx(0.2)
+    # "both": each count against its own threshold
+    both = VerifyConfig(rerender_match="both", rerender_min_ratio=0.5, rerender_cheap_min_ratio=0.3)
+    assert verdict(_ev(rr_agree=220, rr_cheap_agree=80), both) is None
+    assert verdict(_ev(rr_agree=50, rr_cheap_agree=80), both).startswith(f"{VERIFICATION_FAILED}: re-render: ")
+    assert verdict(_ev(rr_agree=220, rr_cheap_agree=40), both).startswith(f"{VERIFICATION_FAILED}: re-render (cheap")
+    # a threshold on a count the mode does not measure, or an unknown mode, is refused at construction
+    with pytest.raises(MeshlocError, match="rerender_cheap_min_ratio needs verify.rerender_match 'cheap'"):
+        VerifyConfig(rerender_cheap_min_ratio=0.3)
+    with pytest.raises(MeshlocError, match="rerender_min_ratio needs verify.rerender_match 'full'"):
+        VerifyConfig(rerender_match="cheap", rerender_min_ratio=0.5)
+    with pytest.raises(MeshlocError, match="rerender_match must be one of full, cheap, both"):
+        VerifyConfig(rerender_match="lightglue")
+    # the cheap counts survive the results.csv round trip that threshold choice reads
+    ev = _ev(rr_cheap_agree=80, rr_cheap_matches=300)
+    back = evidence_from_funnel(ev.n_inliers, {**ev.funnel(), "n_lifted": ev.n_lifted})
+    assert (back.rr_cheap_agree, back.rr_cheap_matches, back.rr_agree) == (80, 300, 220)
+    # one re-render input for the confidence model: the full match's when measured, else the cheap one's
+    assert "rr_ratio" in confidence_features(ev) and "rr_cheap_ratio" not in confidence_features(ev)
+    alone = confidence_features(_ev(rr_agree=None, rr_matches=None, rr_cheap_agree=80, rr_cheap_matches=300))
+    assert alone["rr_cheap_ratio"] == pytest.approx(0.4) and "rr_ratio" not in alone
+
+
 def test_heading_difference_wraps_and_skips_steep_cameras():
     cam = Pose.from_yaw_pitch([0.0, 0.0, 1.6], 350.0, -10.0)
     assert heading_difference(cam, 10.0, 75.0) == pytest.approx(20.0)  # across north, not 340

@@ -12,7 +12,10 @@ front of the wrong facade. After the refinement has accepted a pose (the inlier 
   accuracy, or for a camera looking almost straight up or down (its yaw is then ill-defined).
 - ``re-render``: a render *at the estimate*, matched to the query again; the matches whose
   lifted points reproject within the PnP threshold under the estimate are counted, without a
-  new solve. A right pose sees its own image again, so most matches agree with it.
+  new solve. A right pose sees its own image again, so most matches agree with it. The match
+  is the matcher's own (``rr_*``), its cheap match (``rr_cheap_*``: mutual nearest neighbours
+  for XFeat-LighterGlue, ~100x faster than LighterGlue on a CPU; the same match for matchers
+  without a cheaper one), or both (``VerifyConfig.rerender_match``); each count has its threshold.
 - ``coverage``: the share of a grid of query-image cells that hold a PnP inlier.
 - ``inlier ratio``: PnP inliers over lifted matches (a wrong view's matches only half agree).
 - ``lfr margin``: the best LFr candidate farther than ``lfr_distinct_m`` from the chosen view,
@@ -48,6 +51,7 @@ from meshloc.geometry.pose import Pose
 from meshloc.localization.strategies import yaw_difference_deg
 
 VERIFICATION_FAILED = "verification failed"
+RERENDER_MATCHES = ("full", "cheap", "both")  # VerifyConfig.rerender_match
 LOW_CONFIDENCE = "low confidence"
 
 
@@ -69,7 +73,9 @@ class VerifyConfig:
     heading_min_deg: float = 0.0  # ... and this many degrees (compasses under-claim near steel)
     heading_max_pitch_deg: float = 75.0  # no heading check for a camera pitched more than this
     rerender: bool = True  # compute the re-render evidence (one render + match per ok query)
+    rerender_match: str = "full"  # which match of that render counts: "full", "cheap" or "both" (RERENDER_MATCHES)
     rerender_min_ratio: float | None = None  # fail when agreeing matches at the estimate / PnP inliers is below
+    rerender_cheap_min_ratio: float | None = None  # ... the same with the matcher's cheap match
     min_coverage: float | None = None  # fail when fewer grid cells than this share hold an inlier
     coverage_grid: tuple[int, int] = (8, 6)  # cells across, down
     min_inlier_ratio: float | None = None  # fail when PnP inliers / lifted matches is below
@@ -78,8 +84,8 @@ class VerifyConfig:
     max_round_shift_m: float | None = None  # fail when the last two rounds' estimates are farther apart
 
     def __post_init__(self) -> None:
-        for name in ("prior_sigmas", "heading_sigmas", "rerender_min_ratio", "lfr_max_second_ratio",
-                     "max_round_shift_m"):
+        for name in ("prior_sigmas", "heading_sigmas", "rerender_min_ratio", "rerender_cheap_min_ratio",
+                     "lfr_max_second_ratio", "max_round_shift_m"):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise MeshlocError(f"verify.{name} must be positive or None, got {v}")
@@ -91,8 +97,15 @@ class VerifyConfig:
             raise MeshlocError("verify: prior_min_m must be >= 0, prior_default_acc_m and lfr_distinct_m > 0")
         if len(self.coverage_grid) != 2 or min(self.coverage_grid) < 1:
             raise MeshlocError(f"verify.coverage_grid must be two counts >= 1, got {self.coverage_grid}")
-        if self.rerender_min_ratio is not None and not self.rerender:
-            raise MeshlocError("verify.rerender_min_ratio needs verify.rerender")
+        if self.rerender_match not in RERENDER_MATCHES:
+            raise MeshlocError(f"verify.rerender_match must be one of {', '.join(RERENDER_MATCHES)}, "
+                               f"got {self.rerender_match!r}")
+        for name, kind in (("rerender_min_ratio", "full"), ("rerender_cheap_min_ratio", "cheap")):
+            if getattr(self, name) is not None and not self.rerender:
+                raise MeshlocError(f"verify.{name} needs verify.rerender")
+            if getattr(self, name) is not None and self.rerender_match not in (kind, "both"):
+                raise MeshlocError(f"verify.{name} needs verify.rerender_match {kind!r} or 'both', "
+                                   f"got {self.rerender_match!r}")
         object.__setattr__(self, "coverage_grid", tuple(int(v) for v in self.coverage_grid))
 
 
@@ -108,8 +121,10 @@ class Evidence:
     prior_acc_m: float | None = None
     heading_diff_deg: float | None = None  # |estimate yaw - prior heading|, in [0, 180]
     heading_acc_deg: float | None = None
-    rr_agree: int | None = None  # re-render: matches agreeing with the estimate
+    rr_agree: int | None = None  # re-render: the matcher's matches agreeing with the estimate
     rr_matches: int | None = None
+    rr_cheap_agree: int | None = None  # re-render: the cheap match's matches agreeing with the estimate
+    rr_cheap_matches: int | None = None
     lfr_second_ratio: float | None = None  # None: no LFr, or no distinct candidate
     round_shift_m: float | None = None
     covariance: PoseCovariance | None = None
@@ -132,6 +147,12 @@ class Evidence:
             return None
         return self.rr_agree / max(self.n_inliers, 1)
 
+    @property
+    def rr_cheap_ratio(self) -> float | None:
+        if self.rr_cheap_agree is None:
+            return None
+        return self.rr_cheap_agree / max(self.n_inliers, 1)
+
     def funnel(self) -> dict[str, float]:
         """The ``funnel_verify_*`` columns of results.csv (what threshold choice reads back)."""
         out: dict[str, Any] = {
@@ -140,6 +161,7 @@ class Evidence:
             "verify_prior_dist_m": self.prior_dist_m, "verify_prior_acc_m": self.prior_acc_m,
             "verify_heading_diff_deg": self.heading_diff_deg, "verify_heading_acc_deg": self.heading_acc_deg,
             "verify_rr_agree": self.rr_agree, "verify_rr_matches": self.rr_matches,
+            "verify_rr_cheap_agree": self.rr_cheap_agree, "verify_rr_cheap_matches": self.rr_cheap_matches,
             "verify_lfr_second_ratio": self.lfr_second_ratio, "verify_round_shift_m": self.round_shift_m,
         }
         return {k: (float(v) if isinstance(v, float) else v) for k, v in out.items()
@@ -172,15 +194,30 @@ def lfr_second_ratio(lfr: Sequence[Any], chosen: int, views_xyz: np.ndarray, dis
 
 
 def rematch_at(pose: Pose, query_features: Features, query_camera: Camera, render_camera: Camera, renderer: Any,
-               matcher: Matcher, threshold_px: float, max_rel_jump: float) -> tuple[int, int]:
-    """(matches agreeing with ``pose``, matches) of the query against a render at ``pose``.
+               matcher: Matcher, threshold_px: float, max_rel_jump: float,
+               match: str = "full") -> dict[str, tuple[int, int]]:
+    """``{kind: (matches agreeing with pose, matches)}`` of the query against one render at ``pose``,
+    for the kinds ``match`` names (``"full"``, ``"cheap"``, or ``"both"``: one render, one extraction).
 
     A match agrees when its render keypoint, lifted through the render's depth, reprojects into
     the query within ``threshold_px`` (query pixels) under ``pose`` itself: no new solve."""
+    kinds = ("full", "cheap") if match == "both" else (match,)
     ren = renderer.render(render_camera, pose)
     if not ren.mask.any():
-        return 0, 0
-    m = matcher.match_features(query_features, matcher.extract(ren.rgb))
+        return {k: (0, 0) for k in kinds}
+    feats = matcher.extract(ren.rgb)
+    out: dict[str, tuple[int, int]] = {}
+    for kind in kinds:
+        if kind == "cheap" and not matcher.has_cheap_match and "full" in out:
+            out[kind] = out["full"]  # its cheap match is its full match
+            continue
+        m = (matcher.match_cheap if kind == "cheap" else matcher.match_features)(query_features, feats)
+        out[kind] = _agreeing(m, ren, pose, query_camera, render_camera, threshold_px, max_rel_jump)
+    return out
+
+
+def _agreeing(m, ren, pose: Pose, query_camera: Camera, render_camera: Camera, threshold_px: float,
+              max_rel_jump: float) -> tuple[int, int]:
     if not len(m):
         return 0, 0
     lifted = lift_keypoints(m.kpts1, ren.depth, render_camera, pose, max_rel_jump=max_rel_jump)
@@ -223,8 +260,10 @@ def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale:
     ev.times["verify"] = time.perf_counter() - t0
     if cfg.rerender and ref.query_features is not None and ref.render_camera is not None:
         t0 = time.perf_counter()
-        ev.rr_agree, ev.rr_matches = rematch_at(pose, ref.query_features, query_camera, ref.render_camera,
-                                                renderer, matcher, ref.threshold_px, max_rel_jump)
+        rr = rematch_at(pose, ref.query_features, query_camera, ref.render_camera, renderer, matcher,
+                        ref.threshold_px, max_rel_jump, cfg.rerender_match)
+        ev.rr_agree, ev.rr_matches = rr.get("full", (None, None))
+        ev.rr_cheap_agree, ev.rr_cheap_matches = rr.get("cheap", (None, None))
         ev.times["verify_render"] = time.perf_counter() - t0
     return ev
 
@@ -261,6 +300,10 @@ def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:
     if cfg.rerender_min_ratio is not None and ev.rr_ratio is not None and ev.rr_ratio < cfg.rerender_min_ratio:
         return (f"{VERIFICATION_FAILED}: re-render: {ev.rr_agree} matches agree with the estimate, "
                 f"{ev.rr_ratio:.2f} x its {ev.n_inliers} inliers < {cfg.rerender_min_ratio:g}")
+    if cfg.rerender_cheap_min_ratio is not None and ev.rr_cheap_ratio is not None \
+            and ev.rr_cheap_ratio < cfg.rerender_cheap_min_ratio:
+        return (f"{VERIFICATION_FAILED}: re-render (cheap match): {ev.rr_cheap_agree} matches agree with the "
+                f"estimate, {ev.rr_cheap_ratio:.2f} x its {ev.n_inliers} inliers < {cfg.rerender_cheap_min_ratio:g}")
     if cfg.lfr_max_second_ratio is not None and ev.lfr_second_ratio is not None \
             and ev.lfr_second_ratio > cfg.lfr_max_second_ratio:
         return (f"{VERIFICATION_FAILED}: lfr margin: a candidate > {cfg.lfr_distinct_m:g} m away has "
@@ -274,14 +317,18 @@ def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:
 def confidence_features(ev: Evidence) -> dict[str, float]:
     """The confidence model's inputs (bounded transforms, so that no input dominates by scale).
 
-    ``prior_z`` and ``rr_ratio`` are left out when they were not measured; the model for the
-    query is chosen by which of them are present (:mod:`meshloc.localization.confidence`)."""
+    ``prior_z`` and the re-render agreement are left out when they were not measured; the model for
+    the query is chosen by which of them are present (:mod:`meshloc.localization.confidence`). The
+    re-render agreement is one input: ``rr_ratio`` (the full match) when it was measured, else
+    ``rr_cheap_ratio`` (the cheap match, a different scale)."""
     f = {"log_inliers": math.log(max(ev.n_inliers, 1)), "inlier_ratio": ev.inlier_ratio,
          "reproj_px": min(ev.reproj_px, 5.0), "coverage": ev.coverage}
     if ev.prior_z is not None:
         f["prior_z"] = min(ev.prior_z, 10.0)
     if ev.rr_ratio is not None:
         f["rr_ratio"] = min(ev.rr_ratio, 2.0)
+    elif ev.rr_cheap_ratio is not None:
+        f["rr_cheap_ratio"] = min(ev.rr_cheap_ratio, 2.0)
     return f
 
 
@@ -299,5 +346,6 @@ def evidence_from_funnel(n_inliers: int, funnel: dict[str, Any]) -> Evidence | N
                     coverage=float(g("verify_coverage")), prior_dist_m=g("verify_prior_dist_m"),
                     prior_acc_m=g("verify_prior_acc_m"), heading_diff_deg=g("verify_heading_diff_deg"),
                     heading_acc_deg=g("verify_heading_acc_deg"), rr_agree=g("verify_rr_agree"),
-                    rr_matches=g("verify_rr_matches"), lfr_second_ratio=g("verify_lfr_second_ratio"),
+                    rr_matches=g("verify_rr_matches"), rr_cheap_agree=g("verify_rr_cheap_agree"),
+                    rr_cheap_matches=g("verify_rr_cheap_matches"), lfr_second_ratio=g("verify_lfr_second_ratio"),
                     round_shift_m=g("verify_round_shift_m"))
