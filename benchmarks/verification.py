@@ -47,7 +47,7 @@ TOUFENG = ROOT.parent / "shared" / "data" / "odm-toufeng"
 LAST = (5.0, 10.0)
 # every check off, the evidence (re-render included) recorded
 # (both re-render matches: the full one and the cheap one, from one render and one extraction)
-RECORD = {"prior_sigmas": None, "rerender": True, "rerender_match": "both", "rerender_min_ratio": None,
+RECORD = {"prior_sigmas": None, "heading_sigmas": None, "rerender": True, "rerender_match": "both", "rerender_min_ratio": None,
           "rerender_cheap_min_ratio": None, "min_coverage": None, "min_inlier_ratio": None,
           "lfr_max_second_ratio": None, "max_round_shift_m": None}
 

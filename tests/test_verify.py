@@ -136,6 +136,9 @@ def test_cheap_rerender_check_has_its_own_count_and_threshold():
     assert "rr_ratio" in confidence_features(ev) and "rr_cheap_ratio" not in confidence_features(ev)
     alone = confidence_features(_ev(rr_agree=None, rr_matches=None, rr_cheap_agree=80, rr_cheap_matches=300))
     assert alone["rr_cheap_ratio"] == pytest.approx(0.4) and "rr_ratio" not in alone
+    # no shipped model takes the cheap agreement: such a fix gets the model without a re-render input
+    without = {k: v for k, v in alone.items() if k != "rr_cheap_ratio"}
+    assert confidence(alone) is not None and confidence(alone) == confidence(without)
 
 
 def test_heading_difference_wraps_and_skips_steep_cameras():

@@ -35,8 +35,13 @@ from meshloc.util.presets import build, merge, to_dict
 # The heading check was added afterwards with the position check's rule fixed in advance (3 sigmas of
 # the compass's claimed accuracy, at least 45°), not searched: on every seed it refuses no right fix
 # (right fixes <= 58.9° off at 20° claimed) and it refuses seed 0's one surviving wrong fix (85° off).
+# The re-render counts the cheap match (XFeat-LighterGlue: mutual NN, 0.03 s against LighterGlue's
+# 0.8-1.1 s at 1000 px; matchers without a cheaper match use their own). Rerun under the current LFr
+# default, the development seeds have no wrong fix left, so the threshold follows the rule that
+# reproduces the full match's 0.5 there: the largest of the searched values (0.3, 0.5, 0.7, ...) that
+# every development right fix clears by 1.25x (cheap: lowest right fix 0.50 -> 0.3; full: 0.80 -> 0.5).
 CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, heading_sigmas=3.0, heading_min_deg=45.0,
-                           rerender_min_ratio=0.5)
+                           rerender_match="cheap", rerender_cheap_min_ratio=0.3)
 
 
 @dataclass(frozen=True)
