@@ -86,6 +86,9 @@ def main() -> None:
         names = BASE_FEATURES + extra
         X = np.array([[f[n] for n in names] for f in feats if all(n in f for n in names)])
         yy = np.array([v for f, v in zip(feats, y) if all(n in f for n in names)])
+        if not len(yy):  # e.g. no recorded cheap re-render: no model for it
+            print(f"  {'+'.join(names)}: no samples, no model")
+            continue
         m = fit_logistic(X, yy, names, l2=args.l2)
         models.append(m)
         print(f"  {'+'.join(names)}: coef {np.round(m.coef, 3).tolist()} intercept {m.intercept:.3f}")

@@ -259,6 +259,11 @@ def main() -> None:
         return
     if a.quick:
         a.runs, a.run_views = 2, 16
+    settings = {"camera": CAMERA, "radius_m": a.radius, "cap_bytes": a.cap, "runs": a.runs, "run_views": a.run_views}
+    if a.update and OUT.is_file():  # refuse before measuring: rows of other settings must not mix
+        differ = [k for k, v in settings.items() if json.loads(OUT.read_text())["machine"].get(k) != v]
+        if differ:
+            raise SystemExit(f"--update: {OUT} was measured with other {', '.join(differ)}; rerun every size")
     rows = []
     start = list(os.getloadavg())
     for size in a.sizes:
@@ -273,8 +278,7 @@ def main() -> None:
 
     from meshloc.util.files import write_json_atomic
 
-    info = {"cpus": os.cpu_count(), "load_avg_start": start, "load_avg_end": list(os.getloadavg()),
-            "camera": CAMERA, "radius_m": a.radius, "cap_bytes": a.cap, "runs": a.runs, "run_views": a.run_views}
+    info = {"cpus": os.cpu_count(), "load_avg_start": start, "load_avg_end": list(os.getloadavg()), **settings}
     if a.update and OUT.is_file():  # the other sizes' rows as they were, this run's rows in size order
         old = json.loads(OUT.read_text())
         for r in rows:

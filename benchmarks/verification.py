@@ -158,19 +158,14 @@ def load_rows(seed: str) -> list[dict]:
 def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[bool, str | None, float | None]:
     """(ok after verification, reason, confidence) of one recorded row."""
     from meshloc.localization.confidence import confidence
-    from meshloc.localization.verify import confidence_features, evidence_from_funnel, heading_difference, verdict
+    from meshloc.localization.verify import confidence_features, heading_difference, verdict
 
     r = row["result"]
     if r.status != "ok":
         return False, r.reason, None
-    ev = evidence_from_funnel(r.n_inliers, r.funnel)
+    ev = measured_evidence(row, verify_cfg.rerender_match if verify_cfg.rerender else None)
     if ev is None:
         return True, None, None
-    # what a localizer with verify_cfg would have measured (a row may hold both re-render matches)
-    if not verify_cfg.rerender or verify_cfg.rerender_match == "cheap":
-        ev.rr_agree = ev.rr_matches = None
-    if not verify_cfg.rerender or verify_cfg.rerender_match == "full":
-        ev.rr_cheap_agree = ev.rr_cheap_matches = None
     prior = row.get("prior")
     if ev.heading_diff_deg is None and prior is not None and prior.local_yaw_deg is not None \
             and prior.heading_acc_deg:  # recorded before the heading evidence: what the localizer computes
@@ -181,6 +176,33 @@ def decide(row: dict, verify_cfg, min_confidence=None, models=None) -> tuple[boo
     if why is None and min_confidence is not None and conf is not None and conf < min_confidence:
         why = f"low confidence: {conf:.2f} < {min_confidence:g}"
     return why is None, why, conf
+
+
+def measured_evidence(row: dict, rerender: str | None):
+    """The recorded evidence of an ok row as a localizer whose re-render counts the ``rerender``
+    match (None: no re-render) would have measured it. A row may hold both matches; a matcher
+    without a cheaper match has only its own, counted as the full one in every mode."""
+    from meshloc.features import matcher_class
+    from meshloc.localization.verify import evidence_from_funnel
+
+    r = row["result"]
+    ev = evidence_from_funnel(r.n_inliers, r.funnel)
+    if ev is None:
+        return None
+    cheap = bool(matcher_class(row["matcher"]).has_cheap_match)
+    if cheap and rerender in ("cheap", "both") and ev.rr_cheap_agree is None and ev.rr_agree is not None:
+        raise SystemExit(f"seed {row['seed']} {row['strategy']}/{row['matcher']}/{r.name}: recorded without the "
+                         "cheap re-render match; rerun `benchmarks/verification.py run`")
+    if rerender is None or (rerender == "cheap" and cheap):
+        ev.rr_agree = ev.rr_matches = None
+    if rerender in (None, "full") or not cheap:
+        ev.rr_cheap_agree = ev.rr_cheap_matches = None
+    return ev
+
+
+def rr_key(rerender: str) -> str:
+    """The VerifyConfig threshold of the re-render check that counts the ``rerender`` match."""
+    return "rerender_min_ratio" if rerender == "full" else "rerender_cheap_min_ratio"
 
 
 def within(row: dict, th=LAST) -> bool:
@@ -213,17 +235,18 @@ def summarize(rows: list[dict], verify_cfg, min_confidence=None) -> dict:
 
 def grid_candidates(rerender: str = "full"):
     """The thresholds searched (each check alone and in the combinations that can pay); the
-    re-render check counts the ``rerender`` ("full" or "cheap") match."""
+    re-render check counts the ``rerender`` ("full" or "cheap") match. With "cheap", matchers
+    without a cheaper match keep the shipped full threshold (they have no other match)."""
+    from meshloc.localization.config import CITY_VERIFY
     from meshloc.localization.verify import VerifyConfig
 
-    rr_key = "rerender_min_ratio" if rerender == "full" else "rerender_cheap_min_ratio"
-
+    fixed = {} if rerender == "full" else {"rerender_min_ratio": CITY_VERIFY.rerender_min_ratio}
     priors = [(None, 0.0)] + [(k, m) for k in (3.0, 4.0, 5.0) for m in (10.0, 15.0, 20.0, 30.0)]
     for (ps, pm), rr, cov, ir, lfr in itertools.product(priors, (None, 0.3, 0.5, 0.7, 0.8, 0.9),
                                                         (None, 0.1, 0.15, 0.2, 0.25, 0.3),
                                                         (None, 0.5, 0.6, 0.7),
                                                         (None, 0.8, 1.0)):
-        yield VerifyConfig(prior_sigmas=ps, prior_min_m=pm, rerender=True, rerender_match=rerender, **{rr_key: rr},
+        yield VerifyConfig(prior_sigmas=ps, prior_min_m=pm, rerender=True, rerender_match=rerender, **fixed, **{rr_key(rerender): rr},
                            min_coverage=cov, min_inlier_ratio=ir, lfr_max_second_ratio=lfr)
 
 
@@ -299,14 +322,18 @@ def choose(args) -> None:
     """Zero wrong fixes on the development seeds at the highest recall; ties: thresholds at least
     :data:`MIN_MARGIN` from every development fix, then the most wrong fixes refused twice, then
     the widest margin, then fewer checks."""
+    if args.rerender is None:
+        from meshloc.localization.config import CITY_VERIFY
+
+        args.rerender = "full" if CITY_VERIFY.rerender_match == "full" else "cheap"
     rows = [r for s in args.dev for r in load_rows(s)]
     oks = [r for r in rows if r["result"].status == "ok"]
     n_wrong0 = sum(not within(r) for r in oks)
     print(f"development seeds {args.dev}: {len(rows)} run-queries, {len(oks)} ok, {n_wrong0} wrong before; "
           f"re-render match: {args.rerender}")
-    from meshloc.localization.verify import evidence_from_funnel, verdict
+    from meshloc.localization.verify import verdict
 
-    evs = [(evidence_from_funnel(r["result"].n_inliers, r["result"].funnel), within(r)) for r in oks]
+    evs = [(measured_evidence(r, args.rerender), within(r)) for r in oks]
     doc_features = feature_table(oks, evs)
     scored = []
     for cfg in grid_candidates(args.rerender):
@@ -329,8 +356,7 @@ def choose(args) -> None:
                             "checks": n_checks, "verify": d})
     # each check alone, at the strictest value that still keeps 95 % of the right fixes
     singles = {}
-    rr_key = "rerender_min_ratio" if args.rerender == "full" else "rerender_cheap_min_ratio"
-    for name, values in ((rr_key, (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
+    for name, values in ((rr_key(args.rerender), (0.3, 0.5, 0.7, 0.8, 0.9)), ("min_coverage", (0.1, 0.15, 0.2, 0.25, 0.3)),
                          ("min_inlier_ratio", (0.5, 0.6, 0.7)), ("lfr_max_second_ratio", (0.8, 1.0)),
                          ("prior_sigmas", (3.0, 5.0)), ("max_round_shift_m", (0.5, 1.0, 2.0))):
         from meshloc.localization.verify import VerifyConfig
@@ -397,8 +423,8 @@ def main() -> None:
     grid_args(sub.add_parser("toufeng"))
     p = sub.add_parser("choose")
     p.add_argument("--dev", default="3,4")
-    p.add_argument("--rerender", choices=("full", "cheap"), default="full",
-                   help="which recorded re-render match the re-render check counts")
+    p.add_argument("--rerender", choices=("full", "cheap"), default=None,
+                   help="which recorded re-render match the re-render check counts (default: the city preset's)")
     p = sub.add_parser("report")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--toufeng", action="store_true")

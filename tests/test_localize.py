@@ -526,7 +526,9 @@ def test_verification_keeps_right_fixes_with_a_confidence_and_std(world, map_fol
             assert 0.0 <= r.confidence <= 1.0
             stds = (r.std_x_m, r.std_y_m, r.std_z_m)
             assert all(v is not None and 0 < v < 0.5 for v in stds) and 0 < r.std_rot_deg < 2.0, (stds, r.std_rot_deg)
-            assert r.funnel["verify_coverage"] > 0 and "verify_rr_cheap_agree" in r.funnel  # the preset's re-render
+            # XFeat has no cheaper match: its own is counted, under the full threshold
+            assert r.funnel["verify_coverage"] > 0 and "verify_rr_agree" in r.funnel
+            assert "verify_rr_cheap_agree" not in r.funnel
             assert "verify" in r.times
     assert n_ok >= 2
 
@@ -568,8 +570,9 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
     import renderers
 
     cfg = config_from_preset("city").verify  # the thresholds that ship
-    # verification is on by default; its re-render counts the cheap match (XFeat's own: its full match)
-    assert cfg.rerender_match == "cheap" and cfg.rerender_cheap_min_ratio is not None and cfg != VerifyConfig()
+    # verification is on by default; its re-render counts the cheap match, and XFeat's only match under
+    # the full threshold
+    assert cfg.rerender_match == "cheap" and cfg.rerender_min_ratio is not None and cfg != VerifyConfig()
     with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
         ref = refine_pose(img, cam, gt, r, m, RefineConfig())
         assert ref.pose is not None
@@ -578,14 +581,12 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
         kw = dict(scale=1.0, prior_xy=None, prior_acc_m=None, renderer=r, matcher=m, max_rel_jump=0.05)
         good = gather_evidence(ref, cam, cfg, **kw)
         bad = gather_evidence(dataclasses.replace(ref, pose=side), cam, cfg, **kw)
-        bad_full = gather_evidence(dataclasses.replace(ref, pose=side), cam,
-                                   VerifyConfig(rerender_match="full", rerender_min_ratio=0.5), **kw)
     assert good.n_inliers == bad.n_inliers  # what the inlier gate saw is the same
-    assert verdict(good, cfg) is None and good.rr_cheap_ratio > 0.8, good.rr_cheap_ratio
+    assert good.rr_cheap_agree is None and bad.rr_cheap_agree is None  # no cheaper match than its own
+    assert verdict(good, cfg) is None and good.rr_ratio > 0.8, good.rr_ratio
     why = verdict(bad, cfg)
-    assert why is not None and why.startswith("verification failed: re-render (cheap match): "), (why, bad)
-    assert bad.rr_cheap_ratio < cfg.rerender_cheap_min_ratio <= good.rr_cheap_ratio
-    assert bad_full.rr_ratio < 0.5  # the full-match check refuses it as well
+    assert why is not None and why.startswith("verification failed: re-render: "), (why, bad.rr_ratio)
+    assert bad.rr_ratio < cfg.rerender_min_ratio <= good.rr_ratio
 
 
 def test_cheap_rerender_match_separates_the_right_pose_from_a_wrong_one(world, map_folder):

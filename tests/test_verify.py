@@ -124,8 +124,9 @@ def test_cheap_rerender_check_has_its_own_count_and_threshold():
     # a threshold on a count the mode does not measure, or an unknown mode, is refused at construction
     with pytest.raises(MeshlocError, match="rerender_cheap_min_ratio needs verify.rerender_match 'cheap'"):
         VerifyConfig(rerender_cheap_min_ratio=0.3)
-    with pytest.raises(MeshlocError, match="rerender_min_ratio needs verify.rerender_match 'full'"):
-        VerifyConfig(rerender_match="cheap", rerender_min_ratio=0.5)
+    # in "cheap" mode the full threshold judges matchers without a cheaper match (their only match)
+    assert verdict(_ev(rr_agree=50, rr_cheap_agree=None), VerifyConfig(rerender_match="cheap", rerender_min_ratio=0.5,
+                                                                        rerender_cheap_min_ratio=0.3)) is not None
     with pytest.raises(MeshlocError, match="rerender_match must be one of full, cheap, both"):
         VerifyConfig(rerender_match="lightglue")
     # the cheap counts survive the results.csv round trip that threshold choice reads

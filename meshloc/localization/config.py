@@ -36,12 +36,14 @@ from meshloc.util.presets import build, merge, to_dict
 # the compass's claimed accuracy, at least 45°), not searched: on every seed it refuses no right fix
 # (right fixes <= 58.9° off at 20° claimed) and it refuses seed 0's one surviving wrong fix (85° off).
 # The re-render counts the cheap match (XFeat-LighterGlue: mutual NN, 0.03 s against LighterGlue's
-# 0.8-1.1 s at 1000 px; matchers without a cheaper match use their own). Rerun under the current LFr
-# default, the development seeds have no wrong fix left, so the threshold follows the rule that
-# reproduces the full match's 0.5 there: the largest of the searched values (0.3, 0.5, 0.7, ...) that
-# every development right fix clears by 1.25x (cheap: lowest right fix 0.50 -> 0.3; full: 0.80 -> 0.5).
+# 0.8-1.1 s at 1000 px); matchers without a cheaper match (SIFT, XFeat) count their own under the full
+# threshold 0.5, as before. Rerun under the current LFr default, the development seeds have no wrong fix
+# left, so the cheap threshold follows the rule that reproduces the full match's 0.5 there: the largest
+# of the searched values (0.3, 0.5, 0.7, ...) that every development right fix clears by 1.25x (cheap:
+# lowest right fix 0.50 -> 0.3; full: 0.80 -> 0.5). It was applied after the reported seeds had been
+# recorded (README, *Verification of accepted poses*).
 CITY_VERIFY = VerifyConfig(prior_sigmas=3.0, prior_min_m=30.0, heading_sigmas=3.0, heading_min_deg=45.0,
-                           rerender_match="cheap", rerender_cheap_min_ratio=0.3)
+                           rerender_match="cheap", rerender_min_ratio=0.5, rerender_cheap_min_ratio=0.3)
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,11 @@ front of the wrong facade. After the refinement has accepted a pose (the inlier 
 - ``re-render``: a render *at the estimate*, matched to the query again; the matches whose
   lifted points reproject within the PnP threshold under the estimate are counted, without a
   new solve. A right pose sees its own image again, so most matches agree with it. The match
-  is the matcher's own (``rr_*``), its cheap match (``rr_cheap_*``: mutual nearest neighbours
-  for XFeat-LighterGlue, ~100x faster than LighterGlue on a CPU; the same match for matchers
-  without a cheaper one), or both (``VerifyConfig.rerender_match``); each count has its threshold.
+  is the matcher's own (``rr_*``, threshold ``rerender_min_ratio``), its cheap match
+  (``rr_cheap_*``, threshold ``rerender_cheap_min_ratio``: mutual nearest neighbours for
+  XFeat-LighterGlue, ~30x faster than LighterGlue on a CPU), or both
+  (``VerifyConfig.rerender_match``). A matcher without a cheaper match (SIFT, XFeat) has only its
+  own: it is counted as ``rr_*`` in every mode, under the full threshold.
 - ``coverage``: the share of a grid of query-image cells that hold a PnP inlier.
 - ``inlier ratio``: PnP inliers over lifted matches (a wrong view's matches only half agree).
 - ``lfr margin``: the best LFr candidate farther than ``lfr_distinct_m`` from the chosen view,
@@ -59,8 +61,9 @@ LOW_CONFIDENCE = "low confidence"
 class VerifyConfig:
     """Which verification checks run and where they fail (``None``: the check is off).
 
-    The thresholds of the presets were chosen on generated cities that none of the reported
-    figures uses (``benchmarks/verification.py``; the README gives the numbers).
+    The thresholds of the presets were chosen on generated development cities
+    (``benchmarks/verification.py``; the README gives the numbers, and how the cheap re-render's
+    threshold was set: after the reported seeds had been recorded).
     """
 
     enabled: bool = True  # False: no evidence, no checks, no confidence (the inlier gate only)
@@ -74,7 +77,9 @@ class VerifyConfig:
     heading_max_pitch_deg: float = 75.0  # no heading check for a camera pitched more than this
     rerender: bool = True  # compute the re-render evidence (one render + match per ok query)
     rerender_match: str = "full"  # which match of that render counts: "full", "cheap" or "both" (RERENDER_MATCHES)
-    rerender_min_ratio: float | None = None  # fail when agreeing matches at the estimate / PnP inliers is below
+    # fail when agreeing matches at the estimate / PnP inliers is below (the matcher's own match; in
+    # "cheap" mode, that of matchers without a cheaper match)
+    rerender_min_ratio: float | None = None
     rerender_cheap_min_ratio: float | None = None  # ... the same with the matcher's cheap match
     min_coverage: float | None = None  # fail when fewer grid cells than this share hold an inlier
     coverage_grid: tuple[int, int] = (8, 6)  # cells across, down
@@ -100,12 +105,12 @@ class VerifyConfig:
         if self.rerender_match not in RERENDER_MATCHES:
             raise MeshlocError(f"verify.rerender_match must be one of {', '.join(RERENDER_MATCHES)}, "
                                f"got {self.rerender_match!r}")
-        for name, kind in (("rerender_min_ratio", "full"), ("rerender_cheap_min_ratio", "cheap")):
+        for name in ("rerender_min_ratio", "rerender_cheap_min_ratio"):
             if getattr(self, name) is not None and not self.rerender:
                 raise MeshlocError(f"verify.{name} needs verify.rerender")
-            if getattr(self, name) is not None and self.rerender_match not in (kind, "both"):
-                raise MeshlocError(f"verify.{name} needs verify.rerender_match {kind!r} or 'both', "
-                                   f"got {self.rerender_match!r}")
+        if self.rerender_cheap_min_ratio is not None and self.rerender_match == "full":
+            raise MeshlocError("verify.rerender_cheap_min_ratio needs verify.rerender_match 'cheap' or 'both', "
+                               "got 'full'")
         object.__setattr__(self, "coverage_grid", tuple(int(v) for v in self.coverage_grid))
 
 
@@ -198,19 +203,20 @@ def rematch_at(pose: Pose, query_features: Features, query_camera: Camera, rende
                match: str = "full") -> dict[str, tuple[int, int]]:
     """``{kind: (matches agreeing with pose, matches)}`` of the query against one render at ``pose``,
     for the kinds ``match`` names (``"full"``, ``"cheap"``, or ``"both"``: one render, one extraction).
+    A matcher without a cheaper match has only its own: ``{"full": ...}`` whatever ``match`` asks.
 
     A match agrees when its render keypoint, lifted through the render's depth, reprojects into
     the query within ``threshold_px`` (query pixels) under ``pose`` itself: no new solve."""
-    kinds = ("full", "cheap") if match == "both" else (match,)
+    if not matcher.has_cheap_match:
+        kinds: tuple[str, ...] = ("full",)
+    else:
+        kinds = ("full", "cheap") if match == "both" else (match,)
     ren = renderer.render(render_camera, pose)
     if not ren.mask.any():
         return {k: (0, 0) for k in kinds}
     feats = matcher.extract(ren.rgb)
-    out: dict[str, tuple[int, int]] = {}
+    out = {}
     for kind in kinds:
-        if kind == "cheap" and not matcher.has_cheap_match and "full" in out:
-            out[kind] = out["full"]  # its cheap match is its full match
-            continue
         m = (matcher.match_cheap if kind == "cheap" else matcher.match_features)(query_features, feats)
         out[kind] = _agreeing(m, ren, pose, query_camera, render_camera, threshold_px, max_rel_jump)
     return out

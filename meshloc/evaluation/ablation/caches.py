@@ -286,10 +286,12 @@ class CachedMatcher(Wrapper):
         return value[0]
 
     def match_cheap(self, f0: Any, f1: Any) -> Any:
-        """LFr's ranking match, cached and charged like the full one (an override, else
-        ``__getattr__`` would hand the runs the inner matcher's uncached, untimed call)."""
+        """The cheap match (LFr's ranking, verification's re-render), cached and charged like the full
+        one (an override, else ``__getattr__`` would hand the runs the inner matcher's uncached, untimed call)."""
         if not self.inner.has_cheap_match:
             return self.match_features(f0, f1)
-        value = self.work.cached("match_cheap", (id(self.inner), id(f0), id(f1)),
-                                 lambda: (self.inner.match_cheap(f0, f1), f0, f1), "lfr")
+        work = self.work
+        stage = "lfr" if work.account is None or work.account.phase == "init" else "match"
+        value = work.cached("match_cheap", (id(self.inner), id(f0), id(f1)),
+                            lambda: (self.inner.match_cheap(f0, f1), f0, f1), stage)
         return value[0]
