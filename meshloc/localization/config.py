@@ -36,7 +36,7 @@ from meshloc.util.presets import build, merge, to_dict
 # the compass's claimed accuracy, at least 45°), not searched: on every seed it refuses no right fix
 # (right fixes <= 58.9° off at 20° claimed) and it refuses seed 0's one surviving wrong fix (85° off).
 # The re-render counts the cheap match (XFeat-LighterGlue: mutual NN, 0.03 s against LighterGlue's
-# 0.8-1.1 s at 1000 px); matchers without a cheaper match (SIFT, XFeat) count their own under the full
+# 0.86-1.07 s at 1000 px, benchmarks/cheap_matching.py); matchers without a cheaper match (SIFT, XFeat) count their own under the full
 # threshold 0.5, as before. Rerun under the current LFr default, the development seeds have no wrong fix
 # left, so the cheap threshold follows the rule that reproduces the full match's 0.5 there: the largest
 # of the searched values (0.3, 0.5, 0.7, ...) that every development right fix clears by 1.25x (cheap:
