@@ -554,6 +554,15 @@ def test_verification_rejects_a_fix_far_from_its_prior_and_works_without_one(wor
     assert "verify_prior_dist_m" not in none.funnel
 
 
+def _refined_and_aside(img, cam, gt, renderer, matcher):
+    """A right refinement from the true pose, and a pose 3 m aside and 10° off that keeps its inliers."""
+    ref = refine_pose(img, cam, gt, renderer, matcher, RefineConfig())
+    assert ref.pose is not None
+    side = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], gt.yaw_pitch_roll[0] + 10, 0).R,
+                            ref.pose.center + [3.0, 0.0, 0.0])
+    return ref, side
+
+
 def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_folder):
     """A right refinement whose pose is replaced by one 3 m aside: its inliers are as many as before,
     but a render at that pose no longer agrees with the query."""
@@ -574,10 +583,7 @@ def test_verification_rejects_a_wrong_pose_that_the_inliers_accepted(world, map_
     # the full threshold
     assert cfg.rerender_match == "cheap" and cfg.rerender_min_ratio is not None and cfg != VerifyConfig()
     with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
-        ref = refine_pose(img, cam, gt, r, m, RefineConfig())
-        assert ref.pose is not None
-        side = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], gt.yaw_pitch_roll[0] + 10, 0).R,
-                                ref.pose.center + [3.0, 0.0, 0.0])
+        ref, side = _refined_and_aside(img, cam, gt, r, m)
         kw = dict(scale=1.0, prior_xy=None, prior_acc_m=None, renderer=r, matcher=m, max_rel_jump=0.05)
         good = gather_evidence(ref, cam, cfg, **kw)
         bad = gather_evidence(dataclasses.replace(ref, pose=side), cam, cfg, **kw)
@@ -605,10 +611,7 @@ def test_cheap_rerender_match_separates_the_right_pose_from_a_wrong_one(world, m
 
     both, cheap = VerifyConfig(rerender_match="both"), VerifyConfig(rerender_match="cheap")
     with renderers.create("embree", map_folder.load_scene()) as r, torch_threads(1):
-        ref = refine_pose(img, cam, gt, r, m, RefineConfig())
-        assert ref.pose is not None
-        side = Pose.from_center(Pose.from_yaw_pitch([0, 0, 0], gt.yaw_pitch_roll[0] + 10, 0).R,
-                                ref.pose.center + [3.0, 0.0, 0.0])
+        ref, side = _refined_and_aside(img, cam, gt, r, m)
         kw = dict(scale=1.0, prior_xy=None, prior_acc_m=None, renderer=r, matcher=m, max_rel_jump=0.05)
         good, bad = gather_evidence(ref, cam, both, **kw), gather_evidence(dataclasses.replace(ref, pose=side), cam,
                                                                            both, **kw)
