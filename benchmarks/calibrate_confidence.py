@@ -42,7 +42,7 @@ VERSION = "1"
 def samples(seeds, target):
     """(feature dicts, labels, rows) of every recorded ok answer of ``seeds``."""
     from meshloc.localization.verify import confidence_features, evidence_from_funnel
-    from verification import load_rows
+    from verification import has_cheap_match, load_rows
 
     feats, labels, rows = [], [], []
     for s in seeds:
@@ -54,8 +54,10 @@ def samples(seeds, target):
             if ev is None:
                 continue
             f = confidence_features(ev)
-            if ev.rr_cheap_ratio is not None:  # recorded with both re-render matches: fit the cheap one's model too
-                f["rr_cheap_ratio"] = min(ev.rr_cheap_ratio, 2.0)
+            # recorded with both re-render matches: the cheap one's input too, as the localizer computes it
+            # (a matcher without a cheaper match never has one)
+            if ev.rr_cheap_ratio is not None and has_cheap_match(row["matcher"]):
+                f.update(confidence_features(dataclasses.replace(ev, rr_agree=None, rr_matches=None)))
             feats.append(f)
             labels.append(row["t_m"] <= target[0] and row["r_deg"] <= target[1])
             rows.append(row)

@@ -260,8 +260,9 @@ def main() -> None:
     if a.quick:
         a.runs, a.run_views = 2, 16
     settings = {"camera": CAMERA, "radius_m": a.radius, "cap_bytes": a.cap, "runs": a.runs, "run_views": a.run_views}
-    if a.update and OUT.is_file():  # refuse before measuring: rows of other settings must not mix
-        differ = [k for k, v in settings.items() if json.loads(OUT.read_text())["machine"].get(k) != v]
+    old = json.loads(OUT.read_text()) if a.update and OUT.is_file() else None
+    if old is not None:  # refuse before measuring: rows of other settings must not mix
+        differ = [k for k, v in settings.items() if old["machine"].get(k) != v]
         if differ:
             raise SystemExit(f"--update: {OUT} was measured with other {', '.join(differ)}; rerun every size")
     rows = []
@@ -279,8 +280,7 @@ def main() -> None:
     from meshloc.util.files import write_json_atomic
 
     info = {"cpus": os.cpu_count(), "load_avg_start": start, "load_avg_end": list(os.getloadavg()), **settings}
-    if a.update and OUT.is_file():  # the other sizes' rows as they were, this run's rows in size order
-        old = json.loads(OUT.read_text())
+    if old is not None:  # the other sizes' rows as they were, this run's rows in size order
         for r in rows:
             r["rerun"] = {"load_avg_start": start, "load_avg_end": info["load_avg_end"]}
         rows = sorted([r for r in old["sizes"] if r["size"] not in a.sizes] + rows, key=lambda r: r["size"])

@@ -182,14 +182,13 @@ def measured_evidence(row: dict, rerender: str | None):
     """The recorded evidence of an ok row as a localizer whose re-render counts the ``rerender``
     match (None: no re-render) would have measured it. A row may hold both matches; a matcher
     without a cheaper match has only its own, counted as the full one in every mode."""
-    from meshloc.features import matcher_class
     from meshloc.localization.verify import evidence_from_funnel
 
     r = row["result"]
     ev = evidence_from_funnel(r.n_inliers, r.funnel)
     if ev is None:
         return None
-    cheap = bool(matcher_class(row["matcher"]).has_cheap_match)
+    cheap = has_cheap_match(row["matcher"])
     if cheap and rerender in ("cheap", "both") and ev.rr_cheap_agree is None and ev.rr_agree is not None:
         raise SystemExit(f"seed {row['seed']} {row['strategy']}/{row['matcher']}/{r.name}: recorded without the "
                          "cheap re-render match; rerun `benchmarks/verification.py run`")
@@ -198,6 +197,12 @@ def measured_evidence(row: dict, rerender: str | None):
     if rerender in (None, "full") or not cheap:
         ev.rr_cheap_agree = ev.rr_cheap_matches = None
     return ev
+
+
+def has_cheap_match(matcher: str) -> bool:
+    from meshloc.features import matcher_class
+
+    return bool(matcher_class(matcher).has_cheap_match)
 
 
 def rr_key(rerender: str) -> str:

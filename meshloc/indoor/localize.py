@@ -124,8 +124,8 @@ class IndoorLocalizer:
 
     def _stored_views(self, camera: Camera) -> np.ndarray | None:
         """The database's view descriptors when they are this query's re-rank views (else None: render)."""
-        views = self.db.config.views
-        if views is None or self.db.view_descriptors is None:
+        views = self.db.config.views  # set exactly when the database holds view descriptors
+        if views is None:
             return None
         rr = self.config.rerank
         return self.db.view_descriptors if views.matches(render_camera(camera, rr.render_width), rr.circular) else None

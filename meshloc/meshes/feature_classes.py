@@ -100,7 +100,7 @@ def _table_classes(js: dict, binary: bytes | None, k: int, path: Path) -> list[i
             raw = _view(js, binary, prop["values"], path)
             return [class_label(raw[offsets[j]: offsets[j + 1]].decode("utf-8", "replace")) for j in range(n)]
         if kind == "ENUM":
-            enum = meta["schema"].get("enums", {}).get(spec.get("enumType"), {})
+            enum = schema.get("enums", {}).get(spec.get("enumType"), {})
             names = {int(e["value"]): e["name"] for e in enum.get("values", [])}
             codes = np.frombuffer(_view(js, binary, prop["values"], path), _COMPONENT[enum.get("valueType", "UINT16")])
             return [class_label(names.get(int(c), "other")) for c in codes[:n]]

@@ -277,12 +277,15 @@ class CachedMatcher(Wrapper):
         key = (id(self.inner), content_key(image), None if mask is None else content_key(mask))
         return work.cached("extract", key, lambda: self.inner.extract(image, mask), stage, phase)
 
+    def _match_stage(self) -> str:
+        """The stage a match is charged to: LFr during initialization, else the refinement's match."""
+        account = self.work.account
+        return "lfr" if account is None or account.phase == "init" else "match"
+
     def match_features(self, f0: Any, f1: Any) -> Any:
-        work = self.work
-        stage = "lfr" if work.account is None or work.account.phase == "init" else "match"
         # the cached value keeps f0 and f1 alive, so their ids cannot be reused meanwhile
-        value = work.cached("match", (id(self.inner), id(f0), id(f1)),
-                            lambda: (self.inner.match_features(f0, f1), f0, f1), stage)
+        value = self.work.cached("match", (id(self.inner), id(f0), id(f1)),
+                                 lambda: (self.inner.match_features(f0, f1), f0, f1), self._match_stage())
         return value[0]
 
     def match_cheap(self, f0: Any, f1: Any) -> Any:
@@ -290,8 +293,6 @@ class CachedMatcher(Wrapper):
         one (an override, else ``__getattr__`` would hand the runs the inner matcher's uncached, untimed call)."""
         if not self.inner.has_cheap_match:
             return self.match_features(f0, f1)
-        work = self.work
-        stage = "lfr" if work.account is None or work.account.phase == "init" else "match"
-        value = work.cached("match_cheap", (id(self.inner), id(f0), id(f1)),
-                            lambda: (self.inner.match_cheap(f0, f1), f0, f1), stage)
+        value = self.work.cached("match_cheap", (id(self.inner), id(f0), id(f1)),
+                                 lambda: (self.inner.match_cheap(f0, f1), f0, f1), self._match_stage())
         return value[0]
