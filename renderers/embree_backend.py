@@ -26,9 +26,13 @@ class EmbreeRenderer(Renderer):
     name = "embree"
     engine = "embree"
 
-    def __init__(self, scene: Mesh, lighting: str = "albedo") -> None:
+    def __init__(self, scene: Mesh, lighting: str = "albedo", caster=None) -> None:
+        """``caster``: one already built over ``scene``'s faces in its order (a
+        :class:`~renderers.raycast.TiledCaster` of streamed tiles), instead of a new BVH."""
         super().__init__(scene, lighting)
-        self.caster = RayCaster(scene, engine=self.engine)
+        if caster is not None and caster.n_faces != scene.n_faces:
+            raise ValueError(f"the caster holds {caster.n_faces} faces, the scene {scene.n_faces}")
+        self.caster = caster if caster is not None else RayCaster(scene, engine=self.engine)
         self.table = FaceTable(scene)
         self._rays = LRUCache(8)
         self._offsets = np.array([p.face_offset for p in scene.parts] + [scene.n_faces], np.int64)
@@ -40,11 +44,15 @@ class EmbreeRenderer(Renderer):
         if len(parts) == 1:  # the common case: no search for which part each face is in
             return parts[0].colour_at_weights(fid, w0, b1, b2)
         rgb = np.zeros((len(fid), 3), np.uint8)
+        # One sort of the pixels by part, then a slice per part that was hit: a city tile
+        # selection holds hundreds of parts, and a mask per part would scan every pixel each time.
         part_of = np.searchsorted(self._offsets, fid, side="right") - 1
-        for k, part in enumerate(parts):
-            sel = np.nonzero(part_of == k)[0]
-            if len(sel):
-                rgb[sel] = part.colour_at_weights(fid[sel] - part.face_offset, w0[sel], b1[sel], b2[sel])
+        order = np.argsort(part_of, kind="stable")
+        srt = part_of[order]
+        starts = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1]])
+        for s, e in zip(starts, np.r_[starts[1:], len(srt)]):
+            part, sel = parts[srt[s]], order[s:e]
+            rgb[sel] = part.colour_at_weights(fid[sel] - part.face_offset, w0[sel], b1[sel], b2[sel])
         return rgb
 
     def _render(self, camera: CameraModel, pose: Rigid) -> RenderResult:

@@ -13,12 +13,17 @@ Two engines trace the rays, with the same results (tests/test_renderers.py):
 
 Both trace in float32; ``intersect`` then intersects each hit face's plane again in float64,
 so depths agree to far below a millimetre whatever the engine.
+
+:class:`TiledCaster` traces the union of several casters (the tiles of a streamed scene,
+each with its own BVH) as if they were one: a new selection of tiles costs only the BVHs of
+the tiles it adds, not one over all of them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Sequence
 
 import numpy as np
 from renderers.mesh import Mesh, face_normals
@@ -151,14 +156,149 @@ class RayCaster:
         """(F, 4) float64 rows (normal, offset): the plane n . X = offset of each face."""
         return np.column_stack([self.normals, self.offsets]).astype(np.float64)
 
+    @cached_property
+    def bounds(self) -> np.ndarray | None:
+        """(2, 3) float64 box of the vertices (None without faces)."""
+        if not self.n_faces:
+            return None
+        return np.stack([self.vertices.min(0), self.vertices.max(0)]).astype(np.float64)
+
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,) float64 metres, inf = miss; face_id (N,) int64, -1 = miss).
 
         Directions need not be unit: the distance is metric along the ray.
         """
+        return _cast(self, origins, directions)
+
+
+def _cast(caster, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    lens = np.linalg.norm(d, axis=1)
+    if np.any(lens == 0):
+        raise ValueError("ray directions must be non-zero")
+    hits = caster.intersect(origins, d / lens[:, None])
+    return hits.t, hits.face_id
+
+
+_BOX_EPS = (1e-4, 1e-6)  # m, and a fraction of the extent: float32 vertices against float64 bounds
+_ANGLE_EPS = 1e-5  # rad: azimuth and slope bounds are widened by this (float32 rays), never narrowed
+
+
+class TiledCaster:
+    """First hits against the union of several :class:`RayCaster` s, numbered one after the other.
+
+    Caster k's face i is global face ``offsets[k] + i`` (default: the casters' faces in order,
+    the numbering of a :class:`~renderers.mesh.Mesh` of their parts in that order), and the
+    hits are the union's: the same face and t as one caster over all the faces.
+
+    Rays from one origin (a camera) visit the casters front to back by the distance of their
+    boxes, each with only the rays that can reach its box (its azimuth interval and slope
+    range seen from the origin, both exact bounds of a box the origin is outside of in xy)
+    and have not hit anything nearer than the box. Rays from several origins visit every
+    caster.
+    """
+
+    def __init__(self, casters: Sequence[RayCaster], offsets: Sequence[int] | None = None) -> None:
+        self.casters = list(casters)
+        sizes = [c.n_faces for c in self.casters]
+        self.offsets = np.asarray(np.cumsum([0] + sizes[:-1]) if offsets is None else offsets, np.int64)
+        if len(self.offsets) != len(self.casters):
+            raise ValueError(f"{len(self.offsets)} offsets for {len(self.casters)} casters")
+        self.n_faces = int(sum(sizes))
+        self._live = [k for k, c in enumerate(self.casters) if c.n_faces]
+        boxes = np.zeros((len(self.casters), 2, 3))
+        for k in self._live:
+            b = self.casters[k].bounds
+            pad = _BOX_EPS[0] + _BOX_EPS[1] * float(np.max(b[1] - b[0]))
+            boxes[k] = b[0] - pad, b[1] + pad
+        self.boxes = boxes
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(F, 3) float64 unit face normals in global face order."""
+        out = np.zeros((self.n_faces, 3))
+        for k in self._live:
+            c = self.casters[k]
+            out[self.offsets[k]:self.offsets[k] + c.n_faces] = c.normals
+        return out
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
+        """First hit of ``origins + t * directions`` (t > 0) over every caster."""
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        lens = np.linalg.norm(d, axis=1)
-        if np.any(lens == 0):
-            raise ValueError("ray directions must be non-zero")
-        hits = self.intersect(origins, d / lens[:, None])
-        return hits.t, hits.face_id
+        if len(o) != 1 and o.shape != d.shape:
+            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
+        n = len(d)
+        t, fid, bary = np.full(n, np.inf), np.full(n, -1, np.int64), np.zeros((n, 2))
+        if n == 0 or not self._live:
+            return RayHits(t, fid, bary)
+        if len(o) > 1:
+            for k in self._live:
+                self._merge(k, self.casters[k].intersect(o, d), np.arange(n), t, fid, bary)
+            return RayHits(t, fid, bary)
+        o = o[0]
+        d32 = d.astype(np.float32)  # the bounds are widened by far more than float32 rounding
+        hxy = np.hypot(d32[:, 0], d32[:, 1])
+        reach = np.sqrt(hxy * hxy + d32[:, 2] * d32[:, 2])  # metres per unit of t
+        slope = np.divide(d32[:, 2], hxy, out=np.copysign(np.full(n, np.inf, np.float32), d32[:, 2]), where=hxy > 0)
+        az = np.arctan2(d32[:, 1], d32[:, 0])
+        order = np.argsort(az)
+        az_sorted = az[order]
+        lo, hi = self.boxes[:, 0], self.boxes[:, 1]
+        gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
+        dist = np.sqrt(np.sum(gap * gap, axis=1))  # origin to box (0 inside)
+        met = np.full(n, np.inf)  # metric distance of the best hit so far
+        for k in sorted(self._live, key=lambda k: dist[k]):
+            cand = self._candidates(o, self.boxes[k], az_sorted, order, slope)
+            if cand is None:
+                cand = np.flatnonzero(met > dist[k])
+            elif len(cand):
+                cand = cand[met[cand] > dist[k]]
+            if not len(cand):
+                continue
+            h = self.casters[k].intersect(o[None], d[cand])
+            better = self._merge(k, h, cand, t, fid, bary)
+            met[better] = t[better] * reach[better]
+        return RayHits(t, fid, bary)
+
+    def _merge(self, k, h: RayHits, idx: np.ndarray, t, fid, bary) -> np.ndarray:
+        """Keep caster k's hits of rays ``idx`` where nearer; returns the rays that changed."""
+        better = h.t < t[idx]
+        where = idx[better]
+        t[where] = h.t[better]
+        fid[where] = h.face_id[better] + self.offsets[k]
+        bary[where] = h.bary[better]
+        return where
+
+    @staticmethod
+    def _candidates(o, box, az_sorted, order, slope) -> np.ndarray | None:
+        """Rays (indices) that can reach ``box`` from ``o``; None: every ray (``o`` is inside its xy extent)."""
+        lo, hi = box
+        rel = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]) - o[:2]
+        gap = np.maximum(np.maximum(lo[:2] - o[:2], o[:2] - hi[:2]), 0.0)
+        r_min = float(np.hypot(*gap))
+        if r_min <= 0:
+            return None
+        r_max = float(np.max(np.hypot(rel[:, 0], rel[:, 1])))
+        # Outside a convex box in xy, the box subtends less than pi around the direction of its centre.
+        ref = float(np.arctan2(*(rel.mean(0)[::-1])))
+        a = (np.arctan2(rel[:, 1], rel[:, 0]) - ref + np.pi) % (2 * np.pi) - np.pi
+        a0, a1 = ref + a.min() - _ANGLE_EPS, ref + a.max() + _ANGLE_EPS
+        # A ray of slope s is at height o_z + s r at horizontal distance r in [r_min, r_max].
+        top, bottom = hi[2] - o[2], lo[2] - o[2]
+        s_max = top / (r_min if top >= 0 else r_max) + _ANGLE_EPS
+        s_min = bottom / (r_min if bottom <= 0 else r_max) - _ANGLE_EPS
+        pieces = []
+        for shift in (0.0, 2 * np.pi, -2 * np.pi):
+            i0, i1 = np.searchsorted(az_sorted, [a0 + shift, a1 + shift])
+            if i1 > i0:
+                pieces.append(order[i0:i1])
+        if not pieces:
+            return np.zeros(0, np.int64)
+        cand = np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
+        s = slope[cand]
+        return cand[(s <= s_max) & (s >= s_min)]
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`RayCaster.cast`."""
+        return _cast(self, origins, directions)

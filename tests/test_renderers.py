@@ -15,9 +15,19 @@ from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.scene import MeshPart, MeshScene
 from renderers._common import AMBIENT, clip_planes, gl_projection, gl_view
+from renderers.raycast import open3d_available
 
-BACKENDS = ["embree", "open3d", "moderngl", "pyrender"]
+# open3d-cpu loads the system's libusb-1.0 (Debian: libusb-1.0-0, which .ci/run installs); where it
+# cannot load, its backend is left out of these tests and test_open3d_loads says so.
+BACKENDS = ["embree", *(["open3d"] if open3d_available() else []), "moderngl", "pyrender"]
 PAIRS = [(a, b) for i, a in enumerate(BACKENDS) for b in BACKENDS[i + 1:]]
+
+
+def test_open3d_loads():
+    if not open3d_available():
+        pytest.skip("open3d does not import here (open3d-cpu needs libusb-1.0: apt install libusb-1.0-0); "
+                    "the open3d backend is not tested")
+    assert "open3d" in BACKENDS
 
 
 # ----------------------------------------------------------------------------- geometry

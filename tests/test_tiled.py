@@ -98,6 +98,61 @@ def test_resident_bytes_stay_under_the_cap_along_a_path(city):
         tiny.scene_near([0, 0, 1.6])
 
 
+def test_the_tiles_own_casters_trace_like_one_caster_over_their_union(city):
+    """TiledCaster (each tile's BVH, rays culled by azimuth, slope and distance) against one
+    RayCaster over the selection's faces: the same face and t for every ray, with the camera
+    inside a tile, above every tile and outside the city, through a panorama (every azimuth,
+    straight up and down) and a pinhole, and for many origins at once."""
+    from renderers.camera import CameraModel
+    from renderers.raycast import RayCaster
+
+    path, frame, full, _ = city
+    ts = TiledScene.open([path], frame, radius_m=5000.0)
+    pano = CameraModel.of(Camera.from_colmap("EQUIRECTANGULAR 180 90"))
+    pin = CameraModel.of(CAM)
+    for c, yaw in [*STREET_POSES, ((3.0, 4.0, 60.0), 10), ((135.0, -125.0, 10.0), 313)]:
+        sel = ts.select(c)
+        one, tiled = RayCaster(ts.scene_for(sel)), ts.caster_for(sel)
+        assert len(tiled.casters) == len(sel) > 10 and tiled.n_faces == one.n_faces
+        pose = _pose(c, yaw)
+        for cam in (pano, pin):
+            rays = cam.rays().reshape(-1, 3)
+            dirs = (rays / np.linalg.norm(rays, axis=1, keepdims=True)) @ pose.R
+            a, b = one.intersect(pose.center[None], dirs), tiled.intersect(pose.center, dirs)
+            assert a.hit.sum() > 50 and np.array_equal(a.face_id, b.face_id)
+            assert np.array_equal(a.t[a.hit], b.t[a.hit]) and np.array_equal(a.bary[a.hit], b.bary[a.hit])
+    rng = np.random.default_rng(0)
+    origins = np.column_stack([rng.uniform(-90, 90, (300, 2)), rng.uniform(0.5, 30, 300)])
+    dirs = rng.normal(size=(300, 3))
+    a, b = one.cast(origins, dirs), tiled.cast(origins, dirs)
+    assert np.array_equal(a[1], b[1]) and np.isfinite(a[0]).mean() > 0.3
+    assert np.array_equal(tiled.normals, one.normals)
+    # a renderer traces a caster it is given, and refuses one of other faces
+    r = renderers.create("embree", ts.scene_for(sel), caster=tiled)
+    assert np.array_equal(r.render(CAM, pose).depth, renderers.create("embree", ts.scene_for(sel)).render(CAM, pose).depth)
+    with pytest.raises(ValueError, match="faces"):
+        renderers.create("embree", MeshScene([full.parts[0]]), caster=tiled)
+
+
+def test_tile_casters_are_built_once_and_counted_under_the_cap(city):
+    path, frame, full, _ = city
+    everything = TiledScene.open([path], frame, radius_m=5000.0)
+    everything.scene_near([0, 0, 0])
+    per_face = 200.0
+    cap = int((everything.resident_bytes + per_face * full.n_faces) * 0.75)
+    ts = TiledScene.open([path], frame, radius_m=30.0, memory_cap_bytes=cap, overhead_per_face=per_face)
+    for x in np.linspace(-95, 95, 40):
+        c = [x, 0.8 * x, 1.6]
+        sel = ts.select(c)
+        tiled = ts.caster_for(sel)
+        assert tiled.n_faces == ts.scene_for(sel).n_faces and ts.resident_bytes <= cap
+        # every resident tile's bytes hold its caster's: the sum of the entries is what is resident
+        assert set(ts._casters) <= set(ts._tiles)
+        assert ts.resident_bytes == sum(e[1] for e in ts._tiles.values())
+    assert ts.stats.evictions > 0 and ts.stats.peak_bytes <= cap
+    assert len(ts._tiles) <= ts.stats.casters < ts.stats.loads + 1  # one build per load, none per selection
+
+
 def _terrain_tiles(folder: Path, n: int = 6, size: float = 20.0) -> MeshScene:
     """A bumpy terrain cut into n x n PLY tiles with a box on every tile (a 'tile folder')."""
     import trimesh

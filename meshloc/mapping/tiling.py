@@ -4,9 +4,11 @@ With a memory cap, neither the plan nor the workers load the map's mesh. A worke
 :class:`~meshloc.meshes.tiled.TiledScene` and renders each view from the tiles within
 ``stream_radius`` of it. Views are grouped by *cell* (a cube of :attr:`StreamSpec.cell_m`):
 one selection serves every camera in a cell (the box query of ``TiledScene.select``), so
-the views of a cell share one scene and one renderer (building an Embree BVH or GL buffers
-costs seconds), and renders equal the fully loaded scene's wherever the surface seen lies
-within the radius. Consecutive views along a road fall in the same cell; pending chunks are
+the views of a cell share one scene and one renderer, and renders equal the fully loaded
+scene's wherever the surface seen lies within the radius. The ray-casting backends
+(``embree``, ``open3d``) trace the tiles' own BVHs (:meth:`TiledScene.caster_for`), so the
+next cell's renderer builds only the BVHs of the tiles it adds; the GL backends upload the
+cell's selection again (seconds at 10^6 faces). Consecutive views along a road fall in the same cell; pending chunks are
 ordered by the cell of their first view (:func:`order_batches`: chunk numbers, and so the
 map, do not change) and, on Dask, handed out in contiguous runs per worker
 (:func:`worker_runs`), so that each tile is loaded about once per worker.
@@ -16,7 +18,7 @@ reach into that column (:func:`streamed_ground`): the same drop rule as
 :func:`~meshloc.mapping.viewpoints.make_viewpoints` on the full mesh.
 
 Budget: the cap covers the loaded tile arrays plus the renderer built on the current
-selection, estimated at :data:`RENDERER_BYTES_PER_FACE` (measured: an Embree renderer on a
+selection (or the casters of the resident tiles), estimated at :data:`RENDERER_BYTES_PER_FACE` (measured: an Embree renderer on a
 10^6-face mesh grew the process by 155 bytes per face once built; the rest of a render's
 working set, ~100 MB at 640x480, does not grow with the mesh).
 """
@@ -35,6 +37,7 @@ from meshloc.mapping.viewpoints import DropStats, _Z_ABOVE_TOP, _ground_by_rays
 from meshloc.meshes.tiled import Selection, TiledScene
 
 RENDERER_BYTES_PER_FACE = 200.0
+RAY_BACKENDS = {"embree": "embree", "open3d": "open3d"}  # renderer -> the engine of its tiles' casters
 CELLS_PER_RADIUS = 6  # cell edge = radius / 6: selections hold ~1.3x the tiles one camera needs
 PLAN_CELL_M = 32.0  # xy cells of the plan's vertical rays
 
@@ -120,7 +123,12 @@ class StreamedRenderer:
 
             self.close()
             t0 = time.perf_counter()
-            self._renderer = renderers.create(self.backend, self.tiled.scene_for(sel))
+            if self.backend in RAY_BACKENDS:  # the tiles' own BVHs: a new selection builds only its new tiles'
+                scene = self.tiled.scene_for(sel, tile_casters=True)
+                caster = self.tiled.caster_for(sel, RAY_BACKENDS[self.backend])
+                self._renderer = renderers.create(self.backend, scene, caster=caster)
+            else:
+                self._renderer = renderers.create(self.backend, self.tiled.scene_for(sel))
             self._sel = sel
             self.builds += 1
             self.build_s += time.perf_counter() - t0
@@ -153,8 +161,6 @@ def streamed_ground(points_xy: np.ndarray, tiled: TiledScene, height: float, cle
                     backface_check: bool = True, max_layers: int = 16) -> DropStats:
     """The drop rule of ``make_viewpoints`` (module doc of :mod:`~meshloc.mapping.viewpoints`), cast per
     xy cell against the tiles reaching into its column."""
-    from renderers.raycast import RayCaster
-
     xy = np.asarray(points_xy, np.float64).reshape(-1, 2)
     reasons = np.full(len(xy), "", dtype=object)
     ground = np.full(len(xy), np.nan)
@@ -164,7 +170,7 @@ def streamed_ground(points_xy: np.ndarray, tiled: TiledScene, height: float, cle
     keys = np.floor(xy / PLAN_CELL_M).astype(np.int64)
     cells, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    last: tuple[Selection, object, object] | None = None  # Z-ordered neighbours often share their tiles
+    last: tuple[Selection, object] | None = None  # Z-ordered neighbours often share their tiles
     for c in _morton(np.column_stack([cells, np.zeros(len(cells), np.int64)])).argsort():
         idx = np.flatnonzero(inverse == c)
         lo = np.array([*(cells[c] * PLAN_CELL_M), -np.inf])
@@ -174,10 +180,9 @@ def streamed_ground(points_xy: np.ndarray, tiled: TiledScene, height: float, cle
             reasons[idx] = "no_ground"
             continue
         if last is None or last[0] != sel:
-            last = None  # the previous caster goes before the next selection's tiles load
-            scene = tiled.scene_for(sel)
-            last = (sel, scene, RayCaster(scene))
-        _, scene, caster = last
-        st = _ground_by_rays(xy[idx], caster, scene, z_top, height, clearance, backface_check, max_layers)
+            last = (sel, tiled.caster_for(sel))  # each tile's BVH is built once, whatever cells share it
+        caster = last[1]
+        st = _ground_by_rays(xy[idx], caster, None, z_top, height, clearance, backface_check, max_layers,
+                             normals=caster.normals)
         reasons[idx], ground[idx] = st.reasons, st.ground_z
     return DropStats(reasons, ground)

@@ -242,13 +242,16 @@ def make_viewpoints(
     return views, stats
 
 
-def _ground_by_rays(xy, caster, scene, z_top, height, clearance, backface_check, max_layers) -> DropStats:
+def _ground_by_rays(xy, caster, scene, z_top, height, clearance, backface_check, max_layers,
+                    normals: np.ndarray | None = None) -> DropStats:
+    """``normals``: the faces' normals when there is no ``scene`` to take them from."""
     n = len(xy)
     if z_top is None:
         if scene is None:
             raise ValueError("make_viewpoints: pass scene (or z_top) to know where the downward rays start")
         z_top = float(scene.bounds[1, 2]) + _Z_ABOVE_TOP
-    nz = scene.normals[:, 2] if scene is not None else None
+    normals = scene.normals if normals is None and scene is not None else normals
+    nz = normals[:, 2] if normals is not None else None
     down = np.tile([0.0, 0.0, -1.0], (n, 1))
 
     ground = np.full(n, np.nan)

@@ -33,6 +33,13 @@ fit raises :class:`~meshloc.errors.InputError`. The union scene of the last sele
 kept (``scene_cache`` of them: more than one keeps arrays alive that the byte count no longer
 sees); the caller drops its renderer before asking for another scene, or the arrays it holds
 cannot be freed.
+
+Ray casting (:meth:`TiledScene.caster_for`): each resident tile keeps its own
+:class:`~renderers.raycast.RayCaster`, built the first time a selection needs it and counted
+in its bytes (``overhead_per_face`` per face), and a selection is traced as a
+:class:`~renderers.raycast.TiledCaster` over them. Moving on to the next selection then costs
+the BVHs of the tiles it adds, not one BVH over every tile it holds: at 3.7 M faces (38
+tiles) one BVH takes ~4.5 s to build, a whole map build's worth of new selections minutes.
 """
 
 from __future__ import annotations
@@ -224,7 +231,9 @@ class TileStats:
     evictions: int = 0
     scenes: int = 0  # union scenes built
     load_s: float = 0.0
-    peak_bytes: int = 0  # highest resident bytes (tile arrays)
+    peak_bytes: int = 0  # highest resident bytes (tile arrays, and the tiles' casters)
+    casters: int = 0  # tile casters built (caster_for)
+    caster_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -266,6 +275,7 @@ class TiledScene:
         self.overhead_per_face = float(overhead_per_face)
         self.stats = TileStats()
         self._tiles: OrderedDict[int, tuple[list[MeshPart], int, int]] = OrderedDict()  # parts, bytes, faces
+        self._casters: dict[int, tuple[str, object]] = {}  # tile -> (engine, RayCaster), its bytes in _tiles
         self._resident = 0
         self._scenes: OrderedDict[Selection, MeshScene] = OrderedDict()
         self._scene_cache = max(1, int(scene_cache))
@@ -312,8 +322,13 @@ class TiledScene:
     def scene_in_box(self, lo, hi, camera=None, radius_m: float | None = None) -> MeshScene:
         return self.scene_for(self.select(lo, hi, camera, radius_m))
 
-    def scene_for(self, sel: Selection) -> MeshScene:
-        """The union of the selected tiles' parts (cached), loading what is missing first."""
+    def scene_for(self, sel: Selection, tile_casters: bool = False) -> MeshScene:
+        """The union of the selected tiles' parts (cached), loading what is missing first.
+
+        The budget reserves ``overhead_per_face`` for every face of the selection (a renderer
+        built over the union), or with ``tile_casters`` only for the tiles whose own caster
+        :meth:`caster_for` has yet to build.
+        """
         if sel in self._scenes:
             self._scenes.move_to_end(sel)
             self.stats.hits += len(sel)
@@ -329,8 +344,8 @@ class TiledScene:
         pinned = set(sel.tiles)
         for i in sel.tiles:
             if i not in self._tiles:
-                self._load(i, pinned)
-        self._fit(pinned)
+                self._load(i, pinned, tile_casters)
+        self._fit(pinned, tile_casters)
         parts = [dataclasses.replace(p) for i in sel.tiles for p in self._tiles[i][0]]  # own face offsets
         t = self.tree
         scene = MeshScene(parts=parts, origin=t.frame.origin, crs=t.frame.crs, label_names=dict(t.label_names),
@@ -339,11 +354,36 @@ class TiledScene:
         self.stats.scenes += 1
         return scene
 
+    def caster_for(self, sel: Selection, engine: str = "embree"):
+        """A :class:`~renderers.raycast.TiledCaster` of the selection, in the face order of
+        ``scene_for(sel)``: each tile's own caster, built once while the tile stays resident."""
+        from renderers.raycast import RayCaster, TiledCaster
+        from renderers.mesh import Mesh
+
+        self.scene_for(sel, tile_casters=True)  # loads and fits; the union itself is cached
+        casters = []
+        for i in sel.tiles:
+            have = self._casters.get(i)
+            if have is None or have[0] != engine:
+                t0 = time.perf_counter()
+                parts, nbytes, faces = self._tiles[i]
+                caster = RayCaster(Mesh([dataclasses.replace(p) for p in parts]), engine=engine)
+                if have is None:  # its bytes were reserved by scene_for; now they are resident
+                    extra = int(self.overhead_per_face * faces)
+                    self._tiles[i] = (parts, nbytes + extra, faces)
+                    self._resident += extra
+                    self.stats.peak_bytes = max(self.stats.peak_bytes, self._resident)
+                self._casters[i] = (engine, caster)
+                self.stats.casters += 1
+                self.stats.caster_s += time.perf_counter() - t0
+            casters.append(self._casters[i][1])
+        return TiledCaster(casters)
+
     def faces(self, sel: Selection) -> int:
         """Faces of the selection's loaded tiles."""
         return sum(self._tiles[i][2] for i in sel.tiles if i in self._tiles)
 
-    def _load(self, i: int, pinned: set[int]) -> None:
+    def _load(self, i: int, pinned: set[int], tile_casters: bool = False) -> None:
         t0 = time.perf_counter()
         parts = self.tree.tiles[i].load()
         nbytes = sum(part_bytes(p) for p in parts)
@@ -351,18 +391,20 @@ class TiledScene:
         self._resident += nbytes
         self.stats.loads += 1
         self.stats.load_s += time.perf_counter() - t0
-        self._fit(pinned)
+        self._fit(pinned, tile_casters)
         self.stats.peak_bytes = max(self.stats.peak_bytes, self._resident)
 
-    def _fit(self, pinned: set[int]) -> None:
+    def _fit(self, pinned: set[int], tile_casters: bool = False) -> None:
         """Evict unpinned tiles, least recent first, until the budget holds; fail if it cannot."""
         if self.cap is None:
             return
-        need = self.overhead_per_face * sum(self._tiles[i][2] for i in pinned if i in self._tiles)
+        faces = sum(self._tiles[i][2] for i in pinned if i in self._tiles and not (tile_casters and i in self._casters))
+        need = self.overhead_per_face * faces
         for i in [k for k in self._tiles if k not in pinned]:
             if self._resident + need <= self.cap:
                 break
             self._resident -= self._tiles.pop(i)[1]
+            self._casters.pop(i, None)
             self.stats.evictions += 1
         if self._resident + need > self.cap:
             raise InputError(None, f"the tiles within {self.radius_m:g} m need {(self._resident + need) / 2**20:.1f} "
@@ -372,6 +414,7 @@ class TiledScene:
     def clear(self) -> None:
         self._scenes.clear()
         self._tiles.clear()
+        self._casters.clear()
         self._resident = 0
 
 
