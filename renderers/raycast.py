@@ -109,47 +109,57 @@ class RayCaster:
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
         """First hit of ``origins + t * directions`` (t > 0), t refined in float64."""
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        one_origin = len(o) == 1 and len(d) > 1  # a camera: every ray from its centre
-        if not one_origin and o.shape != d.shape:
-            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
+        o, d = _rays(origins, directions)
         n = len(d)
         if self.n_faces == 0 or n == 0:
             return RayHits(np.full(n, np.inf), np.full(n, -1, np.int64), np.zeros((n, 2)))
-        o32 = o[0].astype(np.float32) if one_origin else None
+        t, fid, b1, b2 = self.trace32(o, d)
+        bary = np.stack([b1, b2], axis=1).astype(np.float64, copy=False)
+        return RayHits(self.refine(t.astype(np.float64), fid, o, d), fid, bary)
+
+    def trace32(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The engine's float32 first hits, unrefined: (t (inf: miss), face id (-1: miss), b1, b2)
+        of rays ``d`` (N, 3) from one origin ``o`` (3,) or from origins (N, 3)."""
+        n = len(d)
+        one_origin = o.ndim == 1
+        o32 = o.astype(np.float32) if one_origin else None
         parts = []
         for s in range(0, n, _CHUNK):
             e = min(n, s + _CHUNK)
             oc = o32 if one_origin else np.ascontiguousarray(o[s:e], np.float32)
             parts.append(self._trace(oc, np.ascontiguousarray(d[s:e], np.float32)))
-        t, fid, b1, b2 = (np.concatenate(c) if len(parts) > 1 else c[0] for c in zip(*parts))
-        t = t.astype(np.float64)
-        bary = np.stack([b1, b2], axis=1).astype(np.float64, copy=False)
-        # The engines work in float32; intersect the hit face's plane again in float64. One
-        # gather of a (F, 4) row [n, offset] per ray: on a large mesh each gather is a cache
+        if len(parts) == 1:
+            return parts[0]
+        return tuple(np.concatenate(c) for c in zip(*parts))
+
+    def refine(self, t: np.ndarray, fid: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """``t`` (float64) of the hits (``fid`` >= 0) intersected with their face's plane again in
+        float64 where that agrees with the engine's float32 t; ``o`` (3,) or (N, 3)."""
+        # One gather of a (F, 4) row [n, offset] per ray: on a large mesh each gather is a cache
         # miss, and four column gathers would cost four.
+        n = len(t)
         h = np.flatnonzero(fid >= 0)
-        if len(h):
-            every = len(h) == n
-            f = fid if every else fid[h]
-            dc = np.ascontiguousarray(d.T if every else d[h].T)
-            P = np.ascontiguousarray(np.take(self._planes, f, axis=0).T)  # rows: contiguous arithmetic
-            n0, n1, n2 = P[0], P[1], P[2]
-            denom = n0 * dc[0] + n1 * dc[1] + n2 * dc[2]
-            oc = o[0] if one_origin else (o.T if every else o[h].T)
-            num = P[3] - (n0 * oc[0] + n1 * oc[1] + n2 * oc[2])
-            len2 = dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]
-            ok = denom * denom > 1e-18 * len2  # |n . d| > 1e-9 |d|: not grazing
-            t64 = num / np.where(ok, denom, 1)
-            th = t if every else t[h]
-            close = ok & (np.abs(t64 - th) <= 1e-4 * th + 1e-4)
-            refined = np.where(close, t64, th)
-            if every:
-                t = refined
-            else:
-                t[h] = refined
-        return RayHits(t, fid, bary)
+        if not len(h):
+            return t
+        every = len(h) == n
+        f = fid if every else fid[h]
+        d = np.asarray(d, np.float64)
+        dc = np.ascontiguousarray(d.T if every else d[h].T)
+        P = np.ascontiguousarray(np.take(self._planes, f, axis=0).T)  # rows: contiguous arithmetic
+        n0, n1, n2 = P[0], P[1], P[2]
+        denom = n0 * dc[0] + n1 * dc[1] + n2 * dc[2]
+        oc = o if o.ndim == 1 else (o.T if every else o[h].T)
+        num = P[3] - (n0 * oc[0] + n1 * oc[1] + n2 * oc[2])
+        len2 = dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]
+        ok = denom * denom > 1e-18 * len2  # |n . d| > 1e-9 |d|: not grazing
+        t64 = num / np.where(ok, denom, 1)
+        th = t if every else t[h]
+        close = ok & (np.abs(t64 - th) <= 1e-4 * th + 1e-4)
+        refined = np.where(close, t64, th)
+        if every:
+            return refined
+        t[h] = refined
+        return t
 
     @cached_property
     def _planes(self) -> np.ndarray:
@@ -169,6 +179,17 @@ class RayCaster:
         Directions need not be unit: the distance is metric along the ray.
         """
         return _cast(self, origins, directions)
+
+
+def _rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,) when every ray starts there, else origins (N, 3); directions (N, 3)), float64."""
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    if len(o) == 1:  # a camera: every ray from its centre
+        return o[0], d
+    if o.shape != d.shape:
+        raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
+    return o, d
 
 
 def _cast(caster, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,55 +245,78 @@ class TiledCaster:
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
         """First hit of ``origins + t * directions`` (t > 0) over every caster."""
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        if len(o) != 1 and o.shape != d.shape:
-            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
+        o, d = _rays(origins, directions)
         n = len(d)
-        t, fid, bary = np.full(n, np.inf), np.full(n, -1, np.int64), np.zeros((n, 2))
-        if n == 0 or not self._live:
-            return RayHits(t, fid, bary)
-        if len(o) > 1:
-            for k in self._live:
-                self._merge(k, self.casters[k].intersect(o, d), np.arange(n), t, fid, bary)
-            return RayHits(t, fid, bary)
-        o = o[0]
-        d32 = d.astype(np.float32)  # the bounds are widened by far more than float32 rounding
+        t = np.full(n, np.inf, np.float32)  # the engines' float32 t: the union's first hit is their least
+        fid, b1, b2 = np.full(n, -1, np.int64), np.zeros(n, np.float32), np.zeros(n, np.float32)
+        owner = np.full(n, -1, np.int64)
+        if n and self._live:
+            if o.ndim == 2:
+                for k in self._live:
+                    self._merge(k, self.casters[k].trace32(o, d), np.arange(n), t, fid, b1, b2, owner)
+            else:
+                self._front_to_back(o, d, t, fid, b1, b2, owner)
+        t64 = t.astype(np.float64)
+        order = np.argsort(owner, kind="stable")  # refine each caster's hits with its own planes
+        srt = owner[order]
+        starts = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1]]) if n else np.zeros(0, np.int64)
+        for s, e in zip(starts, np.r_[starts[1:], n]):
+            k = int(srt[s])
+            if k < 0:
+                continue
+            w = order[s:e]
+            t64[w] = self.casters[k].refine(t64[w], fid[w], o, d[w]) if o.ndim == 1 else \
+                self.casters[k].refine(t64[w], fid[w], o[w], d[w])
+            fid[w] += self.offsets[k]
+        return RayHits(t64, fid, np.stack([b1, b2], axis=1).astype(np.float64))
+
+    def _front_to_back(self, o, d, t, fid, b1, b2, owner) -> None:
+        """One origin: the casters by distance, each with the rays that can reach its box. The rays
+        are kept in azimuth order, so that a box's rays are slices, not gathers."""
+        n = len(d)
+        d32 = d.astype(np.float32)  # the bounds are widened by far more than its rounding
+        az = np.arctan2(d32[:, 1], d32[:, 0])
+        order = np.argsort(az)
+        az, d32 = az[order], np.ascontiguousarray(d32[order])
         hxy = np.hypot(d32[:, 0], d32[:, 1])
         reach = np.sqrt(hxy * hxy + d32[:, 2] * d32[:, 2])  # metres per unit of t
         slope = np.divide(d32[:, 2], hxy, out=np.copysign(np.full(n, np.inf, np.float32), d32[:, 2]), where=hxy > 0)
-        az = np.arctan2(d32[:, 1], d32[:, 0])
-        order = np.argsort(az)
-        az_sorted = az[order]
         lo, hi = self.boxes[:, 0], self.boxes[:, 1]
         gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
         dist = np.sqrt(np.sum(gap * gap, axis=1))  # origin to box (0 inside)
-        met = np.full(n, np.inf)  # metric distance of the best hit so far
+        met = np.full(n, np.inf, np.float32)  # metric distance of the best hit so far
+        ts, fs, us, vs, ks = t[order], fid[order], b1[order], b2[order], owner[order]
         for k in sorted(self._live, key=lambda k: dist[k]):
-            cand = self._candidates(o, self.boxes[k], az_sorted, order, slope)
-            if cand is None:
+            ranges = self._ranges(o, self.boxes[k], az)
+            if ranges is None:
                 cand = np.flatnonzero(met > dist[k])
-            elif len(cand):
-                cand = cand[met[cand] > dist[k]]
+            elif not ranges:
+                continue
+            else:
+                pieces = [s0 + np.flatnonzero((slope[s0:s1] <= smax) & (slope[s0:s1] >= smin) & (met[s0:s1] > dist[k]))
+                          for s0, s1, smin, smax in ranges]
+                cand = np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
             if not len(cand):
                 continue
-            h = self.casters[k].intersect(o[None], d[cand])
-            better = self._merge(k, h, cand, t, fid, bary)
-            met[better] = t[better] * reach[better]
-        return RayHits(t, fid, bary)
+            better = self._merge(k, self.casters[k].trace32(o, d32[cand]), cand, ts, fs, us, vs, ks)
+            met[better] = ts[better] * reach[better]
+        t[order], fid[order], b1[order], b2[order], owner[order] = ts, fs, us, vs, ks
 
-    def _merge(self, k, h: RayHits, idx: np.ndarray, t, fid, bary) -> np.ndarray:
-        """Keep caster k's hits of rays ``idx`` where nearer; returns the rays that changed."""
-        better = h.t < t[idx]
+    @staticmethod
+    def _merge(k, hits, idx: np.ndarray, t, fid, b1, b2, owner) -> np.ndarray:
+        """Keep caster k's raw hits of rays ``idx`` where nearer; returns the rays that changed."""
+        tk, fk, uk, vk = hits
+        better = tk < t[idx]
         where = idx[better]
-        t[where] = h.t[better]
-        fid[where] = h.face_id[better] + self.offsets[k]
-        bary[where] = h.bary[better]
+        t[where], fid[where], b1[where], b2[where] = tk[better], fk[better], uk[better], vk[better]
+        owner[where] = k
         return where
 
     @staticmethod
-    def _candidates(o, box, az_sorted, order, slope) -> np.ndarray | None:
-        """Rays (indices) that can reach ``box`` from ``o``; None: every ray (``o`` is inside its xy extent)."""
+    def _ranges(o, box, az_sorted) -> list[tuple[int, int, float, float]] | None:
+        """The rays that can reach ``box`` from ``o``: (start, stop) slices of the azimuth-sorted
+        rays, each with the (least, greatest) slope dz / |dxy| that can; None: every ray (``o``
+        is inside the box's xy extent)."""
         lo, hi = box
         rel = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]) - o[:2]
         gap = np.maximum(np.maximum(lo[:2] - o[:2], o[:2] - hi[:2]), 0.0)
@@ -288,16 +332,12 @@ class TiledCaster:
         top, bottom = hi[2] - o[2], lo[2] - o[2]
         s_max = top / (r_min if top >= 0 else r_max) + _ANGLE_EPS
         s_min = bottom / (r_min if bottom <= 0 else r_max) - _ANGLE_EPS
-        pieces = []
+        out = []
         for shift in (0.0, 2 * np.pi, -2 * np.pi):
             i0, i1 = np.searchsorted(az_sorted, [a0 + shift, a1 + shift])
             if i1 > i0:
-                pieces.append(order[i0:i1])
-        if not pieces:
-            return np.zeros(0, np.int64)
-        cand = np.concatenate(pieces) if len(pieces) > 1 else pieces[0]
-        s = slope[cand]
-        return cand[(s <= s_max) & (s >= s_min)]
+                out.append((int(i0), int(i1), s_min, s_max))
+        return out
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As :meth:`RayCaster.cast`."""
