@@ -66,6 +66,44 @@ def test_store_writes_and_reads_views(tmp_path):
         assert np.all(np.abs(v.depth[ok] - z[ok]) <= z[ok] * 2.0 ** -11 + 1e-6)  # float16: 11 bits
 
 
+@pytest.mark.parametrize("bits", [8, 7, 6, 4])
+def test_packed_descriptors_read_back_within_their_steps(tmp_path, bits):
+    """A store packs float descriptors into ``bits`` per component (the int8 codes of the chunks
+    requantized to -q..q): each reads back within half a step of both roundings, the file holds
+    ceil(64 bits / 8) bytes per keypoint, and store.json says how it was written."""
+    from meshloc.mapping.feature_store import pack_codes, unpack_codes
+
+    rng = np.random.default_rng(bits)
+    codes = rng.integers(-127, 128, (50, 64)).astype(np.int8)
+    q = (1 << (bits - 1)) - 1
+    back = unpack_codes(pack_codes(codes, bits), bits, 64)
+    assert back.min() >= -q and back.max() <= q
+    assert np.array_equal(back, np.rint(codes * (q / 127.0)).astype(np.int16))
+    d = rng.normal(size=(40, 64)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    views = [(rng.uniform(0, 320, (n, 2)), d[a:a + n], rng.uniform(1, 50, n)) for a, n in ((0, 25), (25, 0), (25, 15))]
+    e = write_store(tmp_path / "s", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024}, bits=bits)
+    st = FeatureStore(tmp_path / "s", expected=e)
+    assert e["descriptor_bits"] == bits and e["dim"] == 64
+    assert st.descriptors.shape == (40, 64 if bits == 8 else -(-64 * bits // 8))
+    got = np.concatenate([st.view(i).descriptors for i in range(3)])
+    step = np.abs(d).max(axis=1, keepdims=True)
+    assert np.all(np.abs(got - d) <= step * (0.5 / 127 + 0.5 / q) * 1.01 + 1e-4)
+    cos = (got * d).sum(1) / np.linalg.norm(got, axis=1)
+    assert cos.min() > {8: 0.999, 7: 0.998, 6: 0.99, 4: 0.9}[bits]
+
+
+def test_a_six_bit_store_is_at_most_64_kb_per_view_at_1024_keypoints(tmp_path):
+    from meshloc.mapping.feature_store import DESCRIPTOR_BITS
+
+    rng = np.random.default_rng(3)
+    views = [(rng.uniform(0, 640, (1024, 2)), rng.normal(size=(1024, 64)).astype(np.float32), rng.uniform(1, 50, 1024))]
+    six = write_store(tmp_path / "s6", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024}, bits=6)
+    default = write_store(tmp_path / "s", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024})
+    assert six["descriptor_bits"] == 6 and default["descriptor_bits"] == DESCRIPTOR_BITS == 8
+    assert six["bytes_per_view"] <= 64 * 1024 < default["bytes_per_view"]  # the issue's target at 1024 keypoints
+
+
 # ---------------------------------------------------------------------------- a map with a store
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
@@ -182,6 +220,40 @@ def test_localizing_from_the_store_agrees_with_the_render_path(world, tmp_path):
                      for n, r in v.items()) for k, v in got.items()}
     assert recall[False] >= 5  # the scene is easy: most queries localize
     assert abs(recall[True] - recall[False]) <= 1, recall
+
+
+def test_a_six_bit_store_localizes_as_the_eight_bit_one(world, tmp_path):
+    """The xfeat store re-packed at 6 bits (``map add-features --descriptor-bits 6``, 56 bytes a
+    keypoint): the same queries localize, each as far from the truth as with the 8-bit store (to 10 cm)."""
+    from typer.testing import CliRunner
+
+    from meshloc.cli import app
+    from meshloc.localization.config import config_from_preset
+    from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
+    from meshloc.mapping import MapFolder
+
+    ds, map_dir, data = world
+    m6 = tmp_path / "m6"
+    shutil.copytree(map_dir, m6)
+    res = CliRunner().invoke(app, ["map", "add-features", str(m6), "--family", "xfeat", "--descriptor-bits", "6",
+                                   "--overwrite", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    st8, st6 = MapFolder.load(map_dir).feature_store("xfeat"), MapFolder.load(m6).feature_store("xfeat")
+    assert st6.bits == 6 and st6.descriptors.shape[1] == 48 and st8.bits == 8
+    per_kp = {k: st.info["bytes"] / st.info["n_keypoints"] for k, st in (("8", st8), ("6", st6))}
+    assert per_kp["6"] < 0.8 * per_kp["8"], per_kp
+    got = {}
+    for name, folder in (("8", map_dir), ("6", m6)):
+        cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})
+        with Localizer.from_map(folder, cfg) as loc:
+            got[name] = {r.name: r for r in localize_dataset(loc, ds, tmp_path / name, progress=False)}
+    ok8 = {n for n, r in got["8"].items() if r.status == "ok"}
+    ok6 = {n for n, r in got["6"].items() if r.status == "ok"}
+    assert len(ok8) >= 5 and len(ok8 ^ ok6) <= 1, (ok8, ok6)
+    for n in ok8 & ok6:  # as far from the truth either way (a single fix moves by a few cm with its matches)
+        e8, e6 = got["8"][n].pose.error(data[n][1])[0], got["6"][n].pose.error(data[n][1])[0]
+        assert abs(e6 - e8) < 0.1, (n, e8, e6)
 
 
 def test_a_map_without_a_store_still_localizes(world, tmp_path):

@@ -46,6 +46,13 @@ def test_streaming_leaves_the_default_config_hash_alone():
         MapConfig(mesh_memory=-5)
 
 
+def test_the_store_bits_enter_the_config_hash_only_when_not_the_original_eight():
+    assert "local_descriptor_bits" not in MapConfig().content_json()
+    assert MapConfig(local_descriptor_bits=6).content_json()["local_descriptor_bits"] == 6
+    with pytest.raises(ValueError, match="local_descriptor_bits"):
+        MapConfig(local_descriptor_bits=9)
+
+
 def test_streamed_plan_equals_the_full_plan(tiles_dataset):
     full = plan_map(tiles_dataset, config())
     streamed = plan_map(tiles_dataset, config(mesh_memory=64 << 20, stream_radius=50.0))

@@ -149,6 +149,9 @@ def build_cmd(
                                                       "[preset: xfeat]"),
     local_max_keypoints: Optional[int] = typer.Option(None, "--local-max-keypoints", min=16,
                                                       help="Keypoints stored per view. [preset: 1024]"),
+    local_descriptor_bits: Optional[int] = typer.Option(None, "--local-descriptor-bits", min=2, max=8,
+                                                        help="Bits per stored descriptor component (6: 56 bytes "
+                                                             "a keypoint, 8: 72). [preset: 8]"),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin",
                                                help="Module to import first, everywhere (custom descriptors)."),
     panorama: bool = typer.Option(False, "--panorama",
@@ -183,7 +186,7 @@ def build_cmd(
                   keep_renders=keep_renders or None,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
                   local_features=local_features, local_max_keypoints=local_max_keypoints,
-                  plugins=tuple(plugin) if plugin else None, mesh_memory=_memory(mesh_memory),
+                  local_descriptor_bits=local_descriptor_bits, plugins=tuple(plugin) if plugin else None, mesh_memory=_memory(mesh_memory),
                   stream_radius=stream_radius)
     if panorama:
         cfg = cfg.panoramic(width=panorama_width)
@@ -199,6 +202,7 @@ def add_features_cmd(
     map_dir: Path = typer.Argument(..., help="Map folder."),
     family: str = typer.Option(..., "--family", help="Feature family to add: xfeat, sift, orb, disk, aliked."),
     max_keypoints: int = typer.Option(1024, "--max-keypoints", min=16, help="Keypoints stored per view."),
+    bits: int = typer.Option(8, "--descriptor-bits", min=2, max=8, help="Bits per stored descriptor component."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace this family's store if the map has one."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
@@ -207,7 +211,7 @@ def add_features_cmd(
     from meshloc.mapping import MapFolder
     from meshloc.mapping.feature_store import add_features
 
-    e = add_features(MapFolder.load(map_dir), family, max_keypoints, progress=progress, overwrite=overwrite)
+    e = add_features(MapFolder.load(map_dir), family, max_keypoints, progress=progress, overwrite=overwrite, bits=bits)
     typer.echo(f"{family}: {e['n_keypoints']} keypoints in {e['n_views']} views "
                f"({e['keypoints_per_view']:.0f} per view, {e['bytes_per_view'] / 1024:.1f} KiB per view) "
                f"-> {map_dir}/features/{family}/")

@@ -391,7 +391,8 @@ def write_store_from_chunks(out: Path, family: str, config: MapConfig, chunk_fil
     """The feature store of ``family`` from the build's chunk files (their ``f_`` arrays)."""
     from meshloc.mapping.feature_store import store_info, write_store
 
-    return write_store(out / FEATURES_DIR / family, chunk_files, store_info(family, config.local_max_keypoints))
+    return write_store(out / FEATURES_DIR / family, chunk_files, store_info(family, config.local_max_keypoints),
+                       bits=config.local_descriptor_bits)
 
 
 def _finalize(out: Path, inputs: MapInputs, plan: MapPlan, config: MapConfig, chash: str, dkey: str, dinfo: dict,

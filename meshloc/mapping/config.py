@@ -57,6 +57,7 @@ class MapConfig:
     # matcher family ("xfeat", "sift", "orb", "disk", "aliked") or "none"
     local_features: str = "xfeat"
     local_max_keypoints: int = 1024
+    local_descriptor_bits: int = 8  # bits per float descriptor component in the store (2..8; 6: 56 bytes a keypoint)
     # Streaming (meshloc.mapping.tiling): None loads the whole mesh; bytes stream its tiles under that cap,
     # each view drawing the tiles within stream_radius m at the LOD of stream_max_sse px of screen error.
     mesh_memory: int | None = None
@@ -97,6 +98,8 @@ class MapConfig:
                             f"got {self.local_features!r}")
         if not (isinstance(self.local_max_keypoints, int) and self.local_max_keypoints >= 1):
             problems.append(f"local_max_keypoints must be an integer >= 1, got {self.local_max_keypoints!r}")
+        if not (isinstance(self.local_descriptor_bits, int) and 2 <= self.local_descriptor_bits <= 8):
+            problems.append(f"local_descriptor_bits must be an integer 2..8, got {self.local_descriptor_bits!r}")
         if self.max_views is not None and not (isinstance(self.max_views, int) and self.max_views >= 1):
             problems.append(f"max_views must be an integer >= 1, got {self.max_views!r}")
         if self.mesh_memory is not None and not (isinstance(self.mesh_memory, int) and self.mesh_memory > 0):
@@ -150,6 +153,8 @@ class MapConfig:
         d = self.to_json()
         for k in RUN_FIELDS:
             d.pop(k)
+        if d.get("local_descriptor_bits") == 8:  # the store's original format: older maps keep their hash
+            d.pop("local_descriptor_bits")
         # the cap only says how the tiles stream; streaming itself (radius, LOD) changes renders
         if d.pop("mesh_memory") is None:
             d.pop("stream_radius")

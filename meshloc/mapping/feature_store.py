@@ -12,8 +12,11 @@ On disk, ``MAP/features/<family>/``::
     store.json        family, matcher settings, counts, quantization, bytes per view
     offsets.npy       (N + 1,) int64: view i's keypoints are rows offsets[i]:offsets[i + 1]
     keypoints.npy     (M, 2) uint16: COLMAP pixel coordinates x 16 (1/16 px steps, sides < 4096 px)
-    descriptors.npy   (M, D) int8 with scales.npy (M,) float16: row r = descriptors[r] * scales[r] / 127
-                      (binary descriptors, e.g. ORB: uint8 as they are, no scales.npy)
+    descriptors.npy   float descriptors: (M, ceil(D b / 8)) uint8, each row D codes of b bits packed
+                      (``descriptor_bits`` b in store.json, 6 by default; older stores: (M, D) int8,
+                      b = 8), with scales.npy (M,) float16: component j of row r = code * scales[r] / q,
+                      codes in -q..q, q = 2^(b-1) - 1 (binary descriptors, e.g. ORB: (M, D) uint8 as
+                      they are, no scales.npy)
     depth.npy         (M,) float16: z-depth of the keypoint in its view (NaN: not lifted)
     labels.npy        (M,) int16: the mesh label of the keypoint's pixel (-1 unknown); only when the
                       mesh has labels (a store without it, e.g. an older one, has every label unknown)
@@ -48,6 +51,7 @@ FILES = ("offsets.npy", "keypoints.npy", "descriptors.npy", "scales.npy", "depth
 KEYPOINT_STEPS = 16  # keypoints are stored in 1/16 pixel
 MAX_SIDE = 65535 // KEYPOINT_STEPS  # largest image side the uint16 keypoints can hold
 STORE_VERSION = 1
+DESCRIPTOR_BITS = 8  # write_store's default bits per float descriptor component (MapConfig.local_descriptor_bits)
 DEFAULT_FAMILY = "xfeat"
 DEFAULT_MAX_KEYPOINTS = 1024
 
@@ -84,6 +88,30 @@ def quantize_keypoints(k: np.ndarray) -> np.ndarray:
 
 def dequantize_keypoints(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, np.float64) / KEYPOINT_STEPS
+
+
+def pack_codes(codes: np.ndarray, bits: int) -> np.ndarray:
+    """int8 codes (M, D) in -127..127 -> (M, ceil(D bits / 8)) uint8: each code requantized to
+    -q..q (q = 2^(bits-1) - 1), offset by q and packed most significant bit first."""
+    codes = np.asarray(codes)
+    m, d = codes.shape
+    q = (1 << (bits - 1)) - 1
+    c = (np.rint(codes.astype(np.float32) * (q / 127.0)).astype(np.int16) + q).astype(np.uint8)
+    planes = np.unpackbits(c[..., None], axis=-1)[..., 8 - bits:]  # (M, D, bits)
+    return np.packbits(planes.reshape(m, d * bits), axis=1)
+
+
+def unpack_codes(packed: np.ndarray, bits: int, dim: int) -> np.ndarray:
+    """The signed codes (M, dim) int16 in -q..q of :func:`pack_codes`'s rows."""
+    packed = np.asarray(packed, np.uint8)
+    planes = np.unpackbits(packed, axis=1)[:, :dim * bits].reshape(len(packed), dim, bits)
+    weights = (1 << np.arange(bits - 1, -1, -1)).astype(np.int16)
+    return planes.astype(np.int16) @ weights - ((1 << (bits - 1)) - 1)
+
+
+def dequantize_packed(packed: np.ndarray, scales: np.ndarray, bits: int, dim: int) -> np.ndarray:
+    q = (1 << (bits - 1)) - 1
+    return unpack_codes(packed, bits, dim).astype(np.float32) * (np.asarray(scales, np.float32)[:, None] / q)
 
 
 # ---------------------------------------------------------------------------- one chunk
@@ -204,10 +232,16 @@ def chunk_features(feats: list, renders: list, camera, poses: list, max_rel_jump
 
 
 # ---------------------------------------------------------------------------- writer
-def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict[str, Any]) -> dict[str, Any]:
+def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict[str, Any],
+                bits: int = DESCRIPTOR_BITS) -> dict[str, Any]:
     """Concatenate the chunks (in view order; objects or the .npz files the build wrote) into the
     store files in ``folder``, streamed into memory-mapped .npy files each renamed into place
-    when complete; returns the store's record (store.json, also the manifest entry)."""
+    when complete; returns the store's record (store.json, also the manifest entry).
+
+    Float descriptors (int8 codes in the chunks) are packed into ``bits`` bits per component
+    (2..8; 8 keeps the int8 rows); binary ones are kept as they are."""
+    if not 2 <= int(bits) <= 8:
+        raise ValueError(f"descriptor bits must be 2..8, got {bits}")
     from numpy.lib.format import open_memmap
 
     folder = Path(folder)
@@ -218,9 +252,13 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
     m = int(offsets[-1])
     first = get(chunks[0]) if chunks else ChunkFeatures.of([])
     dim, ddtype, with_scales = first.descriptors.shape[1], first.descriptors.dtype, first.scales is not None
+    bits = int(bits) if with_scales else 8
+    packed = bits < 8
+    width = -(-dim * bits // 8) if packed else dim
     with_labels = any(_chunk_has_labels(c) for c in chunks)
     save_npy_atomic(folder / "offsets.npy", offsets)
-    shapes = {"keypoints.npy": (np.uint16, (m, 2)), "descriptors.npy": (ddtype, (m, dim)),
+    shapes = {"keypoints.npy": (np.uint16, (m, 2)),
+              "descriptors.npy": (np.uint8 if packed else ddtype, (m, width)),
               "depth.npy": (np.float16, (m,))}
     if with_scales:
         shapes["scales.npy"] = (np.float16, (m,))
@@ -233,7 +271,7 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
         c = get(c)
         n = len(c.keypoints)
         arrays["keypoints.npy"][r:r + n] = c.keypoints
-        arrays["descriptors.npy"][r:r + n] = c.descriptors
+        arrays["descriptors.npy"][r:r + n] = pack_codes(c.descriptors, bits) if packed and n else c.descriptors
         arrays["depth.npy"][r:r + n] = c.depth
         if with_scales:
             arrays["scales.npy"][r:r + n] = c.scales
@@ -249,7 +287,7 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
     n_views = len(counts)
     total = sum(f["bytes"] for f in files.values())
     entry = {**info, "version": STORE_VERSION, "n_views": n_views, "n_keypoints": m, "dim": int(dim),
-             "descriptor_dtype": np.dtype(ddtype).name, "files": files, "bytes": total,
+             "descriptor_dtype": np.dtype(ddtype).name, "descriptor_bits": bits, "files": files, "bytes": total,
              "bytes_per_view": round(total / max(n_views, 1), 1),
              "keypoints_per_view": round(m / max(n_views, 1), 1)}
     write_json_atomic(folder / STORE_JSON, entry)
@@ -354,6 +392,8 @@ class FeatureStore:
         self.keypoints, self.descriptors, self.depth = load("keypoints.npy"), load("descriptors.npy"), load("depth.npy")
         self.scales = load("scales.npy") if (folder / "scales.npy").is_file() else None
         self.labels = load("labels.npy") if (folder / "labels.npy").is_file() else None  # optional: older stores
+        self.bits = int(self.info.get("descriptor_bits", 8))  # older stores: int8 rows
+        self.dim = int(self.info.get("dim", self.descriptors.shape[1]))
         if len(self.offsets) != self.info["n_views"] + 1:
             raise InputError(folder / "offsets.npy", f"{len(self.offsets) - 1} views, the store says {self.info['n_views']}")
 
@@ -364,8 +404,10 @@ class FeatureStore:
     def view(self, i: int) -> StoredView:
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
         sc = None if self.scales is None else self.scales[a:b]
-        return StoredView(int(i), dequantize_keypoints(self.keypoints[a:b]),
-                          dequantize_descriptors(self.descriptors[a:b], sc),
+        codes = self.descriptors[a:b]
+        desc = dequantize_packed(codes, sc, self.bits, self.dim) if self.bits < 8 and sc is not None \
+            else dequantize_descriptors(codes, sc)
+        return StoredView(int(i), dequantize_keypoints(self.keypoints[a:b]), desc,
                           np.asarray(self.depth[a:b], np.float32),
                           None if self.labels is None else np.asarray(self.labels[a:b], np.int16))
 
@@ -376,7 +418,7 @@ class FeatureStore:
 
 # ---------------------------------------------------------------------------- adding a family later
 def add_features(map_folder, family: str, max_keypoints: int = DEFAULT_MAX_KEYPOINTS, chunk_size: int = 64,
-                 progress: bool = True, overwrite: bool = False) -> dict[str, Any]:
+                 progress: bool = True, overwrite: bool = False, bits: int = DESCRIPTOR_BITS) -> dict[str, Any]:
     """Store another matcher family's features in an existing map (``meshloc map add-features``).
 
     RGB comes from the map's kept renders when it has them (no re-render), else from a render at
@@ -387,11 +429,11 @@ def add_features(map_folder, family: str, max_keypoints: int = DEFAULT_MAX_KEYPO
     from meshloc.util.lock import folder_lock
 
     with folder_lock(map_folder.root, f"map add-features {family}"):
-        return _add_features(map_folder, family, max_keypoints, chunk_size, progress, overwrite)
+        return _add_features(map_folder, family, max_keypoints, chunk_size, progress, overwrite, bits)
 
 
 def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, progress: bool,
-                  overwrite: bool) -> dict[str, Any]:
+                  overwrite: bool, bits: int) -> dict[str, Any]:
     import time
 
     from tqdm import tqdm
@@ -443,7 +485,7 @@ def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, 
     if renderer is not None:
         renderer.close()
     store = root / FEATURES_DIR / family
-    entry = write_store(store, chunks, store_info(family, max_keypoints))
+    entry = write_store(store, chunks, store_info(family, max_keypoints), bits=bits)
     entry["store_s"] = round(time.perf_counter() - t0, 3)
     fsync_tree(store)
     manifest = map_folder.manifest
