@@ -330,8 +330,9 @@ class TiledCaster:
         a0, a1 = ref + a.min() - _ANGLE_EPS, ref + a.max() + _ANGLE_EPS
         # A ray of slope s is at height o_z + s r at horizontal distance r in [r_min, r_max].
         top, bottom = hi[2] - o[2], lo[2] - o[2]
-        s_max = top / (r_min if top >= 0 else r_max) + _ANGLE_EPS
-        s_min = bottom / (r_min if bottom <= 0 else r_max) - _ANGLE_EPS
+        s_max = top / (r_min if top >= 0 else r_max)
+        s_min = bottom / (r_min if bottom <= 0 else r_max)
+        s_max, s_min = s_max + _ANGLE_EPS * (1 + abs(s_max)), s_min - _ANGLE_EPS * (1 + abs(s_min))  # float32 slopes
         out = []
         for shift in (0.0, 2 * np.pi, -2 * np.pi):
             i0, i1 = np.searchsorted(az_sorted, [a0 + shift, a1 + shift])

@@ -8,19 +8,19 @@ the views of a cell share one scene and one renderer, and renders equal the full
 scene's wherever the surface seen lies within the radius. The ray-casting backends
 (``embree``, ``open3d``) trace the tiles' own BVHs (:meth:`TiledScene.caster_for`), so the
 next cell's renderer builds only the BVHs of the tiles it adds; the GL backends upload the
-cell's selection again (seconds at 10^6 faces). Consecutive views along a road fall in the same cell; pending chunks are
-ordered by the cell of their first view (:func:`order_batches`: chunk numbers, and so the
-map, do not change) and, on Dask, handed out in contiguous runs per worker
-(:func:`worker_runs`), so that each tile is loaded about once per worker.
+cell's selection again (seconds at 10^6 faces). Consecutive views along a road fall in the
+same cell; pending chunks are ordered by the cell of their first view (:func:`order_batches`:
+chunk numbers, and so the map, do not change) and, on Dask, handed out in contiguous runs per
+worker (:func:`worker_runs`), so that each tile is loaded about once per worker.
 
 The plan casts its vertical rays per cell of the xy plane, against the tiles whose boxes
 reach into that column (:func:`streamed_ground`): the same drop rule as
 :func:`~meshloc.mapping.viewpoints.make_viewpoints` on the full mesh.
 
 Budget: the cap covers the loaded tile arrays plus the renderer built on the current
-selection (or the casters of the resident tiles), estimated at :data:`RENDERER_BYTES_PER_FACE` (measured: an Embree renderer on a
-10^6-face mesh grew the process by 155 bytes per face once built; the rest of a render's
-working set, ~100 MB at 640x480, does not grow with the mesh).
+selection (or the casters of the resident tiles), estimated at :data:`RENDERER_BYTES_PER_FACE`
+(measured: an Embree renderer on a 10^6-face mesh grew the process by 155 bytes per face once
+built; the rest of a render's working set, ~100 MB at 640x480, does not grow with the mesh).
 """
 
 from __future__ import annotations

@@ -360,7 +360,8 @@ class TiledScene:
         from renderers.raycast import RayCaster, TiledCaster
         from renderers.mesh import Mesh
 
-        self.scene_for(sel, tile_casters=True)  # loads and fits; the union itself is cached
+        if sel not in self._scenes or any(i not in self._tiles for i in sel.tiles):
+            self.scene_for(sel, tile_casters=True)  # loads and fits (a renderer asked first: already done)
         casters = []
         for i in sel.tiles:
             have = self._casters.get(i)
