@@ -134,6 +134,32 @@ def test_the_tiles_own_casters_trace_like_one_caster_over_their_union(city):
         renderers.create("embree", MeshScene([full.parts[0]]), caster=tiled)
 
 
+def test_tiled_caster_culling_never_drops_a_hit_on_random_boxes():
+    """Random clusters of triangles in boxes of every shape around and beside the camera, rays in
+    every direction (some exactly vertical or horizontal): the front-to-back culling of
+    TiledCaster finds exactly what one caster over all the triangles finds."""
+    from renderers.raycast import RayCaster, TiledCaster
+
+    rng = np.random.default_rng(7)
+    for trial in range(6):
+        parts = []
+        for k in range(12):
+            c = rng.uniform(-30, 30, 3) * [1, 1, 0.3]
+            ext = rng.uniform(0.2, 12, 3)
+            v = c + rng.uniform(-0.5, 0.5, (60, 3)) * ext
+            parts.append(MeshPart(f"p{k}", v, rng.integers(0, 60, (40, 3))))
+        casters = [RayCaster(MeshScene([p])) for p in parts]
+        tiled, one = TiledCaster(casters), RayCaster(MeshScene([MeshPart(p.name, p.vertices, p.faces) for p in parts]))
+        o = rng.uniform(-20, 20, 3) * [1, 1, 0.2]
+        d = rng.normal(size=(20000, 3))
+        d[:200, :2] = 0  # straight up and down
+        d[200:400, 2] = 0  # level
+        a, b = one.intersect(o[None], d), tiled.intersect(o, d)
+        assert a.hit.sum() > 500
+        assert np.array_equal(a.face_id, b.face_id), trial
+        assert np.allclose(a.t[a.hit], b.t[a.hit], rtol=0, atol=1e-9)
+
+
 def test_tile_casters_are_built_once_and_counted_under_the_cap(city):
     path, frame, full, _ = city
     everything = TiledScene.open([path], frame, radius_m=5000.0)
