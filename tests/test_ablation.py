@@ -149,7 +149,8 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
 
 
 DESCRIBE_DELAY_S = 0.02  # the spies make describing and rendering measurably slow ...
-RENDER_DELAY_S = 0.01  # ... so that a run that got them from a cache must have been charged for them
+RENDER_DELAY_S = 0.03  # ... so that a run that got them from a cache must have been charged for them (more
+# than its own matching: 10 LFr candidates, 0.3 s)
 
 
 class Spies:
@@ -316,8 +317,12 @@ def test_cache_hits_are_charged_as_standalone_time(grid):
             assert r.times["describe"] >= DESCRIBE_DELAY_S and r.t_init_s >= DESCRIBE_DELAY_S
             if r.t_refine_s is not None:
                 assert r.times["render"] >= RENDER_DELAY_S and r.t_refine_s >= RENDER_DELAY_S
-            if o.spec.config.strategy == "gfr-snnr-lfr":  # 5 LFr candidate renders
-                assert r.times["lfr"] >= 5 * RENDER_DELAY_S
+        if o.spec.config.strategy == "gfr-snnr-lfr":
+            # a run's first query has seen none of its LFr candidates: each was rendered for it or
+            # charged to it (later queries pay only for candidates their own run has not seen yet)
+            first = o.results[0]
+            assert first.funnel["n_candidates"] >= 5
+            assert first.times["lfr"] >= first.funnel["n_candidates"] * RENDER_DELAY_S
 
 
 def test_cli_ablate(tiny, tmp_path):
