@@ -210,7 +210,9 @@ class TiledCaster:
 
     Caster k's face i is global face ``offsets[k] + i`` (default: the casters' faces in order,
     the numbering of a :class:`~renderers.mesh.Mesh` of their parts in that order), and the
-    hits are the union's: the same face and t as one caster over all the faces.
+    hits are the union's: the same face and t as one caster over all the faces (1 ray in 4.6 M
+    differed in ``benchmarks/results/tiled_caster.json``, presumably a tie between faces of two
+    casters at the same distance: the nearer box's face wins it).
 
     Rays from one origin (a camera) visit the casters front to back by the distance of their
     boxes, each with only the rays that can reach its box (its azimuth interval and slope
