@@ -82,10 +82,12 @@ def test_packed_descriptors_read_back_within_their_steps(tmp_path, bits):
     d = rng.normal(size=(40, 64)).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     views = [(rng.uniform(0, 320, (n, 2)), d[a:a + n], rng.uniform(1, 50, n)) for a, n in ((0, 25), (25, 0), (25, 15))]
-    e = write_store(tmp_path / "s", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024}, bits=bits)
+    sky = ChunkFeatures.of([(np.zeros((0, 2)), np.zeros((0, 64), np.float32), np.zeros(0))])  # no keypoints at all
+    e = write_store(tmp_path / "s", [ChunkFeatures.of(views), sky], {"family": "xfeat", "max_keypoints": 1024}, bits=bits)
     st = FeatureStore(tmp_path / "s", expected=e)
     assert e["descriptor_bits"] == bits and e["dim"] == 64
     assert st.descriptors.shape == (40, 64 if bits == 8 else -(-64 * bits // 8))
+    assert st.n_views == 4 and len(st.view(3).descriptors) == 0
     got = np.concatenate([st.view(i).descriptors for i in range(3)])
     step = np.abs(d).max(axis=1, keepdims=True)
     assert np.all(np.abs(got - d) <= step * (0.5 / 127 + 0.5 / q) * 1.01 + 1e-4)

@@ -270,8 +270,10 @@ def write_store(folder: Path, chunks: Sequence[ChunkFeatures | Path], info: dict
     for c in chunks:
         c = get(c)
         n = len(c.keypoints)
+        if n == 0:  # a chunk of views without keypoints (sky): nothing to write, whatever its arrays' widths
+            continue
         arrays["keypoints.npy"][r:r + n] = c.keypoints
-        arrays["descriptors.npy"][r:r + n] = pack_codes(c.descriptors, bits) if packed and n else c.descriptors
+        arrays["descriptors.npy"][r:r + n] = pack_codes(c.descriptors, bits) if packed else c.descriptors
         arrays["depth.npy"][r:r + n] = c.depth
         if with_scales:
             arrays["scales.npy"][r:r + n] = c.scales
