@@ -160,6 +160,30 @@ def test_tiled_caster_culling_never_drops_a_hit_on_random_boxes():
         assert np.allclose(a.t[a.hit], b.t[a.hit], rtol=0, atol=1e-9)
 
 
+def test_open3d_tile_casters_trace_like_one_open3d_caster(city):
+    from renderers.raycast import RayCaster, open3d_available
+
+    if not open3d_available():
+        pytest.skip("open3d does not import here (open3d-cpu needs libusb-1.0)")
+    path, frame, full, _ = city
+    ts = TiledScene.open([path], frame, radius_m=5000.0)
+    c, yaw = STREET_POSES[1]
+    sel = ts.select(c)
+    one, tiled = RayCaster(ts.scene_for(sel), engine="open3d"), ts.caster_for(sel, "open3d")
+    assert all(k.engine == "open3d" for k in tiled.casters)
+    pose = _pose(c, yaw)
+    rays = _camera_rays(CAM) @ pose.R
+    a, b = one.intersect(pose.center[None], rays), tiled.intersect(pose.center, rays)
+    assert a.hit.mean() > 0.3 and np.array_equal(a.face_id, b.face_id)
+    assert np.allclose(a.t[a.hit], b.t[a.hit], rtol=0, atol=1e-9)
+
+
+def _camera_rays(cam):
+    from renderers.camera import CameraModel
+
+    return CameraModel.of(cam).rays().reshape(-1, 3)
+
+
 def test_tile_casters_are_built_once_and_counted_under_the_cap(city):
     path, frame, full, _ = city
     everything = TiledScene.open([path], frame, radius_m=5000.0)
