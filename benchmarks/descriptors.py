@@ -83,8 +83,8 @@ def main() -> None:
                         d.fit(images * 4)  # 4 x images renders: enough for 64 words and a PCA
                         fit_s = time.perf_counter() - t
                     d.describe(images[:1])  # warm-up (lazy model, allocator)
-                    single = timed(lambda: d.describe(images[:1]), 3) * 1e3
-                    batch = timed(lambda: d.describe(images), 2) * 1e3 / len(images)
+                    single = timed(lambda d=d: d.describe(images[:1]), 3) * 1e3
+                    batch = timed(lambda d=d: d.describe(images), 2) * 1e3 / len(images)
                     rows.append({"name": name, "options": opts, "input_size": list(size), "dim": d.dim,
                                  "ms_per_image_single": single, "ms_per_image_batch": batch,
                                  "batch_size": d.batch_size, "fit_s": fit_s, "fit_images": 4 * len(images)
