@@ -16,7 +16,7 @@ from renderers._common import FaceTable, empty_result, finish, world_dirs
 from renderers.base import Renderer, RenderResult
 from renderers.cache import LRUCache
 from renderers.camera import CameraModel, Rigid
-from renderers.mesh import Mesh
+from renderers.mesh import Mesh, index_groups
 from renderers.raycast import RayCaster
 
 
@@ -44,14 +44,9 @@ class EmbreeRenderer(Renderer):
         if len(parts) == 1:  # the common case: no search for which part each face is in
             return parts[0].colour_at_weights(fid, w0, b1, b2)
         rgb = np.zeros((len(fid), 3), np.uint8)
-        # One sort of the pixels by part, then a slice per part that was hit: a city tile
-        # selection holds hundreds of parts, and a mask per part would scan every pixel each time.
-        part_of = np.searchsorted(self._offsets, fid, side="right") - 1
-        order = np.argsort(part_of, kind="stable")
-        srt = part_of[order]
-        starts = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1]])
-        for s, e in zip(starts, np.r_[starts[1:], len(srt)]):
-            part, sel = parts[srt[s]], order[s:e]
+        # the pixels grouped by part: a city tile selection holds hundreds of parts
+        for k, sel in index_groups(np.searchsorted(self._offsets, fid, side="right") - 1):
+            part = parts[k]
             rgb[sel] = part.colour_at_weights(fid[sel] - part.face_offset, w0[sel], b1[sel], b2[sel])
         return rgb
 

@@ -28,6 +28,18 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     return unit, 0.5 * ln
 
 
+def index_groups(keys: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(key, indices) of each distinct value of an int array, keys ascending, indices in order:
+    one stable sort, then a slice per key (a mask per key would scan the whole array each time)."""
+    keys = np.asarray(keys)
+    order = np.argsort(keys, kind="stable")
+    srt = keys[order]
+    if not len(srt):
+        return []
+    starts = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1]])
+    return [(int(srt[s]), order[s:e]) for s, e in zip(starts, np.r_[starts[1:], len(srt)])]
+
+
 @dataclass(eq=False)
 class MeshPart:
     """One renderable piece: geometry plus exactly one appearance source (texture or colours)."""

@@ -26,7 +26,7 @@ from functools import cached_property
 from typing import Sequence
 
 import numpy as np
-from renderers.mesh import Mesh, face_normals
+from renderers.mesh import Mesh, face_normals, index_groups
 
 _CHUNK = 1 << 20  # rays per engine call (bounds the float32 copies)
 ENGINES = ("embree", "open3d")
@@ -259,14 +259,9 @@ class TiledCaster:
             else:
                 self._front_to_back(o, d, t, fid, b1, b2, owner)
         t64 = t.astype(np.float64)
-        order = np.argsort(owner, kind="stable")  # refine each caster's hits with its own planes
-        srt = owner[order]
-        starts = np.flatnonzero(np.r_[True, srt[1:] != srt[:-1]]) if n else np.zeros(0, np.int64)
-        for s, e in zip(starts, np.r_[starts[1:], n]):
-            k = int(srt[s])
+        for k, w in index_groups(owner):  # each caster's hits refined with its own planes
             if k < 0:
                 continue
-            w = order[s:e]
             t64[w] = self.casters[k].refine(t64[w], fid[w], o, d[w]) if o.ndim == 1 else \
                 self.casters[k].refine(t64[w], fid[w], o[w], d[w])
             fid[w] += self.offsets[k]

@@ -186,8 +186,8 @@ def build_cmd(
                   keep_renders=keep_renders or None,
                   chunk_size=chunk_size, workers=workers, scheduler=scheduler, fit_views=fit_views, seed=seed,
                   local_features=local_features, local_max_keypoints=local_max_keypoints,
-                  local_descriptor_bits=local_descriptor_bits, plugins=tuple(plugin) if plugin else None, mesh_memory=_memory(mesh_memory),
-                  stream_radius=stream_radius)
+                  local_descriptor_bits=local_descriptor_bits, plugins=tuple(plugin) if plugin else None,
+                  mesh_memory=_memory(mesh_memory), stream_radius=stream_radius)
     if panorama:
         cfg = cfg.panoramic(width=panorama_width)
     m = build_map(dataset, out, cfg, resume=resume, progress=progress, overwrite=overwrite,

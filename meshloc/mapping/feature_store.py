@@ -90,12 +90,17 @@ def dequantize_keypoints(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, np.float64) / KEYPOINT_STEPS
 
 
+def code_levels(bits: int) -> int:
+    """q: signed codes of ``bits`` bits run over -q..q (127 for the int8 rows)."""
+    return (1 << (bits - 1)) - 1
+
+
 def pack_codes(codes: np.ndarray, bits: int) -> np.ndarray:
     """int8 codes (M, D) in -127..127 -> (M, ceil(D bits / 8)) uint8: each code requantized to
     -q..q (q = 2^(bits-1) - 1), offset by q and packed most significant bit first."""
     codes = np.asarray(codes)
     m, d = codes.shape
-    q = (1 << (bits - 1)) - 1
+    q = code_levels(bits)
     c = (np.rint(codes.astype(np.float32) * (q / 127.0)).astype(np.int16) + q).astype(np.uint8)
     planes = np.unpackbits(c[..., None], axis=-1)[..., 8 - bits:]  # (M, D, bits)
     return np.packbits(planes.reshape(m, d * bits), axis=1)
@@ -106,12 +111,12 @@ def unpack_codes(packed: np.ndarray, bits: int, dim: int) -> np.ndarray:
     packed = np.asarray(packed, np.uint8)
     planes = np.unpackbits(packed, axis=1)[:, :dim * bits].reshape(len(packed), dim, bits)
     weights = (1 << np.arange(bits - 1, -1, -1)).astype(np.int16)
-    return planes.astype(np.int16) @ weights - ((1 << (bits - 1)) - 1)
+    return planes.astype(np.int16) @ weights - code_levels(bits)
 
 
 def dequantize_packed(packed: np.ndarray, scales: np.ndarray, bits: int, dim: int) -> np.ndarray:
-    q = (1 << (bits - 1)) - 1
-    return unpack_codes(packed, bits, dim).astype(np.float32) * (np.asarray(scales, np.float32)[:, None] / q)
+    codes = unpack_codes(packed, bits, dim).astype(np.float32)
+    return codes * (np.asarray(scales, np.float32)[:, None] / code_levels(bits))
 
 
 # ---------------------------------------------------------------------------- one chunk
