@@ -120,13 +120,14 @@ def twins():
     return scene, renderers.create("embree", scene)
 
 
-def test_verification_refuses_identical_twins_and_accepts_a_unique_room(twins):
+@pytest.mark.parametrize("solver", ["opencv", "upright"])
+def test_verification_refuses_identical_twins_and_accepts_a_unique_room(twins, solver):
     from meshloc import features
 
     scene, r = twins
     cam = Camera.from_fov(320, 240, 90)
     matcher = features.create("xfeat-lighterglue", max_size=640)
-    cfg = VerifyConfig(places=2, iterations=1, stop_inliers=10 ** 6)
+    cfg = VerifyConfig(places=2, iterations=1, stop_inliers=10 ** 6, solver=solver)
 
     def hyp(x):
         return Hypothesis(0, np.array([x + 2.1, 1.4, 1.5]), 38.0, 0.5)
@@ -139,6 +140,12 @@ def test_verification_refuses_identical_twins_and_accepts_a_unique_room(twins):
     unique = verify(r.render(cam, gt_c).rgb, cam, [hyp(20.0), hyp(0.0)], r, matcher, cfg)
     assert unique.pose is not None, unique.reason
     assert gt_c.error(unique.pose)[0] < 0.05
+    if solver == "upright":  # the tilt is the hypothesis' (the measured gravity), exactly
+        assert np.allclose(unique.pose.R[:, 2], hyp(20.0).pose(0.0, 0.0).R[:, 2], atol=1e-9)
+        # without a gravity the upright solver cannot run: verification falls back to the 6-DoF one
+        free = verify(r.render(cam, gt_c).rgb, cam, [hyp(20.0)], r, matcher, cfg, gravity_known=False)
+        assert free.pose is not None and gt_c.error(free.pose)[0] < 0.05
+        assert not np.allclose(free.pose.R[:, 2], hyp(20.0).pose(0.0, 0.0).R[:, 2], atol=1e-9)
 
 
 def test_layout_path_gives_no_fix_in_a_symmetric_room():

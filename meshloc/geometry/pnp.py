@@ -10,6 +10,9 @@ Solvers (``SOLVERS``):
   scoring), then the same LM refinement; kept for ablations.
 - ``"poselib"``: ``poselib.estimate_absolute_pose`` (LO-RANSAC over P3P, Cauchy-loss bundle
   refinement). EQUIRECTANGULAR cameras go through poselib's generalized solver (below).
+- ``"upright"``: the camera's down direction is known (``gravity=``), so only yaw and
+  position are solved: MSAC over 2-point minimal samples and a 4-DoF LM polish
+  (:mod:`meshloc.geometry.upright`). The result's tilt is exactly the measured one.
 
 Pixel conventions: inputs are COLMAP pixel coordinates (top-left pixel centre (0.5, 0.5)).
 OpenCV gets ``camera.K_opencv`` and ``points2d - 0.5``; poselib uses COLMAP's convention
@@ -88,6 +91,7 @@ class _Problem:
     refine: bool
     prior_pose: Pose | None
     seed: int
+    gravity: np.ndarray | None = None  # measured down direction in the camera frame ("upright")
 
 
 # solver(problem) -> (pose or None, iterations or None)
@@ -293,11 +297,21 @@ def _generalized_poselib(groups: Sequence[tuple[list, ...]], threshold: float, c
     return Pose(est.R, est.t), int(info["iterations"])
 
 
+def _solve_upright(prob: _Problem) -> tuple[Pose | None, int | None]:
+    from meshloc.geometry.upright import ransac_upright
+
+    return ransac_upright(prob.points2d, prob.points3d, prob.camera, prob.gravity, threshold_px=prob.threshold_px,
+                          confidence=prob.confidence, max_iterations=prob.max_iterations, refine=prob.refine,
+                          prior_pose=prob.prior_pose, seed=prob.seed)
+
+
 SOLVERS: dict[str, SolverFn] = {
     "opencv": _solve_opencv,
     "opencv-epnp": _solve_opencv_epnp,
     "poselib": _solve_poselib,
+    "upright": _solve_upright,
 }
+GRAVITY_SOLVERS = frozenset({"upright"})  # solvers that need the measured gravity
 
 
 # ---------------------------------------------------------------------- public API
@@ -334,26 +348,30 @@ def _check_pairs(points2d: np.ndarray, points3d: np.ndarray,
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, camera: Camera, *, solver: str = "opencv",
               threshold_px: float = 4.0, confidence: float = 0.9999, max_iterations: int = 10000,
-              refine: bool = True, prior_pose: Pose | None = None, seed: int = 0) -> PnPResult:
+              refine: bool = True, prior_pose: Pose | None = None, seed: int = 0,
+              gravity: np.ndarray | None = None) -> PnPResult:
     """Robust world -> camera pose from COLMAP pixel coordinates (N, 2) and world points (N, 3).
 
     Rows with NaN (e.g. keypoints that :func:`meshloc.geometry.lifting.lift_keypoints` could not lift)
     are ignored and never inliers. ``threshold_px`` is in pixels of ``camera``: scale it with
     the image resolution. ``prior_pose`` (e.g. the render pose) is offered to the solver as a
-    candidate. EQUIRECTANGULAR cameras need ``solver="poselib"``.
+    candidate. EQUIRECTANGULAR cameras need ``solver="poselib"``. ``gravity`` (world -z in
+    the camera frame) is what ``solver="upright"`` needs; the other solvers ignore it.
     """
     t0 = time.perf_counter()
     if solver not in SOLVERS:
         raise ValueError(f"unknown PnP solver {solver!r}; expected one of {', '.join(SOLVERS)}")
     if camera.is_panorama and solver != "poselib":
         raise ValueError(f"solver {solver!r} cannot handle EQUIRECTANGULAR cameras; use solver='poselib'")
+    if solver in GRAVITY_SOLVERS and gravity is None:
+        raise ValueError(f"solver {solver!r} needs the measured gravity (gravity=...)")
     a, b, finite = _check_pairs(points2d, points3d)
     n = len(a)
     if finite.sum() < MIN_POINTS:
         return _finish(None, lambda p: np.empty(0), n, finite, threshold_px, solver, None, t0,
                        f"too few points: {int(finite.sum())} < {MIN_POINTS}")
     prob = _Problem(a[finite], b[finite], camera, float(threshold_px), confidence, max_iterations, refine,
-                    prior_pose, seed)
+                    prior_pose, seed, None if gravity is None else np.asarray(gravity, dtype=np.float64))
     pose, iters = SOLVERS[solver](prob)
     return _finish(pose, lambda p: reprojection_errors(p, prob.points2d, prob.points3d, camera), n, finite,
                    threshold_px, solver, iters, t0, None)

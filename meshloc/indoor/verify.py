@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from meshloc.geometry.camera import Camera
+from meshloc.geometry.pnp import GRAVITY_SOLVERS, SOLVERS
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.rerank import Hypothesis, render_camera
 
@@ -49,12 +50,16 @@ class VerifyConfig:
     render_width: int = 320
     matcher: str = "xfeat-lighterglue"
     pnp_min_inliers: int = 12  # a round below this is not solved at all (the gate decides above it)
+    # PnP solver with a known gravity ("upright": yaw + position only); without one, "opencv"
+    solver: str = "opencv"
     stop_inliers: int = 150  # a place this strong ends the search early (no other place gets near)
     gate: GateConfig = field(default_factory=GateConfig)
 
     def __post_init__(self) -> None:
         if self.places < 1 or self.iterations < 1 or self.render_width < 16:
             raise ValueError(f"VerifyConfig: places, iterations >= 1 and render_width >= 16 needed; got {self}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"VerifyConfig: unknown PnP solver {self.solver!r}; expected one of {', '.join(SOLVERS)}")
 
 
 @dataclass(eq=False)
@@ -120,7 +125,8 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
     feats = matcher.extract(img)
-    pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers)
+    solver = config.solver if gravity_known or config.solver not in GRAVITY_SOLVERS else "opencv"
+    pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers, solver=solver)
     tries: list[PlaceTry] = []
     t_render = 0.0
     for h in distinct_hypotheses(hypotheses, config.places, config.gate.distinct_m):

@@ -23,7 +23,8 @@ round's view features already are (:mod:`meshloc.localization.view_features`).
 A round is accepted only when it has at least ``min_inliers`` inliers, a median inlier
 reprojection error of at most ``max_reproj_px`` and, with gravity, a down direction within
 ``gravity_tol_deg``; otherwise the refinement is a ``no_fix`` with the first failing reason.
-The initial pose is never returned as the estimate.
+The initial pose is never returned as the estimate. ``solver="upright"`` solves yaw and
+position only, with the tilt of the given gravity (:mod:`meshloc.geometry.upright`).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from meshloc.geometry.camera import Camera
 from meshloc.errors import MeshlocError
 from meshloc.features import Features, Matcher, Matches
 from meshloc.geometry.lifting import Lifted, LiftReason, lift_keypoints
-from meshloc.geometry.pnp import SOLVERS, PnPResult, gravity_error_deg, solve_pnp
+from meshloc.geometry.pnp import GRAVITY_SOLVERS, SOLVERS, PnPResult, gravity_error_deg, solve_pnp
 from meshloc.geometry.pose import Pose
 from meshloc.geometry.semantics import LabelPolicy
 from renderers.base import Renderer, RenderResult
@@ -234,7 +235,8 @@ def stored_round(query_features: Features, query_camera: Camera, stored: StoredV
                      f"{TOO_FEW_LIFTED}: {lifted.n_valid} of {len(matches)} < {config.min_inliers}", **common)
     t2 = time.perf_counter()
     pnp = solve_pnp(matches.kpts0[valid], lifted.points3d[valid], query_camera, solver=config.solver,
-                    threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
+                    threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed,
+                    gravity=gravity)
     times["pnp"] += time.perf_counter() - t2
     why, g_err = accept_round(pnp, config, scale, gravity, lifted.n_valid)
     return Round(stored.pose, stored.camera, None, matches, lifted, pnp, why, g_err, **common)
@@ -261,6 +263,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     if query_image.shape[:2] != (query_camera.height, query_camera.width):
         raise MeshlocError(f"query image is {query_image.shape[1]}x{query_image.shape[0]} but its camera says "
                            f"{query_camera.width}x{query_camera.height}")
+    if config.solver in GRAVITY_SOLVERS and gravity is None:
+        raise MeshlocError(f"PnP solver {config.solver!r} needs the query's gravity; give gravity= or another solver")
     times: dict[str, float] = {}
     render_scale = config.render_scale
     if render_scale is None:  # the resolution the matcher sees: more pixels would only be downscaled
@@ -312,7 +316,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
             break
         v = lifted.valid
         pnp = solve_pnp(matches.kpts0[v], lifted.points3d[v], query_camera, solver=config.solver,
-                        threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed)
+                        threshold_px=threshold, max_iterations=config.ransac_iterations, seed=config.seed,
+                        gravity=gravity)
         times["pnp"] += time.perf_counter() - t3
         reason, g_err = accept_round(pnp, config, scale, gravity, lifted.n_valid)
         rounds.append(Round(pose, rcam, ren, matches, lifted, pnp, reason, g_err, threshold_px=threshold))
