@@ -56,7 +56,7 @@ from meshloc.util.presets import build, merge, to_dict
 
 QUERY_KINDS = ("crops", "panoramas")  # panoramas: meshloc.evaluation.panoramas.run_panorama_eval
 STAGE_KEYS = {"retrieval": ("describe", "retrieve"), "rerank": ("describe", "retrieve", "rerender", "rerank"),
-              "refine": ("describe", "retrieve", "rerender", "rerank", "pose_refine")}
+              "refine": ("describe", "retrieve", "rerender", "rerank", "extract", "local", "pose_refine")}
 
 
 @dataclass(frozen=True)

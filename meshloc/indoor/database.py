@@ -15,6 +15,8 @@ On disk, like the outdoor map folder (:mod:`meshloc.mapping.map_folder`)::
       dense_pca.npz     with XFeat ring channels: the principal axes the database's cells were projected on
       view_descriptors.npy  with ``DatabaseConfig.views``: (P, yaws, dim) float32 circular descriptors of
                         perspective views at every place (the re-rank reads them instead of rendering)
+      local_descriptors.npy with ``DatabaseConfig.local``: (P * yaws, K, D) float16 XFeat descriptors of
+                        perspective views at every place (local-feature retrieval, :mod:`.local`)
       panoramas/        only with keep_panoramas: {id:07d}.jpg RGB, {id:07d}_label.png (label + 1)
 """
 
@@ -33,6 +35,7 @@ from meshloc.geometry.camera import Camera
 from meshloc.errors import InputError
 from meshloc.indoor.circular import CircularSpec, circular_descriptor
 from meshloc.indoor.dense import DenseDescriber, DensePCA, panorama_channels
+from meshloc.indoor.local import LocalViews, build_local_views
 from meshloc.indoor.rings import Ring, RingIndex, RingSpec, RingStats, channel_validity, pixel_features, pool_ring, \
     smooth_circular, structure_image
 from meshloc.geometry.pose import Pose
@@ -46,6 +49,7 @@ VIEWS = "views.parquet"
 RINGS = "rings.npy"
 DENSE_PCA = "dense_pca.npz"
 VIEW_DESCRIPTORS = "view_descriptors.npy"
+LOCAL_DESCRIPTORS = "local_descriptors.npy"
 PCA_PANORAMAS = 24  # database panoramas (evenly spaced) the XFeat principal axes are fitted on
 PANORAMAS = "panoramas"
 
@@ -94,6 +98,7 @@ class DatabaseConfig:
     backend: str = "embree"
     keep_panoramas: bool = False
     views: PlaceViews | None = None  # None: the re-rank renders every hypothesis per query
+    local: LocalViews | None = None  # None: no local-feature retrieval
 
     def __post_init__(self) -> None:
         if not self.spacing > 0:
@@ -104,6 +109,8 @@ class DatabaseConfig:
             raise ValueError(f"DatabaseConfig: height must be positive, got {self.height}")
         if self.views is not None and not isinstance(self.views, PlaceViews):
             raise ValueError(f"DatabaseConfig: views must be a PlaceViews or None, got {type(self.views).__name__}")
+        if self.local is not None and not isinstance(self.local, LocalViews):
+            raise ValueError(f"DatabaseConfig: local must be a LocalViews or None, got {type(self.local).__name__}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -115,6 +122,8 @@ class DatabaseConfig:
         v = d.get("views")  # absent in databases built before views were stored
         if isinstance(v, dict):
             d["views"] = PlaceViews(**{**v, "circular": CircularSpec(**v.get("circular", {}))})
+        if isinstance(d.get("local"), dict):  # absent before local views
+            d["local"] = LocalViews(**d["local"])
         return cls(**d)
 
 
@@ -226,10 +235,20 @@ class PanoDatabase:
     panoramas: list | None = None  # RenderResults when kept (build only)
     pca: DensePCA | None = None  # XFeat principal axes (when the ring spec uses XFeat channels)
     view_descriptors: np.ndarray | None = None  # (P, yaws, dim) with config.views
+    local_descriptors: np.ndarray | None = None  # (P * yaws, K, D) float16 with config.local
 
     def __post_init__(self) -> None:
         if (self.config.views is None) != (self.view_descriptors is None):
             raise ValueError("PanoDatabase: view_descriptors must be given exactly when config.views is set")
+        if (self.config.local is None) != (self.local_descriptors is None):
+            raise ValueError("PanoDatabase: local_descriptors must be given exactly when config.local is set")
+
+    @cached_property
+    def local_bank(self):
+        """The local descriptors as one float32 torch tensor (what :func:`.local.mutual_counts` reads)."""
+        import torch
+
+        return None if self.local_descriptors is None else torch.from_numpy(self.local_descriptors.astype(np.float32))
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -285,6 +304,8 @@ class PanoDatabase:
                     np.savez(fh, **self.pca.to_arrays())
         if self.view_descriptors is not None:
             save_npy_atomic(out / VIEW_DESCRIPTORS, self.view_descriptors.astype(np.float32))
+        if self.local_descriptors is not None:
+            save_npy_atomic(out / LOCAL_DESCRIPTORS, self.local_descriptors.astype(np.float16))
         if self.panoramas is not None:
             import cv2
 
@@ -330,9 +351,19 @@ class PanoDatabase:
             if vd.ndim != 3 or vd.shape[:2] != (len(views), config.views.yaws):
                 raise InputError(root / VIEW_DESCRIPTORS, f"shape {vd.shape} disagrees with {len(views)} views x "
                                                           f"{config.views.yaws} yaws")
+        ld = None
+        if config.local is not None:
+            if not (root / LOCAL_DESCRIPTORS).is_file():
+                raise InputError(root / LOCAL_DESCRIPTORS, "missing: the database config has local views")
+            ld = np.load(root / LOCAL_DESCRIPTORS)
+            if ld.ndim != 3 or ld.shape[:2] != (len(views) * config.local.yaws, config.local.max_keypoints):
+                raise InputError(root / LOCAL_DESCRIPTORS, f"shape {ld.shape} disagrees with {len(views)} views x "
+                                                           f"{config.local.yaws} yaws x {config.local.max_keypoints} "
+                                                           "keypoints")
         extra = {k: v for k, v in man.items() if k not in ("format", "format_version", "status", "n_views",
                                                              "ring_shape", "config")}
-        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca, view_descriptors=vd)
+        return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca, view_descriptors=vd,
+                   local_descriptors=ld)
 
 
 def camera_height_from_poses(poses: Sequence[Pose]) -> float:
@@ -408,11 +439,15 @@ def build_database(scene: MeshScene, regions: Sequence[Room], config: DatabaseCo
             t_views += time.perf_counter() - t1
         if progress is not None:
             progress(i + 1, len(pos))
+    local, t_local = None, {}
+    if config.local is not None:
+        local, t_local = build_local_views(renderer, pos, config.local)
     man = {"timings_s": {"total": time.perf_counter() - t0, "render": t_render, "dense": t_dense,
-                         "views": t_views}, "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
+                         "views": t_views, **{f"local_{k}": v for k, v in t_local.items()}},
+           "rooms": sorted(set(ids)), "n_rooms_with_views": len(set(ids))}
     return PanoDatabase(config, pos, ids, np.stack(rings).astype(np.float32), man,
                         kept if config.keep_panoramas else None, pca,
-                        np.stack(view_desc).astype(np.float32) if config.views is not None else None)
+                        np.stack(view_desc).astype(np.float32) if config.views is not None else None, local)
 
 
 def place_view_descriptors(renderer, position: np.ndarray, views: PlaceViews) -> np.ndarray:

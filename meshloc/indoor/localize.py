@@ -1,5 +1,8 @@
 """The indoor localizer: viewport retrieval -> circular-descriptor re-ranking -> refinement.
 
+With local views in the database (:mod:`meshloc.indoor.local`) the verification takes the
+local-feature retrieval's hypotheses first and the re-ranked ring hypotheses after them.
+
 >>> loc = IndoorLocalizer(db, scene)                       # db: PanoDatabase of the scene
 >>> res = loc.localize(rgb, camera, gravity=(pitch, roll))  # IndoorResult with one pose per stage
 
@@ -23,7 +26,8 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
-from meshloc.indoor.verify import verify
+from meshloc.indoor.local import descriptors_array, local_hypotheses, merge_hypotheses, mutual_counts
+from meshloc.indoor.verify import verify, verify_image
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, render_camera, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
 from meshloc.geometry.pose import Pose
@@ -37,10 +41,15 @@ class IndoorLocalizerConfig:
     top_k: int = 16  # hypotheses kept from retrieval (and re-rendered)
     peaks_per_pano: int = 2  # yaw peaks per panorama (symmetric rooms have two good yaws)
     peak_sep_deg: float = 30.0
+    local_top_k: int = 16  # hypotheses from the local-feature retrieval (when the database has local views)
+    local_query_keypoints: int = 1024  # the query's strongest keypoints it matches
     rerank: RerankConfig = field(default_factory=RerankConfig)
     refine: IndoorRefineConfig = field(default_factory=IndoorRefineConfig)
 
     def __post_init__(self) -> None:
+        if self.local_top_k < 0 or self.local_query_keypoints < 1:
+            raise ValueError(f"IndoorLocalizerConfig: local_top_k must be >= 0 and local_query_keypoints >= 1, got "
+                             f"{self.local_top_k}, {self.local_query_keypoints}")
         if self.top_k < 1 or self.peaks_per_pano < 1:
             raise ValueError(f"IndoorLocalizerConfig: top_k and peaks_per_pano must be >= 1, got {self.top_k}, "
                              f"{self.peaks_per_pano}")
@@ -87,7 +96,7 @@ class IndoorResult:
         if stage != "retrieval":
             t_init += sum(self.times.get(k, 0.0) for k in ("rerender", "rerank"))
         keys = {"retrieval": ("describe", "retrieve"), "rerank": ("describe", "retrieve", "rerender", "rerank"),
-                "refine": ("describe", "retrieve", "rerender", "rerank", "pose_refine")}[stage]
+                "refine": ("describe", "retrieve", "rerender", "rerank", "extract", "local", "pose_refine")}[stage]
         times = {k: v for k, v in self.times.items() if k in keys}
         funnel: dict = {}
         if self.ambiguity is not None:
@@ -121,6 +130,7 @@ class IndoorLocalizer:
         self.renderer = renderer
         self.normals = scene.normals
         self._matcher = None
+        self._local_extractor = None
 
     def _stored_views(self, camera: Camera) -> np.ndarray | None:
         """The database's view descriptors when they are this query's re-rank views (else None: render)."""
@@ -142,6 +152,23 @@ class IndoorLocalizer:
             name = self.config.refine.verify.matcher if mode == "verify" else self.config.refine.matcher
             self._matcher = features.create(name, max_size=640)
         return self._matcher
+
+    def local_retrieve(self, image: np.ndarray, feats) -> list[Hypothesis] | None:
+        """The local-feature retrieval's hypotheses (None without local views or with ``local_top_k`` 0).
+
+        ``feats``: the verification matcher's features of ``image``, reused when that matcher's
+        descriptors are the local views' (same family, e.g. xfeat and xfeat-lighterglue)."""
+        spec = self.db.config.local
+        if spec is None or self.config.local_top_k == 0:
+            return None
+        family = self.config.refine.verify.matcher.split("-")[0]
+        if family != spec.matcher.split("-")[0]:
+            if self._local_extractor is None:
+                self._local_extractor = spec.extractor()
+            feats = self._local_extractor.extract(image)
+        keep = np.argsort(-np.asarray(feats.scores), kind="stable")[:self.config.local_query_keypoints]
+        counts = mutual_counts(descriptors_array(feats.descriptors)[keep], self.db.local_bank, spec.min_cossim)
+        return local_hypotheses(counts, self.db.positions, self.db.room_ids, spec, self.config.local_top_k)
 
     def retrieve(self, image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_deg: float = 0.0,
                  label: np.ndarray | None = None) -> tuple[list[Hypothesis], dict[str, float]]:
@@ -168,8 +195,18 @@ class IndoorLocalizer:
         times.update(rr.times)
         init = rr.best.pose(pitch, roll)
         if self.config.refine.mode == "verify":
-            v = verify(image, camera, rr.hypotheses, self.renderer, self.matcher, self.config.refine.verify,
-                       pitch_deg=pitch, roll_deg=roll, gravity_known=gravity is not None)
+            vcfg = self.config.refine.verify
+            img_v, _ = verify_image(image, camera, vcfg)
+            t0 = time.perf_counter()
+            feats = self.matcher.extract(img_v)
+            times["extract"] = time.perf_counter() - t0
+            order = rr.hypotheses
+            local = self.local_retrieve(img_v, feats)
+            if local is not None:
+                times["local"] = time.perf_counter() - t0 - times["extract"]
+                order = merge_hypotheses(local, rr.hypotheses)
+            v = verify(image, camera, order, self.renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
+                       gravity_known=gravity is not None, query_features=feats)
             ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
                                  v.tries)
         else:

@@ -113,18 +113,26 @@ def gate(tries: Sequence[PlaceTry], config: GateConfig) -> tuple[PlaceTry | None
     return best, None, second
 
 
-def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis], renderer, matcher,
-           config: VerifyConfig = VerifyConfig(), *, pitch_deg: float = 0.0, roll_deg: float = 0.0,
-           gravity_known: bool = True) -> Verification:
-    """PnP from distinct hypotheses (re-rank order), then the gate (see the module notes)."""
-    from meshloc.localization.refine import RefineConfig, refine_pose
-
-    t0 = time.perf_counter()
+def verify_image(query_image: np.ndarray, query_camera: Camera, config: VerifyConfig) -> tuple[np.ndarray, Camera]:
+    """The query image and camera at the verification's width (what its features are extracted from)."""
     cam = render_camera(query_camera, config.render_width)
     img = query_image
     if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    feats = matcher.extract(img)
+    return img, cam
+
+
+def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis], renderer, matcher,
+           config: VerifyConfig = VerifyConfig(), *, pitch_deg: float = 0.0, roll_deg: float = 0.0,
+           gravity_known: bool = True, query_features=None) -> Verification:
+    """PnP from distinct hypotheses (in the given order), then the gate (see the module notes).
+
+    ``query_features``: ``matcher``'s features of :func:`verify_image`'s image, when already extracted."""
+    from meshloc.localization.refine import RefineConfig, refine_pose
+
+    t0 = time.perf_counter()
+    img, cam = verify_image(query_image, query_camera, config)
+    feats = matcher.extract(img) if query_features is None else query_features
     solver = config.solver if gravity_known or config.solver not in GRAVITY_SOLVERS else "opencv"
     pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers, solver=solver)
     tries: list[PlaceTry] = []

@@ -1,0 +1,130 @@
+"""Local-feature retrieval indoors: XFeat features of perspective views stored at every place.
+
+At build time every database place gets ``yaws`` level perspective views (the query's field
+of view, evenly spaced yaws) rendered from the textured mesh, and each view keeps the
+descriptors of its ``max_keypoints`` strongest XFeat keypoints (:class:`LocalViews`). A
+query is ranked against every stored view by the number of *mutual* nearest neighbours
+with a cosine above ``min_cossim`` (:func:`mutual_counts`): the outdoor LFr from the map
+store, over all views at once, with no render and no extraction per candidate.
+
+Why: the rings' colour and edge statistics put a hypothesis within 50 cm / 10 deg in the
+top 16 for about half of the ZInD crops; the mesh is textured from real photos of the
+room, so local features match across the real-to-rendered gap where the pooled statistics
+do not (README: the variants table). The views' hypotheses (place, view yaw) go to the
+PnP verification first, the rings' after them (:func:`merge_hypotheses`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
+from meshloc.indoor.rerank import Hypothesis
+
+CHUNK_VIEWS = 128  # views scored per matrix product (bounds the similarity block's memory)
+
+
+@dataclass(frozen=True)
+class LocalViews:
+    """The stored perspective views' layout and their features."""
+
+    yaws: int = 8  # evenly spaced, level, at every place
+    width: int = 320
+    height: int = 240
+    fov_deg: float = 90.0
+    matcher: str = "xfeat"  # the feature family (its descriptors must be what the query gets)
+    max_keypoints: int = 256  # per view, strongest first
+    min_cossim: float = 0.82  # a mutual nearest neighbour counts above this cosine
+
+    def __post_init__(self) -> None:
+        if self.yaws < 1 or self.width < 16 or self.height < 16 or not 1 <= self.fov_deg < 179 \
+                or self.max_keypoints < 1 or not -1 <= self.min_cossim < 1:
+            raise ValueError(f"LocalViews: need yaws >= 1, width/height >= 16, fov in [1, 179), "
+                             f"max_keypoints >= 1, min_cossim in [-1, 1); got {self}")
+
+    @property
+    def camera(self) -> Camera:
+        return Camera.from_fov(self.width, self.height, self.fov_deg)
+
+    def yaw_deg(self, k: int | np.ndarray):
+        return np.asarray(k) * (360.0 / self.yaws)
+
+    def extractor(self):
+        from meshloc import features
+
+        return features.create(self.matcher, max_size=max(self.width, self.height), max_keypoints=self.max_keypoints)
+
+
+def descriptors_array(desc) -> np.ndarray:
+    """A Features' descriptors (numpy or torch) as float32 numpy."""
+    if hasattr(desc, "detach"):
+        desc = desc.detach().cpu().numpy()
+    return np.asarray(desc, dtype=np.float32)
+
+
+def build_local_views(renderer, positions: np.ndarray, spec: LocalViews, extractor=None,
+                      progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """(P * yaws, max_keypoints, D) float16 descriptors (zero rows where a view has fewer
+    keypoints; row ``p * yaws + k`` is place p at yaw k) and the timings."""
+    extractor = extractor or spec.extractor()
+    cam = spec.camera
+    out: np.ndarray | None = None
+    t_render = t_extract = 0.0
+    n = len(positions) * spec.yaws
+    for p, pos in enumerate(positions):
+        for k in range(spec.yaws):
+            t0 = time.perf_counter()
+            rgb = renderer.render(cam, Pose.from_yaw_pitch(pos, float(spec.yaw_deg(k)))).rgb
+            t1 = time.perf_counter()
+            d = descriptors_array(extractor.extract(rgb).descriptors)[:spec.max_keypoints]
+            t_extract += time.perf_counter() - t1
+            t_render += t1 - t0
+            if out is None:
+                out = np.zeros((n, spec.max_keypoints, d.shape[1]), np.float16)
+            out[p * spec.yaws + k, :len(d)] = d
+        if progress is not None:
+            progress(p + 1, len(positions))
+    if out is None:
+        raise ValueError("no places to build local views at")
+    return out, {"render": t_render, "extract": t_extract}
+
+
+def mutual_counts(query: np.ndarray, bank, min_cossim: float, chunk: int = CHUNK_VIEWS) -> np.ndarray:
+    """(V,) number of mutual nearest neighbours between the query's descriptors (N, D) and each
+    view's (``bank``: (V, K, D), zero rows for padding) with a cosine above ``min_cossim``."""
+    import torch
+
+    q = torch.as_tensor(np.ascontiguousarray(query, np.float32))
+    b = bank if isinstance(bank, torch.Tensor) else torch.as_tensor(np.asarray(bank, np.float32))
+    n = len(q)
+    if n == 0:
+        return np.zeros(len(b), np.int64)
+    ar = torch.arange(n)[None]
+    out = []
+    with torch.inference_mode():
+        for v0 in range(0, len(b), chunk):
+            s = torch.matmul(b[v0:v0 + chunk], q.T)  # (v, K, N)
+            best_q_val, best_q = s.max(dim=2)  # each view keypoint's nearest query keypoint
+            best_k = s.argmax(dim=1)  # (v, N): each query keypoint's nearest view keypoint
+            back = torch.gather(best_q, 1, best_k)  # the view keypoint's choice, seen from the query
+            val = torch.gather(best_q_val, 1, best_k)
+            out.append(((back == ar) & (val > min_cossim)).sum(dim=1).numpy())
+    return np.concatenate(out).astype(np.int64)
+
+
+def local_hypotheses(counts: np.ndarray, positions: np.ndarray, room_ids: Sequence[str], spec: LocalViews,
+                     top_k: int) -> list[Hypothesis]:
+    """The ``top_k`` views with the most mutual matches as hypotheses (place, view yaw; score = count)."""
+    order = np.argsort(-counts, kind="stable")[:top_k]
+    return [Hypothesis(int(v // spec.yaws), positions[v // spec.yaws], float(spec.yaw_deg(v % spec.yaws)),
+                       float(counts[v]), room_ids[v // spec.yaws]) for v in order]
+
+
+def merge_hypotheses(first: Sequence[Hypothesis], then: Sequence[Hypothesis]) -> list[Hypothesis]:
+    """``first`` and after it ``then`` (the verification takes distinct places in this order)."""
+    return [*first, *then]

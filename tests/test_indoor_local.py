@@ -1,0 +1,115 @@
+"""Local-feature retrieval indoors: the mutual-NN count against a brute-force reference, the
+stored views against fresh renders, the database round trip, and retrieval + verification on
+generated rooms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import renderers
+from meshloc.errors import InputError
+from meshloc.geometry.camera import Camera
+from meshloc.geometry.pose import Pose
+from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database
+from meshloc.indoor.local import LocalViews, descriptors_array, local_hypotheses, merge_hypotheses, mutual_counts
+from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig
+from meshloc.indoor.refine import IndoorRefineConfig
+from meshloc.indoor.rings import RingSpec
+from meshloc.indoor.verify import VerifyConfig
+from meshloc.synth.rooms import BoxRoom, box_rooms
+
+LOCAL = LocalViews(yaws=4, width=160, height=120, max_keypoints=128)
+
+
+def _mutual_reference(q: np.ndarray, views: np.ndarray, thr: float) -> np.ndarray:
+    out = []
+    for v in views:
+        real = np.flatnonzero(np.abs(v).sum(1) > 0)
+        s = q @ v[real].T
+        n = 0
+        for i in range(len(q)):
+            j = int(np.argmax(s[i]))
+            n += int(np.argmax(s[:, j]) == i and s[i, j] > thr)
+        out.append(n)
+    return np.array(out)
+
+
+def test_mutual_counts_equal_a_brute_force_reference():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(60, 16))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    views = np.zeros((7, 40, 16), np.float32)
+    for v in range(7):
+        n = rng.integers(20, 41)  # >= 3 * 6 shared rows
+        d = rng.normal(size=(n, 16))
+        take = rng.choice(60, size=min(n, 3 * v), replace=False)  # view v shares 3v keypoints with the query
+        d[:len(take)] = q[take] + rng.normal(scale=0.05, size=(len(take), 16))
+        views[v, :n] = d / np.linalg.norm(d, axis=1, keepdims=True)
+    for thr in (0.0, 0.8, 0.95):
+        ref = _mutual_reference(q.astype(np.float32), views, thr)
+        np.testing.assert_array_equal(mutual_counts(q, views, thr, chunk=3), ref)
+    assert list(np.argsort(-mutual_counts(q, views, 0.8))[:3]) == [6, 5, 4]
+
+
+@pytest.fixture(scope="module")
+def rooms():
+    scene, regions = box_rooms([BoxRoom("a", (0.0, 0.0), (4.0, 3.0), seed=3),
+                                BoxRoom("b", (6.0, 0.0), (3.5, 3.0), seed=4),
+                                BoxRoom("c", (12.0, 0.0), (4.0, 3.5), seed=5)])
+    r = renderers.create("embree", scene)
+    cfg = DatabaseConfig(spacing=0.5, height=1.5, ring=RingSpec(width=128, columns=64, bands=8), local=LOCAL)
+    return scene, r, build_database(scene, regions, cfg, renderer=r)
+
+
+def test_stored_local_views_are_the_renders_and_round_trip(tmp_path, rooms):
+    _, r, db = rooms
+    assert db.local_descriptors.shape == (len(db) * LOCAL.yaws, LOCAL.max_keypoints, 64)
+    assert db.local_descriptors.dtype == np.float16
+    p, k = len(db) // 2, 3
+    rgb = r.render(LOCAL.camera, Pose.from_yaw_pitch(db.positions[p], k * 90.0)).rgb
+    d = descriptors_array(LOCAL.extractor().extract(rgb).descriptors)[:LOCAL.max_keypoints]
+    np.testing.assert_allclose(db.local_descriptors[p * LOCAL.yaws + k, :len(d)], d, atol=1e-3)
+    db.save(tmp_path / "db")
+    back = PanoDatabase.load(tmp_path / "db")
+    assert back.config == db.config
+    np.testing.assert_array_equal(back.local_descriptors, db.local_descriptors)
+    (tmp_path / "db" / "local_descriptors.npy").unlink()
+    with pytest.raises(InputError, match="local_descriptors"):
+        PanoDatabase.load(tmp_path / "db")
+
+
+def test_local_retrieval_finds_the_room_and_the_view(rooms):
+    _, r, db = rooms
+    cam = Camera.from_fov(160, 120, 90)
+    ext = LOCAL.extractor()
+    rng = np.random.default_rng(2)
+    for x0 in (0.0, 6.0, 12.0):
+        centre = np.array([x0 + rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.0), 1.5])
+        yaw = float(rng.uniform(0, 360))
+        f = ext.extract(r.render(cam, Pose.from_yaw_pitch(centre, yaw, 4.0)).rgb)
+        counts = mutual_counts(descriptors_array(f.descriptors), db.local_bank, LOCAL.min_cossim)
+        best = local_hypotheses(counts, db.positions, db.room_ids, LOCAL, 3)[0]
+        assert np.linalg.norm(best.position[:2] - centre[:2]) < 1.0
+        assert abs((best.yaw_deg - yaw + 180) % 360 - 180) <= 45.0 + 1e-9
+        assert best.score == counts.max() > 10
+
+
+def test_localizer_verifies_local_hypotheses_first(rooms):
+    """The ring hypotheses of this query are all in the wrong room; the local ones are right, and
+    the verification (one place only) takes them first."""
+    scene, r, db = rooms
+    cam = Camera.from_fov(160, 120, 90)
+    cfg = IndoorLocalizerConfig(refine=IndoorRefineConfig(mode="verify", verify=VerifyConfig(
+        places=1, iterations=2, render_width=160)))
+    loc = IndoorLocalizer(db, scene, cfg, renderer=r)
+    gt = Pose.from_yaw_pitch([13.6, 1.7, 1.5], 120.0, 3.0)
+    img = r.render(cam, gt).rgb
+    res = loc.localize(img, cam, gravity=(3.0, 0.0))
+    assert res.refined.pose is not None, res.refined.reason
+    assert gt.error(res.refined.pose)[0] < 0.05
+    assert "local" in res.times
+    # without local hypotheses the same single try goes to the re-rank's first place
+    off = IndoorLocalizer(db, scene, IndoorLocalizerConfig(local_top_k=0, refine=cfg.refine), renderer=r)
+    assert "local" not in off.localize(img, cam, gravity=(3.0, 0.0)).times
+    assert merge_hypotheses([1, 2], [3]) == [1, 2, 3]
