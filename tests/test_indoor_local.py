@@ -12,7 +12,8 @@ from meshloc.errors import InputError
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database
-from meshloc.indoor.local import LocalViews, descriptors_array, local_hypotheses, merge_hypotheses, mutual_counts
+from meshloc.indoor.local import LocalViews, descriptors_array, local_hypotheses, merge_hypotheses, mutual_counts, \
+    rank_views
 from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig
 from meshloc.indoor.refine import IndoorRefineConfig
 from meshloc.indoor.rings import RingSpec
@@ -49,7 +50,15 @@ def test_mutual_counts_equal_a_brute_force_reference():
     for thr in (0.0, 0.8, 0.95):
         ref = _mutual_reference(q.astype(np.float32), views, thr)
         np.testing.assert_array_equal(mutual_counts(q, views, thr, chunk=3), ref)
-    assert list(np.argsort(-mutual_counts(q, views, 0.8))[:3]) == [6, 5, 4]
+    full = mutual_counts(q, views, 0.8)
+    assert list(np.argsort(-full)[:3]) == [6, 5, 4]
+    # two stages: the shortlisted views get their exact counts, the others -1
+    spec = LocalViews(max_keypoints=40, coarse_keypoints=20, coarse_query=60, shortlist=3, min_cossim=0.8)
+    two = rank_views(q, views, spec)
+    short = np.flatnonzero(two >= 0)
+    assert len(short) == 3 and np.array_equal(two[short], full[short]) and int(np.argmax(two)) == 6
+    np.testing.assert_array_equal(rank_views(q, views, LocalViews(max_keypoints=40, coarse_keypoints=10, shortlist=7, min_cossim=0.8)),
+                                  full)
 
 
 @pytest.fixture(scope="module")
@@ -113,3 +122,12 @@ def test_localizer_verifies_local_hypotheses_first(rooms):
     off = IndoorLocalizer(db, scene, IndoorLocalizerConfig(local_top_k=0, refine=cfg.refine), renderer=r)
     assert "local" not in off.localize(img, cam, gravity=(3.0, 0.0)).times
     assert merge_hypotheses([1, 2], [3]) == [1, 2, 3]
+
+
+def test_presets_build_optional_nested_configs():
+    """An optional dataclass field (``local: LocalViews | None``) is built from its dict, and None stays None."""
+    from meshloc.evaluation.indoor import indoor_config_from_preset
+
+    c = indoor_config_from_preset(database={"local": {"yaws": 4}, "views": {"yaws": 8}})
+    assert c.database.local == LocalViews(yaws=4) and c.database.views.yaws == 8
+    assert indoor_config_from_preset(database={"local": None}).database.local is None

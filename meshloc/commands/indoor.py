@@ -78,6 +78,9 @@ def build(
                                 help="labels: label colours; colorize: texture from the tour's panoramas."),
     exclude: Optional[list[str]] = typer.Option(None, "--exclude", help="Panorama names not used for texturing."),
     keep_panoramas: bool = typer.Option(False, "--keep-panoramas", help="Also write the rendered panoramas."),
+    local_views: int = typer.Option(0, "--local-views", min=0,
+                                    help="Level 90-degree views per place whose XFeat descriptors are stored for "
+                                         "local-feature retrieval (0: none; the indoor preset uses 8)."),
     allow_outside_paths: bool = ALLOW_OUTSIDE_PATHS,
 ) -> None:
     """Render the indoor panorama database of a ZInD floor (grid inside the rooms) and write it."""
@@ -89,8 +92,11 @@ def build(
 
     f = main_floor(load_zind_tour(tour_dir, floors=[floor] if floor else None,
                                   allow_outside_paths=allow_outside_paths), floor)
+    from meshloc.indoor.local import LocalViews
+
     cfg = DatabaseConfig(spacing=spacing, margin=margin, ring=_ring_spec(width, None, bands, features),
-                         height=camera_height_from_poses([p.pose for p in f.panos]), keep_panoramas=keep_panoramas)
+                         height=camera_height_from_poses([p.pose for p in f.panos]), keep_panoramas=keep_panoramas,
+                         local=LocalViews(yaws=local_views) if local_views else None)
     scene = f.scene
     note = "label colours"
     if texture == "colorize":

@@ -40,12 +40,20 @@ class LocalViews:
     matcher: str = "xfeat"  # the feature family (its descriptors must be what the query gets)
     max_keypoints: int = 256  # per view, strongest first
     min_cossim: float = 0.82  # a mutual nearest neighbour counts above this cosine
+    # two stages (rank_views): every view's strongest coarse_keypoints against the query's strongest
+    # coarse_query, then the shortlist's views in full (on ZInD seed 1 as good as all views in full, at a
+    # quarter of the arithmetic)
+    coarse_keypoints: int = 64
+    coarse_query: int = 256
+    shortlist: int = 64
 
     def __post_init__(self) -> None:
         if self.yaws < 1 or self.width < 16 or self.height < 16 or not 1 <= self.fov_deg < 179 \
-                or self.max_keypoints < 1 or not -1 <= self.min_cossim < 1:
+                or self.max_keypoints < 1 or not -1 <= self.min_cossim < 1 \
+                or not 1 <= self.coarse_keypoints <= self.max_keypoints or self.coarse_query < 1 or self.shortlist < 1:
             raise ValueError(f"LocalViews: need yaws >= 1, width/height >= 16, fov in [1, 179), "
-                             f"max_keypoints >= 1, min_cossim in [-1, 1); got {self}")
+                             f"1 <= coarse_keypoints <= max_keypoints, coarse_query and shortlist >= 1, "
+                             f"min_cossim in [-1, 1); got {self}")
 
     @property
     def camera(self) -> Camera:
@@ -115,6 +123,23 @@ def mutual_counts(query: np.ndarray, bank, min_cossim: float, chunk: int = CHUNK
             val = torch.gather(best_q_val, 1, best_k)
             out.append(((back == ar) & (val > min_cossim)).sum(dim=1).numpy())
     return np.concatenate(out).astype(np.int64)
+
+
+def rank_views(query: np.ndarray, bank, spec: LocalViews) -> np.ndarray:
+    """(V,) mutual-NN counts of the shortlisted views (-1 for the others); ``query``: (N, D)
+    descriptors, strongest first. The coarse stage ranks every view by its strongest
+    ``coarse_keypoints`` against the query's strongest ``coarse_query``; the ``shortlist`` best
+    are counted again with all of their keypoints and the whole query."""
+    import torch
+
+    b = bank if isinstance(bank, torch.Tensor) else torch.as_tensor(np.asarray(bank, np.float32))
+    if spec.shortlist >= len(b):
+        return mutual_counts(query, b, spec.min_cossim)
+    coarse = mutual_counts(query[:spec.coarse_query], b[:, :spec.coarse_keypoints], spec.min_cossim)
+    cand = np.argsort(-coarse, kind="stable")[:spec.shortlist]
+    out = np.full(len(b), -1, np.int64)
+    out[cand] = mutual_counts(query, b[torch.from_numpy(cand)], spec.min_cossim)
+    return out
 
 
 def local_hypotheses(counts: np.ndarray, positions: np.ndarray, room_ids: Sequence[str], spec: LocalViews,

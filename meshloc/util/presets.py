@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import types
 import typing
 from typing import Any, Mapping
 
@@ -30,6 +31,16 @@ def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+def _dataclass_of(t: Any) -> type | None:
+    """The dataclass a field holds: ``X`` for ``X`` and for an optional ``X | None``, else None."""
+    if dataclasses.is_dataclass(t):
+        return t
+    if typing.get_origin(t) in (typing.Union, types.UnionType):
+        found = [a for a in typing.get_args(t) if dataclasses.is_dataclass(a)]
+        return found[0] if len(found) == 1 else None
+    return None
+
+
 def build(cls: type, d: Mapping[str, Any], where: str | None = None) -> Any:
     """``cls(**d)`` with nested dataclass fields built from their dicts; an unknown key is refused
     with a one-line error naming it and the known ones."""
@@ -42,7 +53,8 @@ def build(cls: type, d: Mapping[str, Any], where: str | None = None) -> Any:
     kw = {}
     for k, v in d.items():
         t = hints.get(k)
-        if isinstance(v, Mapping) and dataclasses.is_dataclass(t):
+        t = _dataclass_of(t)
+        if isinstance(v, Mapping) and t is not None:
             v = build(t, v, f"{where}.{k}")
         elif isinstance(v, list) and typing.get_origin(t) is tuple:
             v = tuple(v)
