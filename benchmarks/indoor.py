@@ -5,6 +5,7 @@
     python benchmarks/indoor.py --synthetic     # generated box rooms (no shared data needed)
     python benchmarks/indoor.py --correlation query-ncc --rerank none   # the fast retrieval path
     python benchmarks/indoor.py --views render  # re-render every hypothesis per query (no stored views)
+    python benchmarks/indoor.py --local none    # no local-feature retrieval (rings' hypotheses only)
 
 Rows: every stage's seconds per query and queries per second, plus "retrieve + re-rank"
 (describe + correlate + re-render + re-rank: what comes before refinement) and the total;
@@ -46,7 +47,7 @@ OUT = ROOT / "benchmarks" / "results" / "indoor.json"
 ZIND = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 # stage name in the report -> the localizer's time keys it sums
 STAGES = {"describe": ("describe",), "correlate": ("retrieve",), "re-render": ("rerender",), "re-rank": ("rerank",),
-          "refine": ("pose_refine",)}
+          "extract": ("extract",), "local retrieval": ("local",), "refine": ("pose_refine",)}
 BEFORE_REFINE = ("describe", "correlate", "re-render", "re-rank")
 
 
@@ -92,6 +93,8 @@ def main() -> None:
     ap.add_argument("--rerank", default="circular", choices=("circular", "none"))
     ap.add_argument("--views", default="stored", choices=("stored", "render"),
                     help="re-rank from view descriptors stored at build time, or render per query")
+    ap.add_argument("--local", default="stored", choices=("stored", "none"),
+                    help="local-feature retrieval from XFeat views stored at every place (meshloc.indoor.local)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
@@ -113,6 +116,10 @@ def main() -> None:
         rcam = render_camera(queries[0][1], RerankConfig().render_width)
         db_cfg = replace(db_cfg, views=PlaceViews(rcam.width, rcam.height, rcam.hfov_deg))
 
+    if args.local == "stored":
+        from meshloc.indoor.local import LocalViews
+
+        db_cfg = replace(db_cfg, local=LocalViews())
     renderer = renderers.create(db_cfg.backend, scene)
     t0 = time.perf_counter()
     db = build_database(scene, regions, db_cfg, renderer=renderer)
@@ -139,6 +146,10 @@ def main() -> None:
         rows.append({"stage": k, "s_per_query": round(mean, 4), "qps": round(1 / mean, 2) if mean > 0 else None})
     pre = sum(r["s_per_query"] for r in rows if r["stage"] in BEFORE_REFINE)
     rows.append({"stage": "retrieve + re-rank", "s_per_query": round(pre, 4), "qps": round(1 / pre, 2) if pre > 0 else None})
+    if args.local == "stored":
+        loc_s = pre + sum(r["s_per_query"] for r in rows if r["stage"] in ("extract", "local retrieval"))
+        rows.append({"stage": "retrieve + re-rank + local retrieval", "s_per_query": round(loc_s, 4),
+                     "qps": round(1 / loc_s, 2) if loc_s > 0 else None})
     rows.append({"stage": "total", "s_per_query": round(total, 4), "qps": round(1 / total, 3) if total > 0 else None})
     report = {
         **info, "machine": platform.platform(), "python": platform.python_version(),
@@ -151,6 +162,8 @@ def main() -> None:
                      "render_s": round(db.manifest["timings_s"]["render"], 2),
                      "views_s": round(db.manifest["timings_s"]["views"], 2),
                      "view_yaws": None if db_cfg.views is None else db_cfg.views.yaws,
+                     "local_views": None if db_cfg.local is None else len(db) * db_cfg.local.yaws,
+                     "local_s": round(sum(v for k, v in db.manifest["timings_s"].items() if k.startswith("local_")), 2),
                      "s_per_view": round(t_build / len(db), 4), "index_s": round(t_index, 3)},
         "stages": rows,
         "median_error": {s: {"t_m": round(float(np.median([e[0] for e in v])), 3),

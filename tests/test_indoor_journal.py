@@ -274,3 +274,20 @@ def test_sigterm_mid_eval_exits_130_and_resume_gives_the_same_files(tour, refere
     assert res.exit_code == 0, res.output
     assert _comparable(out) == _comparable(reference)
     assert not journal.exists()
+
+
+def test_indoor_build_stores_local_views_when_asked(tour, tmp_path):
+    from meshloc.cli import app
+    from meshloc.indoor.database import PanoDatabase
+
+    res = runner.invoke(app, ["indoor", "build", str(tour), "--out", str(tmp_path / "db"), "--spacing", "1.0",
+                              "--width", "128", "--bands", "8", "--local-views", "2"])
+    assert res.exit_code == 0, res.output
+    db = PanoDatabase.load(tmp_path / "db")
+    assert db.config.local is not None and db.config.local.yaws == 2
+    assert db.local_descriptors.shape == (2 * len(db), db.config.local.max_keypoints, 64)
+    assert np.abs(db.local_descriptors.astype(np.float32)).sum(axis=(1, 2)).max() > 0  # features were stored
+    res = runner.invoke(app, ["indoor", "build", str(tour), "--out", str(tmp_path / "plain"), "--spacing", "1.0",
+                              "--width", "128", "--bands", "8"])
+    assert res.exit_code == 0, res.output
+    assert PanoDatabase.load(tmp_path / "plain").local_descriptors is None

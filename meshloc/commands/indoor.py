@@ -132,6 +132,9 @@ def eval_cmd(
     width: Optional[int] = typer.Option(None, "--width", help="Database panorama width (pixels). [preset: 256]"),
     top_k: Optional[int] = typer.Option(None, "--top-k", min=1,
                                         help="Hypotheses kept from retrieval and re-ranked. [preset: 16]"),
+    local_views: Optional[int] = typer.Option(None, "--local-views", min=0,
+                                              help="Level views per place whose XFeat features are stored for "
+                                                   "local-feature retrieval (0: rings only). [preset: 8]"),
     refine: Optional[str] = typer.Option(None, "--refine", help="none, search (render-and-compare), pnp, pnp+search, "
                                                                 "verify (PnP at distinct places + the uniqueness "
                                                                 "gate). [preset: verify]"),
@@ -157,10 +160,12 @@ def eval_cmd(
     top = {"folds": folds, "crops": crops, "fov_deg": fov, "seed": seed, "queries": queries, "gravity": gravity,
            "texture": texture, "max_queries_per_fold": max_queries}
     overrides = {k: v for k, v in top.items() if v is not None}
-    if spacing is not None or width is not None:
+    if spacing is not None or width is not None or local_views is not None:
         overrides["database"] = {k: v for k, v in (("spacing", spacing),) if v is not None}
         if width is not None:
             overrides["database"]["ring"] = {"width": width, "columns": width // 2}
+        if local_views is not None:
+            overrides["database"]["local"] = {"yaws": local_views} if local_views else None
     loc = {k: v for k, v in (("top_k", top_k),) if v is not None}
     if refine is not None:
         loc["refine"] = {"mode": refine}

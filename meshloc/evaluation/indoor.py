@@ -51,6 +51,7 @@ from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import DatabaseConfig, build_database, camera_height_from_poses
 from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig, IndoorResult
 from meshloc.indoor.refine import IndoorRefineConfig
+from meshloc.indoor.local import LocalViews
 from meshloc.indoor.verify import VerifyConfig
 from meshloc.util.presets import build, merge, to_dict
 
@@ -73,7 +74,9 @@ class IndoorEvalConfig:
     texture: str = "colorize"
     texel_size_m: float = 0.04
     source_width: int = 1024  # panoramas are downsampled to this width for texturing
-    database: DatabaseConfig = field(default_factory=DatabaseConfig)
+    # local views (meshloc.indoor.local): on the development seed (1, 2 crops) 31 of 64 crops within
+    # 50 cm against 23 with the rings alone, no wrong fix either way (README)
+    database: DatabaseConfig = field(default_factory=lambda: DatabaseConfig(local=LocalViews()))
     # refinement = PnP verified at up to 5 distinct places, gated (thresholds: meshloc.indoor.verify.GateConfig)
     localize: IndoorLocalizerConfig = field(default_factory=lambda: IndoorLocalizerConfig(
         refine=IndoorRefineConfig(mode="verify", verify=VerifyConfig(places=5))))
@@ -397,7 +400,10 @@ class CropProtocol:
         self.images, self.config = images, config
         self.by_name = {p.name: p for p in floor.panos}
         height = config.database.height or camera_height_from_poses([p.pose for p in floor.panos])
-        self.db_cfg = replace(config.database, height=height)
+        # local views serve only the verification's hypotheses: not built when nothing reads them
+        loc = config.localize
+        uses_local = loc.refine.mode == "verify" and loc.local_top_k > 0
+        self.db_cfg = replace(config.database, height=height, local=config.database.local if uses_local else None)
         self.rooms = floor.rooms
         self.rng = np.random.default_rng(config.seed)  # crops are drawn fold after fold from one generator
 

@@ -41,9 +41,10 @@ class LocalViews:
     max_keypoints: int = 256  # per view, strongest first
     min_cossim: float = 0.82  # a mutual nearest neighbour counts above this cosine
     # two stages (rank_views): every view's strongest coarse_keypoints against the query's strongest
-    # coarse_query, then the shortlist's views in full (on ZInD seed 1 as good as all views in full, at a
-    # quarter of the arithmetic)
-    coarse_keypoints: int = 64
+    # coarse_query, then the shortlist's views in full with the query's 512 strongest (on ZInD seed 1,
+    # 2 crops, a sweep: the true place among the first 5 distinct ones for 0.83 of the textured crops
+    # against 0.79 with every view in full against the query's 1024, at a twentieth of the arithmetic)
+    coarse_keypoints: int = 32
     coarse_query: int = 256
     shortlist: int = 64
 

@@ -42,7 +42,7 @@ class IndoorLocalizerConfig:
     peaks_per_pano: int = 2  # yaw peaks per panorama (symmetric rooms have two good yaws)
     peak_sep_deg: float = 30.0
     local_top_k: int = 16  # hypotheses from the local-feature retrieval (when the database has local views)
-    local_query_keypoints: int = 1024  # the query's strongest keypoints it matches
+    local_query_keypoints: int = 512  # the query's strongest keypoints it matches
     rerank: RerankConfig = field(default_factory=RerankConfig)
     refine: IndoorRefineConfig = field(default_factory=IndoorRefineConfig)
 

@@ -34,7 +34,9 @@ from meshloc.indoor.rerank import Hypothesis, render_camera
 class GateConfig:
     """When a PnP answer counts as unique (chosen on other data, see the README)."""
 
-    min_inliers: int = 40
+    # 50: on the development set (benchmarks/indoor_dev.py) a wrong place's PnP reached 39 inliers (rings),
+    # 41 (rings, upright PnP) and 28 (local views); 40 left no margin
+    min_inliers: int = 50
     max_second_ratio: float = 0.5
     distinct_m: float = 1.0
 

@@ -1,0 +1,92 @@
+"""The indoor development set: the crop protocol on seed 1 with 2 crops per panorama (64 crops),
+which none of the README's reported seeds uses, with every PnP place try dumped (tries.json).
+Gate thresholds and the retrieval variants were chosen here.
+
+    .venv/bin/python benchmarks/indoor_dev.py local          # the preset (local views + rings)
+    .venv/bin/python benchmarks/indoor_dev.py rings          # rings only
+    .venv/bin/python benchmarks/indoor_dev.py rings_upright  # rings only, upright PnP
+
+Writes benchmarks/results/indoor_dev/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
+load average at start and end) and prints, from the tries, the most inliers any wrong place got
+and what other inlier thresholds of the gate would have given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from meshloc.evaluation import indoor as ev
+from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
+
+ROOT = Path(__file__).resolve().parents[1]
+TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
+VARIANTS = {
+    "local": {},
+    "rings": {"database": {"local": None}},
+    "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
+}
+
+
+def summary(out: Path) -> None:
+    tries = json.loads((out / "tries.json").read_text())["tries"]
+    rows = list(csv.DictReader(open(out / "per_query.csv")))
+    ok = [r for r in rows if r["refine_status"] == "ok"]
+    tex = [r for r in rows if r["textured"] == "1"]
+    good = sum(float(r["refine_t_m"]) < 0.5 for r in ok)
+    print(f"{out.name}: {good} of {len(rows)} within 50 cm, {sum(float(r['refine_t_m']) > 1 for r in ok)} wrong; "
+          f"textured {sum(r in ok and float(r['refine_t_m']) < 0.5 for r in tex)} of {len(tex)}")
+    wrong = sorted(t["inliers"] for t in tries if t["err_m"] is not None and t["err_m"] > 1.0)
+    print(f"  most inliers at a wrong place (> 1 m): {wrong[-5:]}")
+    by: dict[str, list[dict]] = {}
+    for t in tries:
+        if t["err_m"] is not None:
+            by.setdefault(t["name"], []).append(t)
+    for floor in (30, 40, 50, 60):  # the gate's minimum, re-applied to the tries (the ratio test needs centres)
+        good = bad = 0
+        for ts in by.values():
+            best = max(ts, key=lambda t: t["inliers"])
+            far = [t["inliers"] for t in ts if t is not best and t.get("center") and best.get("center")
+                   and np.linalg.norm(np.subtract(t["center"], best["center"])[:2]) > 1.0]
+            if best["inliers"] < floor or max(far, default=0) > 0.5 * best["inliers"]:
+                continue
+            good += best["err_m"] < 0.5
+            bad += best["err_m"] > 1.0
+        print(f"  gate at {floor} inliers: {good} within 50 cm, {bad} wrong")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("variant", choices=sorted(VARIANTS))
+    args = ap.parse_args()
+    out = ROOT / "benchmarks" / "results" / "indoor_dev" / args.variant
+    tries: list[dict] = []
+
+    def localize(self, spec):  # CropFold.localize, keeping every place try with its error
+        p, cfg = self.protocol.by_name[spec.pano], self.protocol.config
+        c = ev.cut_crop(self.protocol.images[spec.pano], p, spec, cfg)
+        res = self.loc.localize(c.image, c.camera, gravity=(c.pitch_deg, c.roll_deg), name=c.name)
+        textured = c.room_id in self.fold.textured_rooms
+        for t in res.refined.tries or []:
+            tries.append({"name": c.name, "textured": textured,
+                          "hyp_err_m": float(np.linalg.norm(t.hypothesis.position[:2] - c.pose.center[:2])),
+                          "err_m": None if t.pose is None else float(np.linalg.norm(t.pose.center - c.pose.center)),
+                          "center": None if t.pose is None else t.pose.center.tolist(),
+                          "inliers": t.n_inliers, "reason": t.reason})
+        return ev.QueryRecord.from_result(c, self.fold.index, textured, res)
+
+    ev.CropFold.localize = localize
+    cfg = indoor_config_from_preset(seed=1, crops=2, **VARIANTS[args.variant])
+    load0 = os.getloadavg()[0]
+    run_indoor_eval(TOUR, out, cfg, log=lambda s: None)
+    (out / "tries.json").write_text(json.dumps({"load": [load0, os.getloadavg()[0]], "tries": tries}) + "\n")
+    summary(out)
+
+
+if __name__ == "__main__":
+    main()

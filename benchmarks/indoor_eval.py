@@ -1,0 +1,58 @@
+"""The README's indoor crop figures: `meshloc indoor eval` on the ZInD sample tour for each seed,
+one after another, with the load average at start and end written next to each report.
+
+    .venv/bin/python benchmarks/indoor_eval.py            # seeds 0, 2, 3 -> benchmarks/results/indoor_eval*/
+    .venv/bin/python benchmarks/indoor_eval.py --seeds 0  # one seed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def out_dir(seed: int) -> Path:
+    return RESULTS / ("indoor_eval" if seed == 0 else f"indoor_eval_seed{seed}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 2, 3])
+    args = ap.parse_args()
+    if not TOUR.is_dir():
+        sys.exit(f"{TOUR}: the ZInD sample tour is not here (../shared/data)")
+    rows = []
+    for seed in args.seeds:
+        out = out_dir(seed)
+        load0, t0 = os.getloadavg()[0], time.perf_counter()
+        cmd = [str(Path(sys.executable).with_name("meshloc")), "indoor", "eval", "--zind", str(TOUR), "--folds", "4", "--crops", "4",
+               "--fov", "90", "--seed", str(seed), "--out", str(out)]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
+        run = {"command": " ".join(["meshloc", *cmd[1:]]), "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
+               "load_start": round(load0, 2), "load_end": round(os.getloadavg()[0], 2)}
+        (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
+        refine = json.loads((out / "report.json").read_text())["stages"]["refine"]
+        rows.append((seed, refine, run))
+    print("| seed | subset | n | 10 cm, 5° | 50 cm, 10° | 1 m | ok | wrong | wall s (load) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
+    for seed, refine, run in rows:
+        for subset in ("all", "textured", "untextured"):
+            b = refine[subset]
+            if b is None:
+                continue
+            print(f"| {seed} | {subset} | {b['n_queries']} | {b['recall'][0]:.3f} | {b['recall'][4]:.3f} | "
+                  f"{b['recall'][8]:.3f} | {b['n_ok']} | {b['wrong_fixes']} | {run['wall_s']} "
+                  f"({run['load_start']} -> {run['load_end']}) |")
+
+
+if __name__ == "__main__":
+    main()
