@@ -271,10 +271,11 @@ def test_funnel_helpers():
 
 def test_config_validation_and_cli_lists():
     from meshloc.commands.localize import SOLVER_NAMES, STRATEGY_NAMES
-    from meshloc.geometry.pnp import SOLVERS
+    from meshloc.geometry.pnp import GRAVITY_SOLVERS, SOLVERS
 
     assert tuple(STRATEGY_NAMES) == STRATEGIES
-    assert set(SOLVER_NAMES) == set(SOLVERS)
+    # the outdoor CLI offers every solver that runs without a measured gravity
+    assert set(SOLVER_NAMES) == set(SOLVERS) - GRAVITY_SOLVERS
     for bad in (dict(strategy="nope"), dict(top_k=0), dict(snn_radii=(10, 5)), dict(refine={"min_inliers": 3}),
                 dict(refine={"iterations": 0}), dict(refine={"solver": "x"}), dict(threads=0), dict(nope=1),
                 dict(refine={"nope": 1}), dict(lfr_confirm=0), dict(snnr_keep=0)):

@@ -106,17 +106,18 @@ def test_pixel_centre_convention_matters(solver):
 @pytest.mark.parametrize("solver", list(SOLVERS))
 def test_too_few_points_and_nan_rows(solver):
     pose, uv, X, _ = make_scene(PINHOLE, n=40, seed=2)
-    res = solve_pnp(uv[:3], X[:3], PINHOLE, solver=solver)
+    g = pose.R @ np.array([0.0, 0.0, -1.0])  # what "upright" needs; the other solvers ignore it
+    res = solve_pnp(uv[:3], X[:3], PINHOLE, solver=solver, gravity=g)
     assert res.pose is None and res.reason.startswith("too few points") and not res.inliers.any()
     assert len(res.inliers) == 3 and np.isnan(res.reproj_median_px)
     # NaN rows (unlifted keypoints) are ignored and never inliers
     X2 = X.copy()
     X2[::2] = np.nan
-    res = solve_pnp(uv, X2, PINHOLE, solver=solver)
+    res = solve_pnp(uv, X2, PINHOLE, solver=solver, gravity=g)
     assert res.pose is not None and res.pose.error(pose)[0] < 1e-3
     assert np.array_equal(res.inliers, np.isfinite(X2[:, 0]))
     X2[3:] = np.nan
-    assert solve_pnp(uv, X2, PINHOLE, solver=solver).reason.startswith("too few points")
+    assert solve_pnp(uv, X2, PINHOLE, solver=solver, gravity=g).reason.startswith("too few points")
 
 
 def test_rejects_bad_input():
