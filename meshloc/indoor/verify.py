@@ -52,7 +52,8 @@ class VerifyConfig:
     render_width: int = 320
     matcher: str = "xfeat-lighterglue"
     pnp_min_inliers: int = 12  # a round below this is not solved at all (the gate decides above it)
-    # PnP solver with a known gravity ("upright": yaw + position only); without one, "opencv"
+    # "upright" solves yaw + position with the query's gravity (and falls back to "opencv" without one);
+    # it did not gain on the development set (README)
     solver: str = "opencv"
     stop_inliers: int = 150  # a place this strong ends the search early (no other place gets near)
     gate: GateConfig = field(default_factory=GateConfig)
