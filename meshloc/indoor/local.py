@@ -42,8 +42,9 @@ class LocalViews:
     min_cossim: float = 0.82  # a mutual nearest neighbour counts above this cosine
     # two stages (rank_views): every view's strongest coarse_keypoints against the query's strongest
     # coarse_query, then the shortlist's views in full with the query's 512 strongest (on ZInD seed 1,
-    # 2 crops, a sweep: the true place among the first 5 distinct ones for 0.83 of the textured crops
-    # against 0.79 with every view in full against the query's 1024, at a twentieth of the arithmetic)
+    # 2 crops, a sweep: the true place among the first 5 distinct ones for 0.81-0.83 of the textured
+    # crops whether the coarse stage keeps 32 or 64 keypoints and the fine one 512 or 1024; every view
+    # in full took 3.5 s a query, this 0.2 s)
     coarse_keypoints: int = 32
     coarse_query: int = 256
     shortlist: int = 64
