@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 VARIANTS = {
     "local": {},
+    "local_interleave": {"localize": {"merge": "interleave"}},
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
 }

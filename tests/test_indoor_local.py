@@ -121,7 +121,11 @@ def test_localizer_verifies_local_hypotheses_first(rooms):
     # without local hypotheses the same single try goes to the re-rank's first place
     off = IndoorLocalizer(db, scene, IndoorLocalizerConfig(local_top_k=0, refine=cfg.refine), renderer=r)
     assert "local" not in off.localize(img, cam, gravity=(3.0, 0.0)).times
-    assert merge_hypotheses([1, 2], [3]) == [1, 2, 3]
+    assert merge_hypotheses([1, 2], [3], "local-first") == [1, 2, 3]
+    assert merge_hypotheses([1, 2, 5], [3], "interleave") == [1, 3, 2, 5]
+    assert merge_hypotheses([1], [3, 4, 6]) == [1, 3, 4, 6]
+    with pytest.raises(ValueError, match="merge"):
+        merge_hypotheses([1], [2], "zip")
 
 
 def test_presets_build_optional_nested_configs():

@@ -11,7 +11,7 @@ Why: the rings' colour and edge statistics put a hypothesis within 50 cm / 10 de
 top 16 for about half of the ZInD crops; the mesh is textured from real photos of the
 room, so local features match across the real-to-rendered gap where the pooled statistics
 do not (README: the variants table). The views' hypotheses (place, view yaw) go to the
-PnP verification first, the rings' after them (:func:`merge_hypotheses`).
+PnP verification together with the rings' (:func:`merge_hypotheses`).
 """
 
 from __future__ import annotations
@@ -152,6 +152,19 @@ def local_hypotheses(counts: np.ndarray, positions: np.ndarray, room_ids: Sequen
                        float(counts[v]), room_ids[v // spec.yaws]) for v in order]
 
 
-def merge_hypotheses(first: Sequence[Hypothesis], then: Sequence[Hypothesis]) -> list[Hypothesis]:
-    """``first`` and after it ``then`` (the verification takes distinct places in this order)."""
-    return [*first, *then]
+MERGES = ("interleave", "local-first")
+
+
+def merge_hypotheses(local: Sequence[Hypothesis], rings: Sequence[Hypothesis],
+                     how: str = "interleave") -> list[Hypothesis]:
+    """The order the verification tries places in: ``"interleave"`` alternates the two lists (local
+    first), so that neither source's best places are pushed out of the few tried when the other
+    misses; ``"local-first"`` puts every local hypothesis before the rings'."""
+    if how == "local-first":
+        return [*local, *rings]
+    if how != "interleave":
+        raise ValueError(f"unknown merge {how!r}; expected one of {', '.join(MERGES)}")
+    out: list[Hypothesis] = []
+    for k in range(max(len(local), len(rings))):
+        out += [h[k] for h in (local, rings) if k < len(h)]
+    return out

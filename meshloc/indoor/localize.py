@@ -26,7 +26,7 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
-from meshloc.indoor.local import descriptors_array, local_hypotheses, merge_hypotheses, rank_views
+from meshloc.indoor.local import MERGES, descriptors_array, local_hypotheses, merge_hypotheses, rank_views
 from meshloc.indoor.verify import verify, verify_image
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, render_camera, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
@@ -43,10 +43,13 @@ class IndoorLocalizerConfig:
     peak_sep_deg: float = 30.0
     local_top_k: int = 16  # hypotheses from the local-feature retrieval (when the database has local views)
     local_query_keypoints: int = 512  # the query's strongest keypoints it matches
+    merge: str = "local-first"  # how local and ring hypotheses are ordered for the verification (local.MERGES)
     rerank: RerankConfig = field(default_factory=RerankConfig)
     refine: IndoorRefineConfig = field(default_factory=IndoorRefineConfig)
 
     def __post_init__(self) -> None:
+        if self.merge not in MERGES:
+            raise ValueError(f"IndoorLocalizerConfig: merge must be one of {', '.join(MERGES)}, got {self.merge!r}")
         if self.local_top_k < 0 or self.local_query_keypoints < 1:
             raise ValueError(f"IndoorLocalizerConfig: local_top_k must be >= 0 and local_query_keypoints >= 1, got "
                              f"{self.local_top_k}, {self.local_query_keypoints}")
@@ -204,7 +207,7 @@ class IndoorLocalizer:
             local = self.local_retrieve(img_v, feats)
             if local is not None:
                 times["local"] = time.perf_counter() - t0 - times["extract"]
-                order = merge_hypotheses(local, rr.hypotheses)
+                order = merge_hypotheses(local, rr.hypotheses, self.config.merge)
             v = verify(image, camera, order, self.renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
                        gravity_known=gravity is not None, query_features=feats)
             ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
