@@ -29,6 +29,7 @@ TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 VARIANTS = {
     "local": {},
     "local_interleave": {"localize": {"merge": "interleave"}},
+    "local_interleave_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8}}}},
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
 }
