@@ -4,6 +4,8 @@ generated rooms."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
@@ -135,3 +137,23 @@ def test_presets_build_optional_nested_configs():
     c = indoor_config_from_preset(database={"local": {"yaws": 4}, "views": {"yaws": 8}})
     assert c.database.local == LocalViews(yaws=4) and c.database.views.yaws == 8
     assert indoor_config_from_preset(database={"local": None}).database.local is None
+
+
+@dataclass(frozen=True)
+class _Inner:
+    sizes: tuple[int, ...] = (1,)
+
+
+@dataclass(frozen=True)
+class _Outer:
+    pair: tuple[float, float] = (0.0, 0.0)
+    inner: _Inner | None = None
+
+
+def test_presets_build_turns_lists_into_tuples():
+    """A JSON list for a tuple field comes back a tuple (presets round-trip through JSON)."""
+    from meshloc.util.presets import build
+
+    out = build(_Outer, {"pair": [1.0, 2.0], "inner": {"sizes": [3, 4]}})
+    assert out.pair == (1.0, 2.0) and isinstance(out.pair, tuple)
+    assert out.inner == _Inner((3, 4)) and isinstance(out.inner.sizes, tuple)

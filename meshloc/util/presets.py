@@ -53,9 +53,9 @@ def build(cls: type, d: Mapping[str, Any], where: str | None = None) -> Any:
     kw = {}
     for k, v in d.items():
         t = hints.get(k)
-        t = _dataclass_of(t)
-        if isinstance(v, Mapping) and t is not None:
-            v = build(t, v, f"{where}.{k}")
+        nested = _dataclass_of(t)
+        if isinstance(v, Mapping) and nested is not None:
+            v = build(nested, v, f"{where}.{k}")
         elif isinstance(v, list) and typing.get_origin(t) is tuple:
             v = tuple(v)
         kw[k] = v
