@@ -72,7 +72,7 @@ def one_query(plan, qr, map_renderer, matcher, rng) -> dict:
     res = map_renderer.render(plan.camera, view_pose)
     fq, fv = matcher.extract(img), matcher.extract(res.rgb)
     lifted = lift_keypoints(fv.keypoints, res.depth, plan.camera, view_pose)
-    desc = fv.descriptors.cpu().numpy() if hasattr(fv.descriptors, "cpu") else np.asarray(fv.descriptors)
+    desc = fv.descriptors_numpy()
     out, ref_pairs = {}, None
     for form in FORMS:
         d = stored_form(desc.astype(np.float32), form)

@@ -14,7 +14,7 @@ from meshloc.errors import InputError
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database
-from meshloc.indoor.local import LocalViews, descriptors_array, local_hypotheses, merge_hypotheses, mutual_counts, \
+from meshloc.indoor.local import LocalViews, local_hypotheses, merge_hypotheses, mutual_counts, \
     rank_views
 from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig
 from meshloc.indoor.refine import IndoorRefineConfig
@@ -79,7 +79,7 @@ def test_stored_local_views_are_the_renders_and_round_trip(tmp_path, rooms):
     assert db.local_descriptors.dtype == np.float16
     p, k = len(db) // 2, 3
     rgb = r.render(LOCAL.camera, Pose.from_yaw_pitch(db.positions[p], k * 90.0)).rgb
-    d = descriptors_array(LOCAL.extractor().extract(rgb).descriptors)[:LOCAL.max_keypoints]
+    d = LOCAL.extractor().extract(rgb).descriptors_numpy()[:LOCAL.max_keypoints]
     np.testing.assert_allclose(db.local_descriptors[p * LOCAL.yaws + k, :len(d)], d, atol=1e-3)
     db.save(tmp_path / "db")
     back = PanoDatabase.load(tmp_path / "db")
@@ -99,7 +99,7 @@ def test_local_retrieval_finds_the_room_and_the_view(rooms):
         centre = np.array([x0 + rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.0), 1.5])
         yaw = float(rng.uniform(0, 360))
         f = ext.extract(r.render(cam, Pose.from_yaw_pitch(centre, yaw, 4.0)).rgb)
-        counts = mutual_counts(descriptors_array(f.descriptors), db.local_bank, LOCAL.min_cossim)
+        counts = mutual_counts(f.descriptors_numpy(), db.local_bank, LOCAL.min_cossim)
         best = local_hypotheses(counts, db.positions, db.room_ids, LOCAL, 3)[0]
         assert np.linalg.norm(best.position[:2] - centre[:2]) < 1.0
         assert abs((best.yaw_deg - yaw + 180) % 360 - 180) <= 45.0 + 1e-9

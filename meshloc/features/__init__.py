@@ -74,6 +74,11 @@ class Features:
     def __len__(self) -> int:
         return len(self.keypoints)
 
+    def descriptors_numpy(self) -> np.ndarray:
+        """The descriptors as a numpy array (a torch tensor is copied off its device), dtype kept."""
+        d = self.descriptors
+        return d.detach().cpu().numpy() if hasattr(d, "detach") else np.asarray(d)
+
     def select(self, index: np.ndarray) -> "Features":
         """Keypoints ``index`` (bool mask or integer indices), with their descriptors and extras."""
         index = np.asarray(index)

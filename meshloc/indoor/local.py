@@ -70,13 +70,6 @@ class LocalViews:
         return features.create(self.matcher, max_size=max(self.width, self.height), max_keypoints=self.max_keypoints)
 
 
-def descriptors_array(desc) -> np.ndarray:
-    """A Features' descriptors (numpy or torch) as float32 numpy."""
-    if hasattr(desc, "detach"):
-        desc = desc.detach().cpu().numpy()
-    return np.asarray(desc, dtype=np.float32)
-
-
 def build_local_views(renderer, positions: np.ndarray, spec: LocalViews, extractor=None,
                       progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, dict[str, float]]:
     """(P * yaws, max_keypoints, D) float16 descriptors (zero rows where a view has fewer
@@ -91,7 +84,7 @@ def build_local_views(renderer, positions: np.ndarray, spec: LocalViews, extract
             t0 = time.perf_counter()
             rgb = renderer.render(cam, Pose.from_yaw_pitch(pos, float(spec.yaw_deg(k)))).rgb
             t1 = time.perf_counter()
-            d = descriptors_array(extractor.extract(rgb).descriptors)[:spec.max_keypoints]
+            d = extractor.extract(rgb).descriptors_numpy()[:spec.max_keypoints]
             t_extract += time.perf_counter() - t1
             t_render += t1 - t0
             if out is None:

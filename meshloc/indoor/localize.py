@@ -26,7 +26,7 @@ import numpy as np
 from meshloc.geometry.camera import Camera
 from meshloc.indoor.database import PanoDatabase
 from meshloc.indoor.refine import IndoorRefineConfig, RefineOutcome, refine
-from meshloc.indoor.local import MERGES, descriptors_array, local_hypotheses, merge_hypotheses, rank_views
+from meshloc.indoor.local import MERGES, local_hypotheses, merge_hypotheses, rank_views
 from meshloc.indoor.verify import verify, verify_image
 from meshloc.indoor.rerank import Hypothesis, RerankConfig, Reranked, hypotheses_from_peaks, render_camera, rerank
 from meshloc.indoor.rings import find_peaks, query_ring
@@ -170,7 +170,7 @@ class IndoorLocalizer:
                 self._local_extractor = spec.extractor()
             feats = self._local_extractor.extract(image)
         keep = np.argsort(-np.asarray(feats.scores), kind="stable")[:self.config.local_query_keypoints]
-        counts = rank_views(descriptors_array(feats.descriptors)[keep], self.db.local_bank, spec)
+        counts = rank_views(feats.descriptors_numpy()[keep].astype(np.float32), self.db.local_bank, spec)
         return local_hypotheses(counts, self.db.positions, self.db.room_ids, spec, self.config.local_top_k)
 
     def retrieve(self, image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_deg: float = 0.0,

@@ -230,7 +230,7 @@ def chunk_features(feats: list, renders: list, camera, poses: list, max_rel_jump
     t0 = time.perf_counter()
     per_view = []
     for f, r, pose in zip(feats, renders, poses):
-        desc = f.descriptors.cpu().numpy() if hasattr(f.descriptors, "cpu") else np.asarray(f.descriptors)
+        desc = f.descriptors_numpy()
         labels = None if r.label is None else keypoint_labels(f.keypoints, r.label)
         per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, r.depth, camera, pose, max_rel_jump), labels))
     return ChunkFeatures.of(per_view, extract_s, time.perf_counter() - t0)
@@ -484,7 +484,7 @@ def _add_features(map_folder, family: str, max_keypoints: int, chunk_size: int, 
             per_view = []
             for f, p in zip(feats, poses):
                 depth, label = view_depth_labels(caster, rays, p, camera.is_panorama, face_labels)
-                desc = f.descriptors.cpu().numpy() if hasattr(f.descriptors, "cpu") else np.asarray(f.descriptors)
+                desc = f.descriptors_numpy()
                 labels = None if label is None else keypoint_labels(f.keypoints, label)
                 per_view.append((f.keypoints, desc, lifted_depth(f.keypoints, depth, camera, p, 0.05), labels))
             chunks.append(ChunkFeatures.of(per_view, t2 - t1, time.perf_counter() - t2))
