@@ -199,16 +199,18 @@ class IndoorLocalizer:
         init = rr.best.pose(pitch, roll)
         if self.config.refine.mode == "verify":
             vcfg = self.config.refine.verify
-            img_v, _ = verify_image(image, camera, vcfg)
+            # the image at the verification's width, once: its features serve LFr and the PnP
+            img_v, cam_v = verify_image(image, camera, vcfg)
             t0 = time.perf_counter()
             feats = self.matcher.extract(img_v)
-            times["extract"] = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            times["extract"] = t1 - t0
             order = rr.hypotheses
             local = self.local_retrieve(img_v, feats)
             if local is not None:
-                times["local"] = time.perf_counter() - t0 - times["extract"]
+                times["local"] = time.perf_counter() - t1
                 order = merge_hypotheses(local, rr.hypotheses, self.config.merge)
-            v = verify(image, camera, order, self.renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
+            v = verify(img_v, cam_v, order, self.renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
                        gravity_known=gravity is not None, query_features=feats)
             ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
                                  v.tries)
