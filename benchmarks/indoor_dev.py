@@ -86,7 +86,8 @@ def main() -> None:
     cfg = indoor_config_from_preset(seed=1, crops=2, **VARIANTS[args.variant])
     load0 = os.getloadavg()[0]
     run_indoor_eval(TOUR, out, cfg, log=lambda s: None)
-    (out / "tries.json").write_text(json.dumps({"load": [load0, os.getloadavg()[0]], "tries": tries}) + "\n")
+    doc = {"load_avg_start": load0, "load_avg_end": os.getloadavg()[0], "tries": tries}
+    (out / "tries.json").write_text(json.dumps(doc) + "\n")
     summary(out)
 
 

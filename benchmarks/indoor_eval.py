@@ -38,7 +38,7 @@ def main() -> None:
                "--fov", "90", "--seed", str(seed), "--out", str(out)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
         run = {"command": " ".join(["meshloc", *cmd[1:]]), "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
-               "load_start": round(load0, 2), "load_end": round(os.getloadavg()[0], 2)}
+               "load_avg_start": round(load0, 2), "load_avg_end": round(os.getloadavg()[0], 2)}
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
         refine = json.loads((out / "report.json").read_text())["stages"]["refine"]
         rows.append((seed, refine, run))
@@ -51,7 +51,7 @@ def main() -> None:
                 continue
             print(f"| {seed} | {subset} | {b['n_queries']} | {b['recall'][0]:.3f} | {b['recall'][4]:.3f} | "
                   f"{b['recall'][8]:.3f} | {b['n_ok']} | {b['wrong_fixes']} | {run['wall_s']} "
-                  f"({run['load_start']} -> {run['load_end']}) |")
+                  f"({run['load_avg_start']} -> {run['load_avg_end']}) |")
 
 
 if __name__ == "__main__":
