@@ -343,27 +343,28 @@ class PanoDatabase:
                 raise InputError(root / DENSE_PCA, "missing: the ring spec uses XFeat channels")
             with np.load(root / DENSE_PCA) as z:
                 pca = DensePCA.from_arrays(z)
-        vd = None
+        vd = ld = None
         if config.views is not None:
-            if not (root / VIEW_DESCRIPTORS).is_file():
-                raise InputError(root / VIEW_DESCRIPTORS, "missing: the database config has place views")
-            vd = np.load(root / VIEW_DESCRIPTORS)
-            if vd.ndim != 3 or vd.shape[:2] != (len(views), config.views.yaws):
-                raise InputError(root / VIEW_DESCRIPTORS, f"shape {vd.shape} disagrees with {len(views)} views x "
-                                                          f"{config.views.yaws} yaws")
-        ld = None
+            vd = _stored_array(root / VIEW_DESCRIPTORS, "place views", (len(views), config.views.yaws),
+                               f"{len(views)} views x {config.views.yaws} yaws")
         if config.local is not None:
-            if not (root / LOCAL_DESCRIPTORS).is_file():
-                raise InputError(root / LOCAL_DESCRIPTORS, "missing: the database config has local views")
-            ld = np.load(root / LOCAL_DESCRIPTORS)
-            if ld.ndim != 3 or ld.shape[:2] != (len(views) * config.local.yaws, config.local.max_keypoints):
-                raise InputError(root / LOCAL_DESCRIPTORS, f"shape {ld.shape} disagrees with {len(views)} views x "
-                                                           f"{config.local.yaws} yaws x {config.local.max_keypoints} "
-                                                           "keypoints")
+            ld = _stored_array(root / LOCAL_DESCRIPTORS, "local views",
+                               (len(views) * config.local.yaws, config.local.max_keypoints),
+                               f"{len(views)} views x {config.local.yaws} yaws x {config.local.max_keypoints} keypoints")
         extra = {k: v for k, v in man.items() if k not in ("format", "format_version", "status", "n_views",
                                                              "ring_shape", "config")}
         return cls(config, pos, [str(r) for r in views["room_id"]], rings, extra, pca=pca, view_descriptors=vd,
                    local_descriptors=ld)
+
+
+def _stored_array(path: Path, what: str, leading: tuple[int, int], expected: str) -> np.ndarray:
+    """A (a, b, dim) array the database config says is there, or a one-line error naming the file."""
+    if not path.is_file():
+        raise InputError(path, f"missing: the database config has {what}")
+    a = np.load(path)
+    if a.ndim != 3 or a.shape[:2] != leading:
+        raise InputError(path, f"shape {a.shape} disagrees with {expected}")
+    return a
 
 
 def camera_height_from_poses(poses: Sequence[Pose]) -> float:
