@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 import renderers
-from meshloc.errors import InputError
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
-from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database
+from meshloc.indoor.database import DatabaseConfig, build_database
 from meshloc.indoor.local import LocalViews, local_hypotheses, merge_hypotheses, mutual_counts, \
     rank_views
 from meshloc.indoor.localize import IndoorLocalizer, IndoorLocalizerConfig
@@ -21,6 +20,7 @@ from meshloc.indoor.refine import IndoorRefineConfig
 from meshloc.indoor.rings import RingSpec
 from meshloc.indoor.verify import VerifyConfig
 from meshloc.synth.rooms import BoxRoom, box_rooms
+from test_indoor_stored import assert_stored_round_trip  # noqa: E402  (tests/ is on sys.path under pytest)
 
 LOCAL = LocalViews(yaws=4, width=160, height=120, max_keypoints=128)
 
@@ -81,13 +81,7 @@ def test_stored_local_views_are_the_renders_and_round_trip(tmp_path, rooms):
     rgb = r.render(LOCAL.camera, Pose.from_yaw_pitch(db.positions[p], k * 90.0)).rgb
     d = LOCAL.extractor().extract(rgb).descriptors_numpy()[:LOCAL.max_keypoints]
     np.testing.assert_allclose(db.local_descriptors[p * LOCAL.yaws + k, :len(d)], d, atol=1e-3)
-    db.save(tmp_path / "db")
-    back = PanoDatabase.load(tmp_path / "db")
-    assert back.config == db.config
-    np.testing.assert_array_equal(back.local_descriptors, db.local_descriptors)
-    (tmp_path / "db" / "local_descriptors.npy").unlink()
-    with pytest.raises(InputError, match="local_descriptors"):
-        PanoDatabase.load(tmp_path / "db")
+    assert_stored_round_trip(db, tmp_path / "db", "local_descriptors")
 
 
 def test_local_retrieval_finds_the_room_and_the_view(rooms):

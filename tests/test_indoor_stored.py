@@ -119,13 +119,19 @@ def test_stored_descriptors_are_the_renders_and_round_trip(tmp_path, room_views)
     i, k = len(db) - 1, 3
     rgb = r.render(VIEWS.camera, Pose.from_yaw_pitch(db.positions[i], k * 360.0 / VIEWS.yaws)).rgb
     np.testing.assert_array_equal(db.view_descriptors[i, k], circular_descriptor(rgb, VIEWS.camera))
-    db.save(tmp_path / "db")
-    back = PanoDatabase.load(tmp_path / "db")
+    assert_stored_round_trip(db, tmp_path / "db", "view_descriptors")
+
+
+def assert_stored_round_trip(db: PanoDatabase, folder, attr: str) -> None:
+    """``db`` saves and loads back with the same config and the same ``attr`` array (its file
+    ``attr``.npy), and a folder without that file is refused naming it."""
+    db.save(folder)
+    back = PanoDatabase.load(folder)
     assert back.config == db.config
-    np.testing.assert_array_equal(back.view_descriptors, db.view_descriptors)
-    (tmp_path / "db" / "view_descriptors.npy").unlink()
-    with pytest.raises(InputError, match="view_descriptors"):
-        PanoDatabase.load(tmp_path / "db")
+    np.testing.assert_array_equal(getattr(back, attr), getattr(db, attr))
+    (folder / f"{attr}.npy").unlink()
+    with pytest.raises(InputError, match=attr):
+        PanoDatabase.load(folder)
 
 
 def test_rerank_from_stored_views_equals_rendering_at_the_stored_yaws(room_views):
