@@ -23,6 +23,9 @@ import numpy as np
 
 from meshloc.evaluation import indoor as ev
 from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
+from meshloc.indoor.verify import verify_image
+from meshloc.localization.refine import RefineConfig
+from meshloc.localization.verify import add_rerender
 
 ROOT = Path(__file__).resolve().parents[1]
 TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
@@ -30,6 +33,8 @@ VARIANTS = {
     "local": {},
     "local_interleave": {"localize": {"merge": "interleave"}},
     "local_interleave_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8}}}},
+    # every place tried to the end (no early stop): evidence at many wrong places, for the gate's checks
+    "probe_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8, "stop_inliers": 10 ** 6}}}},
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
 }
@@ -74,12 +79,25 @@ def main() -> None:
         c = ev.cut_crop(self.protocol.images[spec.pano], p, spec, cfg)
         res = self.loc.localize(c.image, c.camera, gravity=(c.pitch_deg, c.roll_deg), name=c.name)
         textured = c.room_id in self.fold.textured_rooms
+        vcfg = self.loc.config.refine.verify
+        cam_v = verify_image(c.image, c.camera, vcfg)[1]
         for t in res.refined.tries or []:
-            tries.append({"name": c.name, "textured": textured,
-                          "hyp_err_m": float(np.linalg.norm(t.hypothesis.position[:2] - c.pose.center[:2])),
-                          "err_m": None if t.pose is None else float(np.linalg.norm(t.pose.center - c.pose.center)),
-                          "center": None if t.pose is None else t.pose.center.tolist(),
-                          "inliers": t.n_inliers, "reason": t.reason})
+            row = {"name": c.name, "textured": textured,
+                   "hyp_err_m": float(np.linalg.norm(t.hypothesis.position[:2] - c.pose.center[:2])),
+                   "err_m": None if t.pose is None else float(np.linalg.norm(t.pose.center - c.pose.center)),
+                   "center": None if t.pose is None else t.pose.center.tolist(),
+                   "inliers": t.n_inliers, "reason": t.reason}
+            if t.evidence is not None:  # every solved place's evidence, the re-render one included
+                e = t.evidence
+                if e.rr_agree is None:
+                    add_rerender(e, t.refinement, cam_v, vcfg.gate.checks, renderer=self.loc.renderer,
+                                 matcher=self.loc.matcher, max_rel_jump=RefineConfig().max_rel_jump)
+                cov = e.covariance
+                row.update(e.funnel(), n_lifted=e.n_lifted,
+                           hyp_shift_m=float(np.linalg.norm(t.pose.center[:2] - t.hypothesis.position[:2])),
+                           std_center_m=None if cov is None else float(np.linalg.norm(cov.std_center_m)),
+                           std_rot_deg=None if cov is None else cov.std_rot_deg)
+            tries.append(row)
         return ev.QueryRecord.from_result(c, self.fold.index, textured, res)
 
     ev.CropFold.localize = localize

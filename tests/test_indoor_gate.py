@@ -148,6 +148,35 @@ def test_verification_refuses_identical_twins_and_accepts_a_unique_room(twins, s
         assert not np.allclose(free.pose.R[:, 2], hyp(20.0).pose(0.0, 0.0).R[:, 2], atol=1e-9)
 
 
+
+def test_gate_checks_the_best_places_evidence(twins):
+    """The gate's checks read evidence measured at the chosen place: a re-render at the right pose
+    agrees with its own PnP, and a check no pose can pass (every image cell covered) turns it down."""
+    from meshloc import features
+    from meshloc.localization.verify import VerifyConfig as Checks
+
+    scene, r = twins
+    cam = Camera.from_fov(320, 240, 90)
+    matcher = features.create("xfeat-lighterglue", max_size=640)
+    gt = Pose.from_yaw_pitch([22.0, 1.5, 1.5], 40.0)
+    img = r.render(cam, gt).rgb
+    hyp = Hypothesis(0, np.array([22.1, 1.4, 1.5]), 38.0, 0.5)
+
+    def run(checks):
+        cfg = VerifyConfig(places=1, iterations=1, gate=GateConfig(checks=checks))
+        return verify(img, cam, [hyp], r, matcher, cfg)
+
+    plain = run(Checks(rerender=False))
+    assert plain.pose is not None and plain.tries[0].evidence.rr_agree is None  # no re-render asked for
+    ev = plain.tries[0].evidence
+    assert ev.n_inliers == plain.n_inliers and 0 < ev.coverage < 1 and ev.covariance is not None
+    checked = run(Checks(rerender=True, rerender_min_ratio=0.5))
+    e = checked.tries[0].evidence
+    assert checked.pose is not None and e.rr_agree >= 0.5 * e.n_inliers, (e.rr_agree, e.n_inliers)
+    refused = run(Checks(rerender=False, min_coverage=1.0))
+    assert refused.pose is None and refused.reason.startswith("verification failed: coverage"), refused.reason
+
+
 def test_layout_path_gives_no_fix_in_a_symmetric_room():
     """A rectangle without doors looks the same turned by 180 degrees: never a guess."""
     room = BoxRoom("s", (0, 0), (5.0, 3.6), wall_rgb=(200, 196, 188),

@@ -9,10 +9,12 @@ are extracted once).
 
 The gate (:class:`GateConfig`) then says whether the answer is *unique*: the best place's
 PnP must have at least ``min_inliers`` inliers, and every other place whose refined pose
-lies further than ``distinct_m`` from it at most ``max_second_ratio`` times as many. A
-query that passes is ``ok``; otherwise ``no_fix`` with the failing reason. The inlier counts
-are what separates right from wrong here: a render at a wrong place shares no texture
-with the query, so its matches do not agree on one pose.
+lies further than ``distinct_m`` from it at most ``max_second_ratio`` times as many. Then
+the best place's evidence goes through the outdoor verification's checks
+(:mod:`meshloc.localization.verify`, ``GateConfig.checks``): a render *at the answer*, matched
+to the query again, must agree with it. A wrong place can still gather a self-consistent PnP
+from one render (a wall texture seen twice, a picture frame), but it rarely survives a fresh
+render at the pose it found: the matches there no longer agree with it. A query that passes is ``ok``; otherwise ``no_fix`` with the failing reason.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from meshloc.localization import verify as evidence
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pnp import GRAVITY_SOLVERS, SOLVERS
 from meshloc.geometry.pose import Pose
@@ -34,11 +37,17 @@ from meshloc.indoor.rerank import Hypothesis, render_camera
 class GateConfig:
     """When a PnP answer counts as unique (chosen on other data, see the README)."""
 
-    # 50: on the development set (benchmarks/indoor_dev.py) a wrong place's PnP reached 39 inliers (rings),
-    # 41 (rings, upright PnP) and 28 (local views); 40 left no margin
-    min_inliers: int = 50
+    # chosen on the development set (benchmarks/indoor_dev.py, seed 1; README): of 126 place tries with >= 40
+    # inliers (two runs), the only wrong ones (1.25 m, 50 inliers) kept none of them at a re-render at their
+    # own pose, right ones a median 1.0x (none below 0.5x); 50 alone let that wrong place through
+    min_inliers: int = 40
     max_second_ratio: float = 0.5
     distinct_m: float = 1.0
+    # the outdoor verification's checks on the best place's PnP (no prior indoors): here the re-render
+    # agreement, one render + match at the answer; its other evidence (coverage, inlier ratio, covariance)
+    # is measured for every solved place and separated right from wrong places less well on the same set
+    checks: evidence.VerifyConfig = field(
+        default_factory=lambda: evidence.VerifyConfig(rerender=True, rerender_min_ratio=0.5))
 
     def __post_init__(self) -> None:
         if self.min_inliers < 4 or not 0 < self.max_second_ratio <= 1 or self.distinct_m <= 0:
@@ -73,6 +82,8 @@ class PlaceTry:
     pose: Pose | None  # the accepted PnP pose (None: failed, see reason)
     n_inliers: int
     reason: str | None
+    evidence: evidence.Evidence | None = None  # of a solved try (re-render only for the gate's best)
+    refinement: object | None = None  # the Refinement it came from (what more evidence is measured on)
 
 
 @dataclass(eq=False)
@@ -99,7 +110,9 @@ def distinct_hypotheses(hypotheses: Sequence[Hypothesis], n: int, distinct_m: fl
 
 
 def gate(tries: Sequence[PlaceTry], config: GateConfig) -> tuple[PlaceTry | None, str | None, int]:
-    """(best try or None, no_fix reason or None, inliers of the best distinct other place)."""
+    """(best try or None, no_fix reason or None, inliers of the best distinct other place).
+
+    The best try's evidence goes through ``config.checks`` last (a try without evidence passes)."""
     solved = [t for t in tries if t.pose is not None]
     if not solved:
         why = next((t.reason for t in tries if t.reason), "no place tried")
@@ -113,7 +126,8 @@ def gate(tries: Sequence[PlaceTry], config: GateConfig) -> tuple[PlaceTry | None
     if second > config.max_second_ratio * best.n_inliers:
         return None, (f"ambiguous: a place {config.distinct_m:g} m away has {second} inliers against "
                       f"{best.n_inliers}"), second
-    return best, None, second
+    why = None if best.evidence is None else evidence.verdict(best.evidence, config.checks)
+    return (None, why, second) if why else (best, None, second)
 
 
 def verify_image(query_image: np.ndarray, query_camera: Camera, config: VerifyConfig) -> tuple[np.ndarray, Camera]:
@@ -138,6 +152,7 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     feats = matcher.extract(img) if query_features is None else query_features
     solver = config.solver if gravity_known or config.solver not in GRAVITY_SOLVERS else "opencv"
     pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers, solver=solver)
+    checks = config.gate.checks
     tries: list[PlaceTry] = []
     t_render = 0.0
     for h in distinct_hypotheses(hypotheses, config.places, config.gate.distinct_m):
@@ -145,9 +160,21 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
         g = (init.R @ np.array([0.0, 0.0, -1.0])) if gravity_known else None
         res = refine_pose(img, cam, init, renderer, matcher, pcfg, query_features=feats, gravity=g)
         t_render += res.times.get("render", 0.0)
-        tries.append(PlaceTry(h, res.pose, res.n_inliers if res.pose is not None else 0, res.reason))
+        ev = None
+        if res.pose is not None and checks.enabled:
+            ev = evidence.gather_evidence(res, cam, checks, scale=1.0, prior_xy=None, prior_acc_m=None,
+                                          renderer=renderer, matcher=matcher, max_rel_jump=pcfg.max_rel_jump,
+                                          rerender=False)
+        tries.append(PlaceTry(h, res.pose, res.n_inliers if res.pose is not None else 0, res.reason, ev, res))
         if res.pose is not None and res.n_inliers >= config.stop_inliers:
             break
+    if checks.enabled and checks.rerender:  # one render + match, at the place the gate would choose
+        solved = [t for t in tries if t.pose is not None]
+        if solved:
+            top = max(solved, key=lambda t: t.n_inliers)
+            evidence.add_rerender(top.evidence, top.refinement, cam, checks, renderer=renderer, matcher=matcher,
+                                  max_rel_jump=pcfg.max_rel_jump)
+            t_render += top.evidence.times.get("verify_render", 0.0)
     best, reason, second = gate(tries, config.gate)
     times = {"refine": time.perf_counter() - t0, "refine_render": t_render}
     if best is None:

@@ -238,13 +238,14 @@ def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale:
                     prior_acc_m: float | None, renderer: Any, matcher: Matcher, max_rel_jump: float,
                     lfr: Sequence[Any] = (), chosen_view: int | None = None,
                     views_xyz: np.ndarray | None = None, prior_yaw_deg: float | None = None,
-                    prior_yaw_acc_deg: float | None = None) -> Evidence:
+                    prior_yaw_acc_deg: float | None = None, rerender: bool | None = None) -> Evidence:
     """The evidence about ``ref`` (an accepted :class:`~meshloc.localization.refine.Refinement`).
 
     ``scale``: query pixels per matching pixel; ``prior_xy``: the prior's local position (None:
     no prior); ``prior_acc_m``: its claimed accuracy (None: ``cfg.prior_default_acc_m``);
     ``prior_yaw_deg`` / ``prior_yaw_acc_deg``: the prior's compass heading as a grid azimuth and its
-    claimed accuracy (either None: no heading evidence)."""
+    claimed accuracy (either None: no heading evidence); ``rerender``: whether to measure the
+    re-render evidence (None: ``cfg.rerender``; :func:`add_rerender` measures it later)."""
     best, pose = ref.best, ref.pose
     inl = best.inliers
     p2, p3 = best.matches.kpts0[inl], best.lifted.points3d[inl]
@@ -264,13 +265,23 @@ def gather_evidence(ref: Any, query_camera: Camera, cfg: VerifyConfig, *, scale:
     if len(solved) >= 2:
         ev.round_shift_m = float(np.linalg.norm(solved[-1].center - solved[-2].center))
     ev.times["verify"] = time.perf_counter() - t0
-    if cfg.rerender and ref.query_features is not None and ref.render_camera is not None:
-        t0 = time.perf_counter()
-        rr = rematch_at(pose, ref.query_features, query_camera, ref.render_camera, renderer, matcher,
-                        ref.threshold_px, max_rel_jump, cfg.rerender_match)
-        ev.rr_agree, ev.rr_matches = rr.get("full", (None, None))
-        ev.rr_cheap_agree, ev.rr_cheap_matches = rr.get("cheap", (None, None))
-        ev.times["verify_render"] = time.perf_counter() - t0
+    if cfg.rerender if rerender is None else rerender:
+        add_rerender(ev, ref, query_camera, cfg, renderer=renderer, matcher=matcher, max_rel_jump=max_rel_jump)
+    return ev
+
+
+def add_rerender(ev: Evidence, ref: Any, query_camera: Camera, cfg: VerifyConfig, *, renderer: Any, matcher: Matcher,
+                 max_rel_jump: float) -> Evidence:
+    """Fill ``ev``'s re-render evidence (``rr_*``) for ``ref``'s pose (unchanged when ``ref`` kept no
+    query features or render camera)."""
+    if ref.query_features is None or ref.render_camera is None:
+        return ev
+    t0 = time.perf_counter()
+    rr = rematch_at(ref.pose, ref.query_features, query_camera, ref.render_camera, renderer, matcher,
+                    ref.threshold_px, max_rel_jump, cfg.rerender_match)
+    ev.rr_agree, ev.rr_matches = rr.get("full", (None, None))
+    ev.rr_cheap_agree, ev.rr_cheap_matches = rr.get("cheap", (None, None))
+    ev.times["verify_render"] = time.perf_counter() - t0
     return ev
 
 
