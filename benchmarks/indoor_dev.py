@@ -5,6 +5,7 @@ Gate thresholds and the retrieval variants were chosen here.
     .venv/bin/python benchmarks/indoor_dev.py local          # the preset (local views + rings)
     .venv/bin/python benchmarks/indoor_dev.py rings          # rings only
     .venv/bin/python benchmarks/indoor_dev.py rings_upright  # rings only, upright PnP
+    .venv/bin/python benchmarks/indoor_dev.py probe_8 --seed 4 --crops 4  # more development crops
 
 Writes benchmarks/results/indoor_dev/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
 load average at start and end) and prints, from the tries, the most inliers any wrong place got
@@ -70,8 +71,13 @@ def summary(out: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("variant", choices=sorted(VARIANTS))
+    ap.add_argument("--seed", type=int, default=1, help="crop seed (0, 2, 3 are the reported ones)")
+    ap.add_argument("--crops", type=int, default=2, help="crops per panorama")
     args = ap.parse_args()
-    out = ROOT / "benchmarks" / "results" / "indoor_dev" / args.variant
+    if args.seed in (0, 2, 3):
+        ap.error("seeds 0, 2 and 3 are the README's reported seeds, not development data")
+    name = args.variant if (args.seed, args.crops) == (1, 2) else f"{args.variant}_seed{args.seed}_crops{args.crops}"
+    out = ROOT / "benchmarks" / "results" / "indoor_dev" / name
     tries: list[dict] = []
 
     def localize(self, spec):  # CropFold.localize, keeping every place try with its error
@@ -101,7 +107,7 @@ def main() -> None:
         return ev.QueryRecord.from_result(c, self.fold.index, textured, res)
 
     ev.CropFold.localize = localize
-    cfg = indoor_config_from_preset(seed=1, crops=2, **VARIANTS[args.variant])
+    cfg = indoor_config_from_preset(seed=args.seed, crops=args.crops, **VARIANTS[args.variant])
     load0 = os.getloadavg()[0]
     run_indoor_eval(TOUR, out, cfg, log=lambda s: None)
     doc = {"load_avg_start": load0, "load_avg_end": os.getloadavg()[0], "tries": tries}

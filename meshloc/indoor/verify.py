@@ -14,7 +14,8 @@ the best place's evidence goes through the outdoor verification's checks
 (:mod:`meshloc.localization.verify`, ``GateConfig.checks``): a render *at the answer*, matched
 to the query again, must agree with it. A wrong place can still gather a self-consistent PnP
 from one render (a wall texture seen twice, a picture frame), but it rarely survives a fresh
-render at the pose it found: the matches there no longer agree with it. A query that passes is ``ok``; otherwise ``no_fix`` with the failing reason.
+render at the pose it found: the matches there no longer agree with it. A query that passes
+is ``ok``; otherwise ``no_fix`` with the failing reason.
 """
 
 from __future__ import annotations
@@ -37,15 +38,16 @@ from meshloc.indoor.rerank import Hypothesis, render_camera
 class GateConfig:
     """When a PnP answer counts as unique (chosen on other data, see the README)."""
 
-    # chosen on the development set (benchmarks/indoor_dev.py, seed 1; README): of 126 place tries with >= 40
-    # inliers (two runs), the only wrong ones (1.25 m, 50 inliers) kept none of them at a re-render at their
-    # own pose, right ones a median 1.0x (none below 0.5x); 50 alone let that wrong place through
-    min_inliers: int = 40
+    # chosen on the development sets (benchmarks/indoor_dev.py: seed 1 x 2 crops, seed 4 x 4 crops; README):
+    # of 490 solved place tries, wrong ones (> 1 m) reach 59 inliers; at >= 60 none is wrong (242 within 50 cm).
+    # 40 (with the re-render check) gave one wrong fix on each reported seed (41-47 inliers): not used
+    min_inliers: int = 60
     max_second_ratio: float = 0.5
     distinct_m: float = 1.0
     # the outdoor verification's checks on the best place's PnP (no prior indoors): here the re-render
-    # agreement, one render + match at the answer; its other evidence (coverage, inlier ratio, covariance)
-    # is measured for every solved place and separated right from wrong places less well on the same set
+    # agreement, one render + match at the answer (right places keep a median 1.0x of their inliers, the
+    # 59-inlier wrong one 0.39x); its other evidence (coverage, inlier ratio, covariance) is measured for
+    # every solved place and separated right from wrong places less well on the same sets
     checks: evidence.VerifyConfig = field(
         default_factory=lambda: evidence.VerifyConfig(rerender=True, rerender_min_ratio=0.5))
 
