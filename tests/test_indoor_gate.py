@@ -1,5 +1,5 @@
 """Indoor: the fast correlation modes, peaks, XFeat ring channels, the verification gate, the
-layout path's symmetric-room no_fix, and the wrong-fix count of the reports (generated rooms)."""
+layout path (symmetric-room no_fix, line registration, known height), and the wrong-fix count of the reports (generated rooms)."""
 
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ from meshloc.geometry.pose import Pose
 from meshloc.indoor.correlate import MODES, RingIndex, find_peaks, masked_ncc_direct
 from meshloc.indoor.database import DatabaseConfig, build_database, grid_points
 from meshloc.indoor.dense import DensePCA, query_channels
-from meshloc.indoor.layout import LayoutConfig, LayoutLocalizer
+from meshloc.indoor.layout import LayoutConfig, LayoutLocalizer, query_edges, render_edges
 from meshloc.indoor.rerank import Hypothesis
 from meshloc.indoor.rings import RingSpec, query_ring, upright_map
 from meshloc.indoor.verify import GateConfig, PlaceTry, VerifyConfig, gate, verify
-from meshloc.synth.rooms import BoxRoom, Furniture, box_rooms
+from meshloc.synth.rooms import BoxRoom, Door, Furniture, box_rooms
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -192,6 +192,43 @@ def test_layout_path_gives_no_fix_in_a_symmetric_room():
         c = np.array([rng.uniform(1.0, 4.0), rng.uniform(1.0, 2.6), 1.5])
         res = loc.localize(rq.render(cam, Pose.from_yaw_pitch(c, rng.uniform(0, 360))).rgb, cam)
         assert res.pose is None and res.reason.startswith("layout"), res.reason
+
+
+def test_layout_query_lines_fall_on_the_render_edges_without_offset():
+    """A photo's lines drawn into the upright frame land where a render at the same pose marks the
+    room's boundaries: no systematic offset in rows (that would bias the wall distances) or columns.
+    The render marks a boundary on its upper / left pixel, so the query must be drawn the same way."""
+    room = BoxRoom("o", (0, 0), (5.0, 3.6), wall_rgb=(200, 196, 188), doors=(Door(0, 0.6), Door(1, 2.2)))
+    bare, _ = box_rooms([room], furniture=False)
+    rb = renderers.create("embree", bare)
+    cam, cfg = Camera.from_fov(320, 240, 90), LayoutConfig()
+    pano = Camera.equirectangular(cfg.width, cfg.width // 2)
+    offsets: dict[int, list[int]] = {0: [], 1: []}  # vertical edges: column offsets; the rest: row offsets
+    for c, yaw in (([1.2, 1.0, 1.5], 15.0), ([3.9, 2.5, 1.4], 200.0), ([2.5, 1.8, 1.6], 290.0)):
+        pose = Pose.from_yaw_pitch(c, yaw)
+        qe, _ = query_edges(rb.render(cam, pose).rgb, cam, 0.0, 0.0, cfg)
+        re = render_edges(rb.render(pano, pose), bare.normals, cfg)
+        r = re[0] | re[1]
+        for cls in (0, 1):
+            for y, x in zip(*np.nonzero(qe[cls])):
+                near = np.nonzero(r[:, x] if cls else r[y])[0] - (y if cls else x)
+                if len(near) and np.abs(near).min() <= 3:
+                    offsets[cls].append(int(near[np.argmin(np.abs(near))]))
+    for cls, off in offsets.items():  # drawn half a pixel off, 30-45 % of them sit one pixel up / left
+        v = np.array(off)
+        assert len(v) > 50, (cls, len(v))
+        assert np.mean(v == 0) > 0.7 and np.mean(v == -1) < 0.15, (cls, np.bincount(v + 3))
+
+
+def test_layout_local_search_stays_at_the_known_height():
+    room = BoxRoom("h", (0, 0), (5.0, 3.6), wall_rgb=(200, 196, 188), doors=(Door(0, 0.6),))
+    scene, regions = box_rooms([room])
+    rb = renderers.create("embree", scene)
+    xy, _ = grid_points(regions, 0.75, 0.4)
+    loc = LayoutLocalizer.build(scene, np.column_stack([xy, np.full(len(xy), 1.5)]), rb, LayoutConfig(candidates=1))
+    cam = Camera.from_fov(320, 240, 90)
+    res = loc.localize(rb.render(cam, Pose.from_yaw_pitch([2.0, 1.5, 1.3], 30.0)).rgb, cam, height=1.3)
+    assert res.best is not None and res.best.center[2] == pytest.approx(1.3)
 
 
 def test_gate_counts_wrong_fixes_beyond_one_metre():

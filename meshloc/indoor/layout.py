@@ -22,11 +22,15 @@ at a *distinct* pose (further than ``distinct_m``, or turned by more than
 ``distinct_yaw_deg``) scores at least ``min_margin`` worse, relatively. A rectangular room
 without a door is the same turned by 180 degrees: its two answers tie, and it gets no_fix.
 
-Status: experimental, not wired into :class:`~meshloc.indoor.localize.IndoorLocalizer`. On a
-generated 5 x 3.6 m room with two doors, two furniture boxes and photometric noise it is
-right at the true pose (the chamfer minimum is there, at the true yaw) but the grid search
-picks the true pose for only 1 of 8 queries, and its gate let one wrong answer through; in
-the symmetric room every query gets no_fix (tests/test_indoor_gate.py).
+Status: experimental, not wired into :class:`~meshloc.indoor.localize.IndoorLocalizer`.
+``benchmarks/indoor_layout.py`` (12 queries in a generated 5 x 3.6 m room with two doors, two
+furniture boxes and photometric noise, gravity and camera height known): the best pose is within
+30 cm / 5 degrees for 2 of 12, and most misses score *better* than the truth, even when the query is
+a render of the bare mesh itself (4 of 12 right, one wrong ok): the truncated chamfer prefers poses
+that put fewer mesh edges in view (an undetected wall corner near the photo's border costs the
+truth more than a wrong pose pays for showing less), so the score, not the search, is what fails.
+Weighing the query term less did not help. In the symmetric room every query gets no_fix
+(tests/test_indoor_gate.py): the best distinct rivals are refined like the answer (``rivals``).
 """
 
 from __future__ import annotations
@@ -48,8 +52,12 @@ class LayoutConfig:
     lat_deg: float = 60.0  # rows kept: +- this latitude
     min_length_px: float = 15.0  # LSD segments shorter than this (query pixels) are clutter
     cap_px: float = 6.0  # truncation of the distance transforms (working pixels)
+    # weight of the query -> database term in the symmetric chamfer (the rest: database -> query); the
+    # query's lines include clutter the bare mesh lacks (furniture), the mesh's edges are all room lines
+    query_weight: float = 0.5
     vertical_tol_deg: float = 15.0  # an edge within this of vertical (upright frame) is "vertical"
     candidates: int = 4  # grid (position, yaw) candidates refined locally
+    rivals: int = 3  # and the best ones distinct from the answer, for the margin
     local_step_m: float = 0.2  # hill climbing over (x, y): first step, halved down to min_step_m
     min_step_m: float = 0.05
     local_radius_m: float = 0.45  # the search stays this close to its grid point
@@ -60,8 +68,10 @@ class LayoutConfig:
     distinct_yaw_deg: float = 20.0
 
     def __post_init__(self) -> None:
-        if self.width % 2 or self.width < 32 or self.cap_px <= 0 or self.candidates < 1:
-            raise ValueError(f"LayoutConfig: even width >= 32, cap_px > 0, candidates >= 1 needed; got {self}")
+        if (self.width % 2 or self.width < 32 or self.cap_px <= 0 or self.candidates < 1 or self.rivals < 0
+                or not 0 <= self.query_weight <= 1):
+            raise ValueError("LayoutConfig: even width >= 32, cap_px > 0, candidates >= 1, 0 <= query_weight <= 1 "
+                             f"needed; got {self}")
 
     @property
     def rows(self) -> slice:
@@ -108,7 +118,8 @@ def query_edges(image: np.ndarray, camera: Camera, pitch_deg: float, roll_deg: f
         lat = np.arcsin(np.clip(-rays[:, 1] / np.linalg.norm(rays, axis=1), -1, 1))
         col = (lon / (2 * np.pi) + 0.5) * W - 0.5
         row = (0.5 - lat / np.pi) * H - 0.5
-        pts = np.round(np.stack([col, row], axis=1)).astype(np.int32)
+        # floor, not round: a render marks a boundary on the pixel above / left of it (structure_image)
+        pts = np.floor(np.stack([col, row], axis=1)).astype(np.int32)
         for a, b in zip(pts[:-1], pts[1:]):
             if abs(int(a[0]) - int(b[0])) < W // 2:  # no stroke across the seam
                 cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), 255, 1)
@@ -169,7 +180,8 @@ class LayoutIndex:
         d_q = _xcorr(qe, self._FD, W)  # query edges -> database distance
         n_q = max(float(qe.sum()), 1.0)
         a = np.where(n_db > 3, d_db / np.maximum(n_db, 1e-6), c.cap_px)
-        return (0.5 * (a + d_q / n_q)).astype(np.float32)
+        w = c.query_weight
+        return ((1.0 - w) * a + w * d_q / n_q).astype(np.float32)
 
 
 def pose_score(q_edges: np.ndarray, seen: np.ndarray, db_edges: np.ndarray, config: LayoutConfig,
@@ -226,9 +238,37 @@ class LayoutLocalizer:
         r = self.renderer.render(self.camera, Pose.from_yaw_pitch(center, 0.0))
         return render_edges(r, self.normals, self.config)[:, self.config.rows]
 
+    def _climb(self, q_edges: np.ndarray, seen: np.ndarray, s0: float, p: int, shift: int, win: int,
+               height: float | None) -> tuple[float, np.ndarray, float]:
+        """(score, centre, yaw in degrees) after hill climbing over (x, y) from grid panorama ``p``."""
+        c = self.config
+        best_c = self.positions[p].copy()
+        if height is not None and best_c[2] != height:  # its grid score was at the grid's height
+            best_c[2] = height
+            s0, shift = pose_score(q_edges, seen, self._edges_at(best_c), c, shift, win)
+        best_s, best_k = s0, shift
+        step = c.local_step_m
+        while step >= c.min_step_m - 1e-9:
+            moved = True
+            while moved:
+                moved = False
+                for dx, dy in ((step, 0), (-step, 0), (0, step), (0, -step)):
+                    ctr = best_c + np.array([dx, dy, 0.0])
+                    if np.linalg.norm(ctr[:2] - self.positions[p][:2]) > c.local_radius_m + 1e-9:
+                        continue
+                    s, k = pose_score(q_edges, seen, self._edges_at(ctr), c, best_k, win)
+                    if s < best_s - 1e-6:
+                        best_s, best_c, best_k, moved = s, ctr, k, True
+            step /= 2
+        return best_s, best_c, best_k * 360.0 / c.width
+
     def localize(self, image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_deg: float = 0.0,
-                 allowed: np.ndarray | None = None) -> LayoutResult:
-        """``allowed``: (P,) bool, the grid panoramas to consider (e.g. the rooms without texture)."""
+                 allowed: np.ndarray | None = None, height: float | None = None) -> LayoutResult:
+        """``allowed``: (P,) bool, the grid panoramas to consider (e.g. the rooms without texture).
+
+        ``height``: the camera's known height (the frame of ``positions``): the local search renders
+        there (the grid's renders stay at theirs), since the floor-wall line's elevation is the wall
+        distance only at the right height."""
         c = self.config
         t0 = time.perf_counter()
         qe, seen = query_edges(image, camera, pitch_deg, roll_deg, c)
@@ -252,25 +292,14 @@ class LayoutLocalizer:
         cands.sort()
         t1 = time.perf_counter()
         # local refinement of the best few: hill climbing over (x, y) with halving steps, yaw near its peak
-        refined: list[tuple[float, np.ndarray, float]] = []
         win = max(1, int(round(c.yaw_window_deg / deg)))
-        for s0, p, shift in cands[:c.candidates]:
-            best_s, best_c, best_k = s0, self.positions[p].copy(), shift
-            step = c.local_step_m
-            while step >= c.min_step_m - 1e-9:
-                moved = True
-                while moved:
-                    moved = False
-                    for dx, dy in ((step, 0), (-step, 0), (0, step), (0, -step)):
-                        ctr = best_c + np.array([dx, dy, 0.0])
-                        if np.linalg.norm(ctr[:2] - self.positions[p][:2]) > c.local_radius_m + 1e-9:
-                            continue
-                        s, k = pose_score(qe_rows, seen, self._edges_at(ctr), c, best_k, win)
-                        if s < best_s - 1e-6:
-                            best_s, best_c, best_k, moved = s, ctr, k, True
-                step /= 2
-            refined.append((best_s, best_c, best_k * deg))
-        refined.sort(key=lambda r: r[0])
+        refined = sorted((self._climb(qe_rows, seen, s0, p, shift, win, height) for s0, p, shift in cands[:c.candidates]),
+                         key=lambda r: r[0])
+        if refined:  # the best grid candidates distinct from the answer are refined too, as the gate's rivals:
+            # a grid score is worse than its refined one by the grid's offset alone, a margin that is not there
+            rivals = [(s0, p, sh) for s0, p, sh in cands[c.candidates:]
+                      if _distinct((self.positions[p], sh * deg), (refined[0][1], refined[0][2]), c)][:c.rivals]
+            refined = sorted(refined + [self._climb(qe_rows, seen, *r, win, height) for r in rivals], key=lambda r: r[0])
         times = {"layout_retrieve": t1 - t0, "layout_refine": time.perf_counter() - t1}
         if not refined:
             return LayoutResult(None, "layout: no candidate", float("inf"), None, None, times)
