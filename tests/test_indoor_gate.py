@@ -1,5 +1,6 @@
 """Indoor: the fast correlation modes, peaks, XFeat ring channels, the verification gate, the
-layout path (symmetric-room no_fix, line registration, known height), and the wrong-fix count of the reports (generated rooms)."""
+layout path (symmetric-room no_fix, line registration, known height), and the wrong-fix count of
+the reports (generated rooms)."""
 
 from __future__ import annotations
 
