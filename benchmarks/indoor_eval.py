@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from meshloc.util.files import write_json_atomic
+
 ROOT = Path(__file__).resolve().parents[1]
 TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 RESULTS = ROOT / "benchmarks" / "results"
@@ -22,6 +24,14 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 def out_dir(seed: int) -> Path:
     return RESULTS / ("indoor_eval" if seed == 0 else f"indoor_eval_seed{seed}")
+
+
+def with_load(report_json: Path, load_start: float, load_end: float) -> dict:
+    """The report with this run's load average at start and end added (rewritten whole, then renamed)."""
+    report = json.loads(report_json.read_text())
+    report.update(load_avg_start=round(load_start, 2), load_avg_end=round(load_end, 2))
+    write_json_atomic(report_json, report)
+    return report
 
 
 def main() -> None:
@@ -40,7 +50,8 @@ def main() -> None:
         run = {"command": " ".join(["meshloc", *cmd[1:]]), "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
                "load_avg_start": round(load0, 2), "load_avg_end": round(os.getloadavg()[0], 2)}
         (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
-        refine = json.loads((out / "report.json").read_text())["stages"]["refine"]
+        report = with_load(out / "report.json", load0, os.getloadavg()[0])
+        refine = report["stages"]["refine"]
         rows.append((seed, refine, run))
     print("| seed | subset | n | 10 cm, 5° | 50 cm, 10° | 1 m | ok | wrong | wall s (load) |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---|")

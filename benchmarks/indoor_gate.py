@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from meshloc.indoor.verify import GateConfig
+from meshloc.util.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 DEV = ROOT / "benchmarks" / "results" / "indoor_dev"
@@ -94,10 +95,7 @@ def main() -> None:
                 cells.append(f"{good} / {bad}")
             print(f"| {floor} | " + " | ".join(cells) + " |")
     doc.update(load_avg_start=round(load0, 2), load_avg_end=round(os.getloadavg()[0], 2))
-    out = DEV / "gate.json"
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(out)
+    write_json_atomic(DEV / "gate.json", doc)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ without the noise, and as renders of the bare mesh itself: what the score can do
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import grid_points
 from meshloc.indoor.layout import LayoutConfig, LayoutLocalizer, pose_score, query_edges
 from meshloc.synth.rooms import BoxRoom, Door, Furniture, box_rooms
+from meshloc.util.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = BoxRoom("r", (0.0, 0.0), (5.0, 3.6), wall_rgb=(200, 196, 188),
@@ -108,9 +108,7 @@ def main() -> None:
               f"{row['misses_scored_below_truth']}, {row['s_per_query']} s/query")
     doc = {"command": "python benchmarks/indoor_layout.py", "load_avg_start": round(load0, 2),
            "load_avg_end": round(os.getloadavg()[0], 2), "wall_s": round(time.perf_counter() - t_start, 1), "rows": rows}
-    tmp = args.out.with_suffix(".json.tmp")  # a crash leaves the previous figures whole
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(args.out)
+    write_json_atomic(args.out, doc)  # a crash leaves the previous figures whole
 
 
 if __name__ == "__main__":

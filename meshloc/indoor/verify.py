@@ -172,8 +172,8 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
             break
     if checks.enabled and checks.rerender:  # one render + match, at the place the gate would choose
         solved = [t for t in tries if t.pose is not None]
-        if solved:
-            top = max(solved, key=lambda t: t.n_inliers)
+        top = max(solved, key=lambda t: t.n_inliers, default=None)
+        if top is not None and top.n_inliers >= config.gate.min_inliers:  # else refused before the checks
             evidence.add_rerender(top.evidence, top.refinement, cam, checks, renderer=renderer, matcher=matcher,
                                   max_rel_jump=pcfg.max_rel_jump)
             t_render += top.evidence.times.get("verify_render", 0.0)
