@@ -22,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from indoor_eval import with_load  # benchmarks/ is the script's path
+from indoor_gate import config as gate_config, per_query, place_try
+
 from meshloc.evaluation import indoor as ev
 from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
 from meshloc.indoor.verify import verify_image
@@ -51,20 +54,9 @@ def summary(out: Path) -> None:
           f"textured {sum(r in ok and float(r['refine_t_m']) < 0.5 for r in tex)} of {len(tex)}")
     wrong = sorted(t["inliers"] for t in tries if t["err_m"] is not None and t["err_m"] > 1.0)
     print(f"  most inliers at a wrong place (> 1 m): {wrong[-5:]}")
-    by: dict[str, list[dict]] = {}
-    for t in tries:
-        if t["err_m"] is not None:
-            by.setdefault(t["name"], []).append(t)
-    for floor in (30, 40, 50, 60):  # the gate's minimum, re-applied to the tries (the ratio test needs centres)
-        good = bad = 0
-        for ts in by.values():
-            best = max(ts, key=lambda t: t["inliers"])
-            far = [t["inliers"] for t in ts if t is not best and t.get("center") and best.get("center")
-                   and np.linalg.norm(np.subtract(t["center"], best["center"])[:2]) > 1.0]
-            if best["inliers"] < floor or max(far, default=0) > 0.5 * best["inliers"]:
-                continue
-            good += best["err_m"] < 0.5
-            bad += best["err_m"] > 1.0
+    pairs = [(t, place_try(t)) for t in tries if t["err_m"] is not None]
+    for floor in (30, 40, 50, 60):  # the gate itself at other minimums, without the checks (indoor_gate.py)
+        good, bad = per_query(pairs, gate_config(floor, None))
         print(f"  gate at {floor} inliers: {good} within 50 cm, {bad} wrong")
 
 
@@ -110,7 +102,9 @@ def main() -> None:
     cfg = indoor_config_from_preset(seed=args.seed, crops=args.crops, **VARIANTS[args.variant])
     load0 = os.getloadavg()[0]
     run_indoor_eval(TOUR, out, cfg, log=lambda s: None)
-    doc = {"load_avg_start": load0, "load_avg_end": os.getloadavg()[0], "tries": tries}
+    load1 = os.getloadavg()[0]
+    with_load(out / "report.json", load0, load1)
+    doc = {"load_avg_start": load0, "load_avg_end": load1, "tries": tries}
     (out / "tries.json").write_text(json.dumps(doc) + "\n")
     summary(out)
 

@@ -8,8 +8,8 @@ tables for minimum inliers x minimum re-render ratio:
 
 - per try: every solved place as if it were the answer (right = within 50 cm, wrong = beyond 1 m). The
   strictest view: a wrong place that passes here could be a wrong fix wherever it outscores the right one.
-- per query: what the gate sees (the best place, the 0.5x test against distinct places, then the ratio),
-  for each run.
+- per query: :func:`meshloc.indoor.verify.gate` itself on each query's tries (the best place, the 0.5x
+  test against distinct places, then the checks on its evidence, read back by evidence_from_funnel).
 
 The tries do not depend on the gate's thresholds, so these numbers are exact for the variants' searches.
 """
@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
-from meshloc.indoor.verify import GateConfig
+from meshloc.geometry.pose import Pose
+from meshloc.indoor.verify import GateConfig, PlaceTry, gate
+from meshloc.localization.verify import evidence_from_funnel, verdict
 from meshloc.util.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,45 +32,51 @@ FLOORS = (40, 45, 50, 55, 60, 70)
 RATIOS = (None, 0.5, 0.7, 0.8)
 
 
-def rr_ratio(t: dict) -> float:
-    return (t["verify_rr_agree"] or 0) / max(t["inliers"], 1)
+def place_try(t: dict) -> PlaceTry:
+    """A dumped solved try as the gate sees it: its inliers, its pose's centre, its evidence."""
+    return PlaceTry(None, Pose.from_yaw_pitch(t["center"], 0.0), t["inliers"], None,
+                    evidence_from_funnel(t["inliers"], t))
 
 
-def passes(t: dict, floor: int, ratio: float | None) -> bool:
-    return t["inliers"] >= floor and (ratio is None or rr_ratio(t) >= ratio)
+def config(floor: int, ratio: float | None) -> GateConfig:
+    base = GateConfig()
+    return replace(base, min_inliers=floor, checks=replace(base.checks, rerender_min_ratio=ratio))
 
 
-def per_query(tries: list[dict], floor: int, ratio: float | None, gate: GateConfig) -> tuple[int, int]:
-    """(ok within 50 cm, ok beyond 1 m) with the gate's uniqueness test, as verify.gate applies it."""
-    by: dict[str, list[dict]] = {}
-    for t in tries:
-        by.setdefault(t["name"], []).append(t)
+def passes(t: PlaceTry, cfg: GateConfig) -> bool:
+    """The try as the only solved place: the inlier minimum and the checks."""
+    return t.n_inliers >= cfg.min_inliers and verdict(t.evidence, cfg.checks) is None
+
+
+def per_query(tries: list[tuple[dict, PlaceTry]], cfg: GateConfig) -> tuple[int, int]:
+    """(ok within 50 cm, ok beyond 1 m): :func:`meshloc.indoor.verify.gate` on each query's tries."""
+    by: dict[str, list[tuple[dict, PlaceTry]]] = {}
+    for row, t in tries:
+        by.setdefault(row["name"], []).append((row, t))
     good = bad = 0
-    for ts in by.values():
-        best = max(ts, key=lambda t: t["inliers"])
-        far = [t["inliers"] for t in ts if t is not best
-               and np.linalg.norm(np.subtract(t["center"], best["center"])[:2]) > gate.distinct_m]
-        if max(far, default=0) > gate.max_second_ratio * best["inliers"] or not passes(best, floor, ratio):
-            continue
-        good += best["err_m"] < 0.5
-        bad += best["err_m"] > 1.0
+    for pairs in by.values():
+        best, _, _ = gate([t for _, t in pairs], cfg)
+        if best is not None:
+            err = next(row["err_m"] for row, t in pairs if t is best)
+            good += err < 0.5
+            bad += err > 1.0
     return good, bad
 
 
 def main() -> None:
     load0 = os.getloadavg()[0]
-    runs: dict[str, list[dict]] = {}
+    runs: dict[str, list[tuple[dict, PlaceTry]]] = {}
     for f in sorted(DEV.glob("*/tries.json")):
         solved = [t for t in json.loads(f.read_text())["tries"] if t["err_m"] is not None]
         if solved and all("verify_rr_agree" in t for t in solved):
-            runs[f.parent.name] = solved
-    every = [t for ts in runs.values() for t in ts]
-    gate = GateConfig()
+            runs[f.parent.name] = [(t, place_try(t)) for t in solved]
+    every = [pair for pairs in runs.values() for pair in pairs]
+    now = GateConfig()
     doc = {"runs": {k: len(v) for k, v in runs.items()}, "solved_tries": len(every),
-           "current": {"min_inliers": gate.min_inliers, "rerender_min_ratio": gate.checks.rerender_min_ratio},
-           "wrong_tries": sorted(({"inliers": t["inliers"], "rr_ratio": round(rr_ratio(t), 2),
-                                   "err_m": round(t["err_m"], 2), "name": t["name"]}
-                                  for t in every if t["err_m"] > 1.0), key=lambda w: -w["inliers"]),
+           "current": {"min_inliers": now.min_inliers, "rerender_min_ratio": now.checks.rerender_min_ratio},
+           "wrong_tries": sorted(({"inliers": row["inliers"], "rr_ratio": round(t.evidence.rr_ratio, 2),
+                                   "err_m": round(row["err_m"], 2), "name": row["name"]}
+                                  for row, t in every if row["err_m"] > 1.0), key=lambda w: -w["inliers"]),
            "per_try": [], "per_query": []}
     head = " | ".join("no re-render check" if r is None else f"re-render >= {r:g}x" for r in RATIOS)
     print(f"{len(every)} solved place tries in {', '.join(runs)}; right (< 50 cm) / wrong (> 1 m) passing:")
@@ -77,19 +84,19 @@ def main() -> None:
     for floor in FLOORS:
         cells = []
         for r in RATIOS:
-            p = [t for t in every if passes(t, floor, r)]
-            right, wrong = sum(t["err_m"] < 0.5 for t in p), sum(t["err_m"] > 1.0 for t in p)
+            p = [row for row, t in every if passes(t, config(floor, r))]
+            right, wrong = sum(row["err_m"] < 0.5 for row in p), sum(row["err_m"] > 1.0 for row in p)
             doc["per_try"].append({"min_inliers": floor, "rerender_min_ratio": r, "right": right, "wrong": wrong})
             cells.append(f"{right} / {wrong}")
         print(f"| {floor} | " + " | ".join(cells) + " |")
     for name, ts in runs.items():
-        n = len({t["name"] for t in ts})
+        n = len({row["name"] for row, _ in ts})
         print(f"{name} ({n} queries with a solved place): ok within 50 cm / wrong fixes")
         print(f"| min inliers | {head} |")
         for floor in FLOORS:
             cells = []
             for r in RATIOS:
-                good, bad = per_query(ts, floor, r, gate)
+                good, bad = per_query(ts, config(floor, r))
                 doc["per_query"].append({"run": name, "min_inliers": floor, "rerender_min_ratio": r,
                                          "ok_within_50cm": good, "wrong": bad})
                 cells.append(f"{good} / {bad}")
