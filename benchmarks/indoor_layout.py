@@ -17,7 +17,6 @@ import os
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 import renderers
@@ -25,22 +24,13 @@ from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.database import grid_points
 from meshloc.indoor.layout import LayoutConfig, LayoutLocalizer, pose_score, query_edges
-from meshloc.synth.rooms import BoxRoom, Door, Furniture, box_rooms
+from meshloc.synth.rooms import BoxRoom, Door, Furniture, box_rooms, photo_noise as photo
 from meshloc.util.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = BoxRoom("r", (0.0, 0.0), (5.0, 3.6), wall_rgb=(200, 196, 188),
                doors=(Door(0, 0.6), Door(1, 2.2)),
                furniture=(Furniture((4.0, 2.9), (1.0, 0.5, 0.8)), Furniture((1.0, 2.8), (0.6, 0.6, 1.1), (150, 90, 60))))
-
-
-def photo(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Photometric noise: gain, gamma, blur and sensor noise."""
-    x = rgb.astype(np.float32) / 255.0
-    x = np.clip(x * rng.uniform(0.7, 1.2), 0, 1) ** rng.uniform(0.8, 1.25)
-    x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.0))
-    x = x + rng.normal(0, 0.02, x.shape)
-    return (np.clip(x, 0, 1) * 255).astype(np.uint8)
 
 
 def main() -> None:

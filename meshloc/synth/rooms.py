@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from meshloc.meshes.floorplan import Room
+from meshloc.meshes.floorplan import Room, WallObject
 from meshloc.geometry.scene import MeshPart, MeshScene
 
 FLOOR, CEILING, WALL, DOOR, OBJECT = 0, 1, 2, 3, 6
@@ -74,6 +74,12 @@ class _Soup:
         self.labels += [label, label]
         self.colours += [tuple(rgb), tuple(rgb)]
 
+    def part(self, name: str) -> MeshPart:
+        """The soup as a face-coloured, labelled part (unshared vertices, 3 per face)."""
+        v = np.concatenate(self.tris).astype(np.float32)
+        return MeshPart(name, v, np.arange(len(v), dtype=np.int32).reshape(-1, 3),
+                        face_colors=np.asarray(self.colours, np.uint8), face_labels=np.asarray(self.labels, np.int32))
+
 
 def iso_luminant(rgb: tuple[int, int, int], a: float, b: float) -> tuple[int, int, int]:
     """The colour with the CIE lightness of ``rgb`` and the chroma (a, b) (clipped to sRGB)."""
@@ -104,13 +110,27 @@ def _box(s: _Soup, f: Furniture) -> None:
     s.quad((x0, y1, 0), (x0, y0, 0), (x0, y0, sz), (x0, y1, sz), OBJECT, shade(0.7))  # west, -x
 
 
+def _corners(room: BoxRoom) -> np.ndarray:
+    """(4, 2) floor corners, counter-clockwise from the south-west one."""
+    (x0, y0), (X, Y) = room.origin, room.size
+    return np.array([(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)], np.float64)
+
+
+def _door_ends(room: BoxRoom, d: Door) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(left end, right end, inward unit normal) of a door on its wall line."""
+    corners = _corners(room)
+    p, q = corners[d.wall], corners[(d.wall + 1) % 4]
+    u = (q - p) / np.linalg.norm(q - p)
+    return p + u * d.offset, p + u * (d.offset + d.width), np.array([-u[1], u[0]])  # the room lies left of a ccw edge
+
+
 def _room_part(room: BoxRoom, tile_m: float, furniture: bool = True) -> MeshPart:
     rng = np.random.default_rng(room.seed)
     s = _Soup()
     x0, y0 = room.origin
     X, Y = room.size
     H = room.height
-    corners = [(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)]  # counter-clockwise
+    corners = _corners(room)
     for e in range(4):
         p, q = np.array(corners[e]), np.array(corners[(e + 1) % 4])
         L = float(np.linalg.norm(q - p))
@@ -136,11 +156,8 @@ def _room_part(room: BoxRoom, tile_m: float, furniture: bool = True) -> MeshPart
             s.quad((xa, ya, 0), (xb, ya, 0), (xb, yb, 0), (xa, yb, 0), FLOOR, rgb)  # normal +z
             s.quad((xa, ya, H), (xa, yb, H), (xb, yb, H), (xb, ya, H), CEILING, (236, 234, 228))  # normal -z
     for d in room.doors:
-        p, q = np.array(corners[d.wall]), np.array(corners[(d.wall + 1) % 4])
-        u = (q - p) / np.linalg.norm(q - p)
-        inward = np.array([-u[1], u[0]])  # the room lies to the left of a ccw edge
-        a = p + u * d.offset + inward * 0.01
-        b = a + u * d.width
+        a, b, inward = _door_ends(room, d)
+        a, b = a + inward * 0.01, b + inward * 0.01  # the panel stands 1 cm in front of the wall
         s.quad((*a, 0.0), (*a, d.height), (*b, d.height), (*b, 0.0), DOOR, d.rgb)
     if room.poster:
         w, h = room.poster_size
@@ -151,10 +168,7 @@ def _room_part(room: BoxRoom, tile_m: float, furniture: bool = True) -> MeshPart
                room.poster_rgb)
     for f in room.furniture if furniture else ():
         _box(s, f)
-    v = np.concatenate(s.tris).astype(np.float32)
-    f = np.arange(len(v), dtype=np.int32).reshape(-1, 3)
-    fc = np.asarray(s.colours, np.uint8)
-    return MeshPart(room.room_id, v, f, face_colors=fc, face_labels=np.asarray(s.labels, np.int32))
+    return s.part(room.room_id)
 
 
 def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5, furniture: bool = True) -> tuple[MeshScene, list[Room]]:
@@ -163,7 +177,69 @@ def box_rooms(rooms: list[BoxRoom], tile_m: float = 0.5, furniture: bool = True)
     parts = [_room_part(r, tile_m, furniture) for r in rooms]
     regions = []
     for r in rooms:
-        x0, y0 = r.origin
-        X, Y = r.size
-        regions.append(Room(r.room_id, np.array([(x0, y0), (x0 + X, y0), (x0 + X, y0 + Y), (x0, y0 + Y)]), r.height))
+        # doors on the wall line, as a floor plan draws them (the mesh's panel stands 1 cm off it)
+        doors = tuple(WallObject(DOOR, *_door_ends(r, d)[:2], 0.0, d.height) for d in r.doors)
+        regions.append(Room(r.room_id, _corners(r), r.height, objects=doors))
     return MeshScene(parts), regions
+
+
+def furnished(rooms: list[Room], furniture: tuple[Furniture, ...] = ()) -> tuple[MeshScene, MeshScene]:
+    """(the photographed room, its layout mesh): :func:`~meshloc.meshes.floorplan.floorplan_scene` of
+    floor-plan rooms with and without furniture boxes (one more part, label "object")."""
+    from meshloc.meshes.floorplan import floorplan_scene
+
+    bare = floorplan_scene(rooms)
+    if not furniture:
+        return bare, bare
+    s = _Soup()
+    for f in furniture:
+        _box(s, f)
+    return MeshScene(list(bare.parts) + [s.part("furniture")], origin=bare.origin, crs=bare.crs), bare
+
+
+def l_room() -> tuple[Room, tuple[Furniture, ...]]:
+    """An L-shaped living room (6 x 4.5 m, 2.6 m high) with two doors, two windows and three pieces of
+    furniture: the generated room of the layout path's tests and benchmark."""
+    from meshloc.meshes.floorplan import WINDOW
+
+    poly = np.array([(0, 0), (6, 0), (6, 2.5), (3.5, 2.5), (3.5, 4.5), (0, 4.5)], np.float64)
+    objects = (WallObject(DOOR, np.array([1.0, 0.0]), np.array([1.9, 0.0]), 0.0, 2.05),  # south wall
+               WallObject(WINDOW, np.array([6.0, 0.6]), np.array([6.0, 1.9]), 0.9, 2.0),  # east wall
+               WallObject(WINDOW, np.array([2.6, 4.5]), np.array([1.2, 4.5]), 0.85, 1.95),  # north wall
+               WallObject(DOOR, np.array([0.0, 3.3]), np.array([0.0, 2.4]), 0.0, 2.05))  # west wall
+    furniture = (Furniture((4.6, 2.05), (2.0, 0.8, 0.8), (90, 110, 140)),  # sofa along the inner wall
+                 Furniture((1.6, 2.2), (1.2, 0.8, 0.75), (150, 100, 60)),  # table
+                 Furniture((0.35, 0.45), (0.6, 0.5, 1.8), (200, 200, 205)))  # cabinet in a corner
+    return Room("living", poly, 2.6, objects=objects), furniture
+
+
+def photo_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A render made to look photographed: exposure gain, gamma, lens blur and sensor noise."""
+    import cv2
+
+    x = rgb.astype(np.float32) / 255.0
+    x = np.clip(x * rng.uniform(0.7, 1.2), 0, 1) ** rng.uniform(0.8, 1.25)
+    x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, 1.0))
+    x = x + rng.normal(0, 0.02, x.shape)
+    return (np.clip(x, 0, 1) * 255).astype(np.uint8)
+
+
+def room_poses(room: Room, furniture: tuple[Furniture, ...], n: int, rng: np.random.Generator,
+               clearance_m: float = 0.5, tilt_deg: float = 0.0) -> list:
+    """``n`` camera poses standing in ``room``: at least ``clearance_m`` from its walls and 0.2 m from
+    the furniture, 1.3-1.7 m high, any yaw, pitch and roll within ``tilt_deg`` (and a third of it)."""
+    from shapely.geometry import Point, Polygon, box
+
+    from meshloc.geometry.pose import Pose
+
+    free = Polygon(room.polygon).buffer(-clearance_m)
+    for f in furniture:
+        (cx, cy), (sx, sy, _) = f.center, f.size
+        free = free.difference(box(cx - sx / 2 - 0.2, cy - sy / 2 - 0.2, cx + sx / 2 + 0.2, cy + sy / 2 + 0.2))
+    (x0, y0, x1, y1), out = free.bounds, []
+    while len(out) < n:
+        c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(1.3, 1.7)])
+        if free.contains(Point(c[:2])):
+            out.append(Pose.from_yaw_pitch(c, rng.uniform(0, 360), rng.uniform(-tilt_deg, tilt_deg),
+                                           rng.uniform(-tilt_deg / 3, tilt_deg / 3)))
+    return out
