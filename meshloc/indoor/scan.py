@@ -21,9 +21,8 @@ pose (further than ``distinct_m`` or turned by more than ``distinct_yaw_deg``) w
 rectangle without doors is the same turned by 180 degrees, and a photo of a single plain wall
 slides along it: both get no_fix.
 
-Status: experimental, not wired into :class:`~meshloc.indoor.localize.IndoorLocalizer`: it works on
-generated rooms (``benchmarks/indoor_scan.py``) but not yet on ZInD's (``benchmarks/indoor_scan_zind.py``,
-where other lines outscore the walls); the README has the figures.
+Status: experimental, not in :class:`~meshloc.indoor.localize.IndoorLocalizer`: it works on generated rooms
+(``benchmarks/indoor_scan.py``), not yet on ZInD's (``benchmarks/indoor_scan_zind.py``; README).
 """
 
 from __future__ import annotations
@@ -129,8 +128,8 @@ def wall_scan(image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_de
             up_dir.append(ang)
         # a segment across the horizon band is no horizontal line
 
-    cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
-    return WallScan(cat(down, (0, 3)), cat(up, (0, 3)), cat(down_dir, (0,)), cat(up_dir, (0,)))
+    return WallScan(*(np.concatenate(p) if p else np.zeros(shape)
+                      for p, shape in ((down, (0, 3)), (up, (0, 3)), (down_dir, (0,)), (up_dir, (0,)))))
 
 
 # ---------------------------------------------------------------------------- the floor plan's walls
@@ -189,10 +188,8 @@ class WallField:
         my = np.concatenate([uv[:, 1], np.full(pad, -10, np.float32)]).reshape(-1, 1024)
         val = cv2.remap(self.value, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         val = val.reshape(-1)[:n].reshape(shape)
-        if not with_angle:
-            return val
-        ang = cv2.remap(self.angle, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-        return val, ang.reshape(-1)[:n].reshape(shape)
+        ang = cv2.remap(self.angle, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) if with_angle else None
+        return (val, ang.reshape(-1)[:n].reshape(shape)) if with_angle else val
 
 
 def plan_lines(rooms: Sequence[Room], merge_m: float = 0.02) -> dict[float, list[np.ndarray]]:
@@ -206,10 +203,8 @@ def plan_lines(rooms: Sequence[Room], merge_m: float = 0.02) -> dict[float, list
         by_z.setdefault(key, []).append(np.asarray(line, np.float64))
 
     for r in rooms:
-        poly = np.asarray(r.polygon, np.float64)
-        walls = [np.vstack([poly, poly[:1]])]
-        walls += [np.vstack([np.asarray(p, np.float64), np.asarray(p, np.float64)[:1]]) for p in r.internal]
-        for w in walls:
+        for w in (np.asarray(p, np.float64) for p in [r.polygon, *r.internal]):
+            w = np.vstack([w, w[:1]])  # closed
             add(0.0, w)
             add(r.ceiling_height, w)
         for o in r.objects:
@@ -255,8 +250,7 @@ class _Side:
 
 @dataclass(frozen=True, eq=False)
 class _Lifted:
-    """A scan lifted for one room: below and above the horizon, and the score's denominator (the
-    weight of every ray)."""
+    """A scan lifted for one room: both sides of the horizon, and the score's denominator (all rays' weight)."""
 
     sides: list[_Side]
     total: float
@@ -421,17 +415,24 @@ class ScanLocalizer:
     def localize(self, image: np.ndarray, camera: Camera, height: float, pitch_deg: float = 0.0,
                  roll_deg: float = 0.0, rooms: Sequence[str] | None = None) -> ScanResult:
         """``height``: the camera above the floor (metres); ``rooms``: the room ids to search (all)."""
+        if camera.is_panorama:
+            raise ValueError("ScanLocalizer.localize: a perspective photo is needed (got a panorama camera)")
+        t0 = time.perf_counter()
+        scan = wall_scan(image, camera, pitch_deg, roll_deg, self.config)
+        res = self.localize_scan(scan, height, pitch_deg, roll_deg, rooms)
+        res.times["scan_lines"] = time.perf_counter() - t0 - sum(res.times.values())
+        return res
+
+    def localize_scan(self, scan: WallScan, height: float, pitch_deg: float = 0.0, roll_deg: float = 0.0,
+                      rooms: Sequence[str] | None = None) -> ScanResult:
+        """:meth:`localize` from a scan already made (of a photo, or of a panorama's faces)."""
         from scipy import ndimage
 
         c = self.config
-        if camera.is_panorama:
-            raise ValueError("ScanLocalizer.localize: a perspective photo is needed (got a panorama camera)")
         if rooms is not None and (unknown := sorted(set(rooms) - {r.room_id for r in self.rooms})):
             raise ValueError(f"ScanLocalizer.localize: no such room in the floor plan: {', '.join(unknown)}")
         if not height > 0:
             raise ValueError(f"ScanLocalizer.localize: the camera height must be above the floor, got {height}")
-        t0 = time.perf_counter()
-        scan = wall_scan(image, camera, pitch_deg, roll_deg, c)
         t1 = time.perf_counter()
         peaks: list[_Cand] = []
         lifted: dict[int, _Lifted] = {}
@@ -463,7 +464,7 @@ class ScanLocalizer:
         if not peaks:
             why = (f"too few line points ({n_pts} < {c.min_points})" if n_pts < c.min_points
                    else f"none of {n_pts} line points lifts within {c.max_range_m:g} m")
-            return ScanResult(None, f"layout scan: {why}", 0.0, None, n_pts, times={"scan_lines": t1 - t0, "scan_search": t2 - t1})
+            return ScanResult(None, f"layout scan: {why}", 0.0, None, n_pts, times={"scan_search": t2 - t1})
         peaks.sort(key=lambda p: -p.score)
         # non-maximum suppression: candidates at least 0.3 m or 6 degrees apart
         kept: list[_Cand] = []
@@ -488,7 +489,7 @@ class ScanLocalizer:
         room = self.rooms[best.room]
         pose = Pose.from_yaw_pitch(np.array([best.xy[0], best.xy[1], height]), best.yaw, pitch_deg, roll_deg)
         margin = (best.score - max(a.score for a in alts)) / max(best.score, 1e-9) if alts else None
-        times = {"scan_lines": t1 - t0, "scan_search": t2 - t1, "scan_refine": t3 - t2}
+        times = {"scan_search": t2 - t1, "scan_refine": t3 - t2}
         out = dict(score=best.score, margin=margin, n_points=n_pts, best=pose, room=room.room_id, times=times)
         if best.score < c.min_score:
             return ScanResult(None, f"layout scan: lines explained too poorly ({best.score:.2f} < {c.min_score:g})", **out)
