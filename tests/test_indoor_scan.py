@@ -10,7 +10,8 @@ import pytest
 import renderers
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
-from meshloc.indoor.scan import ScanLocalizer, WallField, plan_lines, wall_scan
+from meshloc.indoor.scan import ScanLocalizer, wall_scan
+from meshloc.indoor.walls import WallField, by_direction, direction_weights, plan_lines
 from meshloc.meshes.floorplan import Room
 from meshloc.synth.rooms import Furniture, furnished, l_room, photo_noise, room_poses
 
@@ -24,6 +25,20 @@ def test_wall_field_is_the_truncated_distance_and_the_nearest_walls_direction():
     assert v[0] == pytest.approx(1 - 0.5 ** 2, abs=0.03)  # 5 cm from the first segment, tau 10 cm
     assert v[1] == 0.0 and v[3] == 0.0  # beyond tau; outside the grid
     assert a[0] == pytest.approx(0.0, abs=1e-6) and a[2] == pytest.approx(np.pi / 2, abs=1e-6)
+
+
+def test_direction_bins_split_walls_and_share_each_direction_between_the_two_nearest_bins():
+    square = np.array([[0, 0], [4, 0], [4, 3], [0, 3], [0, 0]], np.float64)
+    diag = np.array([[0, 0], [1, 1]], np.float64)
+    bins = by_direction([square, diag], 4)
+    assert [len(b) for b in bins] == [2, 1, 2, 0]  # east-west, the diagonal, north-south, none at 135 degrees
+    theta = np.radians(np.array([0.0, 22.5, 45.0, 179.0, 100.0]))
+    a = direction_weights(theta, 4)
+    np.testing.assert_allclose(a.sum(axis=0), 1.0)
+    np.testing.assert_allclose(a[:, 0], [1, 0, 0, 0], atol=1e-12)  # on a bin's centre: all of it there
+    np.testing.assert_allclose(a[[0, 1], 1], [0.5, 0.5])  # half-way: shared equally
+    assert a[0, 3] > 0.9 and a[3, 3] > 0  # 179 degrees is next to 0 (directions are mod 180)
+    assert a[2, 4] > a[3, 4] > 0 and a[0, 4] == a[1, 4] == 0  # 100 degrees: mostly 90, some 135
 
 
 def test_plan_lines_put_door_and_window_edges_on_their_own_planes():

@@ -8,7 +8,7 @@ the horizon, lifted to the floor and ceiling, make a 2D scan of the room around 
 the camera's own frame: what a laser scanner would see, and what a floor plan draws. The pose
 is where, and which way turned, that scan falls on the floor plan's walls: correlative scan
 matching (Olson, ICRA 2009) against a truncated distance field of the walls, every yaw on a
-coarse grid at once (FFT over positions), then a local search at a finer step.
+coarse grid at once (FFT over positions, the walls in 4 direction bins), then a local search at a finer step.
 
 Lines that are not room boundaries (floor tiles, furniture edges, door lintels lifted to the
 ceiling they are not on) land off the walls and cost nothing but their share of the score: the
@@ -36,6 +36,7 @@ import numpy as np
 
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
+from meshloc.indoor.walls import WallField, by_direction, direction_weights, plan_lines, rotate_yaw
 from meshloc.meshes.floorplan import Room
 
 
@@ -51,6 +52,9 @@ class ScanConfig:
     coarse_res_m: float = 0.08
     coarse_tau_m: float = 0.25
     coarse_yaw_deg: float = 2.0
+    # the coarse search's walls in this many direction bins, each scan sample scored against its own
+    # direction's (0: every wall against every sample, no directions)
+    coarse_directions: int = 4
     fine_res_m: float = 0.02
     wall_clearance_m: float = 0.15  # the camera this far inside its room (negative: outside, e.g. in a doorway)
     prescored: int = 120  # coarse peaks (local maxima) scored again with the fine score
@@ -132,88 +136,6 @@ def wall_scan(image: np.ndarray, camera: Camera, pitch_deg: float = 0.0, roll_de
                       for p, shape in ((down, (0, 3)), (up, (0, 3)), (down_dir, (0,)), (up_dir, (0,)))))
 
 
-# ---------------------------------------------------------------------------- the floor plan's walls
-def _rotate(points: np.ndarray, yaw_deg: float | np.ndarray) -> np.ndarray:
-    """Points of the yaw-0 frame turned to ``yaw_deg`` (the pose convention: yaw turns clockwise)."""
-    a = -np.radians(np.asarray(yaw_deg, np.float64))
-    c, s = np.cos(a), np.sin(a)
-    x, y = points[..., 0], points[..., 1]
-    if np.ndim(a):
-        return np.stack([c[:, None] * x - s[:, None] * y, s[:, None] * x + c[:, None] * y], axis=-1)
-    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
-
-
-@dataclass(eq=False)
-class WallField:
-    """1 - (min(d, tau) / tau)^2 of the distance d to the nearest wall, on a grid (row = y, column = x),
-    and that wall's direction (radians, mod pi)."""
-
-    value: np.ndarray  # (H, W) float32
-    angle: np.ndarray  # (H, W) float32
-    origin: np.ndarray  # world (x, y) of pixel (0, 0)'s centre
-    res: float
-
-    @classmethod
-    def of_walls(cls, walls: Sequence[np.ndarray], lo: np.ndarray, hi: np.ndarray, res: float,
-                 tau: float) -> "WallField":
-        """``walls``: polylines (K, 2), closed or not, drawn between ``lo`` and ``hi`` (world metres)."""
-        from scipy import ndimage
-
-        W, H = (np.ceil((hi - lo) / res).astype(int) + 1)
-        img = np.full((H, W), 255, np.uint8)
-        ang = np.zeros((H, W), np.float32)
-        for w in walls:
-            w = np.asarray(w, np.float64)
-            for a, b in zip(w[:-1], w[1:]):
-                if np.allclose(a, b):
-                    continue
-                p0, p1 = (tuple(int(v) for v in np.round((e - lo) / res * 16)) for e in (a, b))  # 4 fractional bits
-                # the same pixels in both images: the line, and its direction
-                cv2.line(img, p0, p1, 0, 1, cv2.LINE_8, shift=4)
-                cv2.line(ang, p0, p1, float(np.arctan2(b[1] - a[1], b[0] - a[0]) % np.pi), 1, cv2.LINE_8, shift=4)
-        d, (iy, ix) = ndimage.distance_transform_edt(img > 0, return_indices=True)
-        d = d * res
-        return cls((1.0 - (np.minimum(d, tau) / tau) ** 2).astype(np.float32), ang[iy, ix],
-                   np.asarray(lo, np.float64), res)
-
-    def sample(self, xy: np.ndarray, with_angle: bool = False):
-        """Bilinear values at world points (..., 2), 0 outside the grid (and the nearest wall's direction
-        there, nearest pixel, when ``with_angle``)."""
-        shape = xy.shape[:-1]
-        uv = ((xy.reshape(-1, 2) - self.origin) / self.res).astype(np.float32)
-        # cv2.remap wants maps under 32767 wide: (rows, 1024)
-        n = len(uv)
-        pad = (-n) % 1024
-        mx = np.concatenate([uv[:, 0], np.full(pad, -10, np.float32)]).reshape(-1, 1024)
-        my = np.concatenate([uv[:, 1], np.full(pad, -10, np.float32)]).reshape(-1, 1024)
-        val = cv2.remap(self.value, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        val = val.reshape(-1)[:n].reshape(shape)
-        ang = cv2.remap(self.angle, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) if with_angle else None
-        return (val, ang.reshape(-1)[:n].reshape(shape)) if with_angle else val
-
-
-def plan_lines(rooms: Sequence[Room], merge_m: float = 0.02) -> dict[float, list[np.ndarray]]:
-    """The floor plan's horizontal lines by height: every wall at the floor (z = 0) and at its room's
-    ceiling, and the tops and bottoms of doors, windows and openings strictly between the two (the lines
-    that tell a room from itself turned around). Heights within ``merge_m`` share one plane."""
-    by_z: dict[float, list[np.ndarray]] = {}
-
-    def add(z: float, line: np.ndarray) -> None:
-        key = next((k for k in by_z if abs(k - z) <= merge_m), round(float(z), 3))
-        by_z.setdefault(key, []).append(np.asarray(line, np.float64))
-
-    for r in rooms:
-        for w in (np.asarray(p, np.float64) for p in [r.polygon, *r.internal]):
-            w = np.vstack([w, w[:1]])  # closed
-            add(0.0, w)
-            add(r.ceiling_height, w)
-        for o in r.objects:
-            for z in (o.bottom, o.top):
-                if 0.05 < z < r.ceiling_height - 0.05:
-                    add(z, np.stack([o.p0, o.p1]))
-    return by_z
-
-
 # ---------------------------------------------------------------------------- localize
 @dataclass(eq=False)
 class ScanResult:
@@ -280,10 +202,12 @@ class ScanLocalizer:
         lo_f, hi_f = allp.min(axis=0) - 0.5, allp.max(axis=0) + 0.5
         self.fine = {z: WallField.of_walls(lines[z], lo_f, hi_f, c.fine_res_m, c.tau_m) for z in self.heights}
         lo, hi = allp.min(axis=0) - c.max_range_m, allp.max(axis=0) + c.max_range_m
-        coarse = WallField.of_walls(lines[0.0], lo, hi, c.coarse_res_m, c.coarse_tau_m)
+        # the coarse search uses the floor's walls alone, in direction bins (None: a bin without walls)
+        groups = by_direction(lines[0.0], c.coarse_directions) if c.coarse_directions else [lines[0.0]]
+        fields = [WallField.of_walls(g, lo, hi, c.coarse_res_m, c.coarse_tau_m) if g else None for g in groups]
         self._origin = lo
-        self._shape = coarse.value.shape
-        self._FG0 = fft.rfft2(coarse.value, workers=2)  # the coarse search uses the floor's walls alone
+        self._shape = next(f for f in fields if f is not None).value.shape
+        self._FG = [fft.rfft2(f.value, workers=2) if f is not None else None for f in fields]
         # where the camera may stand, per room: inside it, clear of its walls (coarse grid)
         H, W = self._shape
         self._room_at = np.full((H, W), -1, np.int32)  # the room index of every cell the camera may stand in
@@ -318,24 +242,35 @@ class ScanLocalizer:
     def _coarse_volume(self, lifted: _Lifted, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(yaws, (Y, H, W) weighted score sums) at every coarse cell and yaw, by FFT correlation.
 
-        S(t) = sum over points of w_i G(t + q_i), each ray lifted to the floor or the ceiling, against the
-        floor's walls (the ceiling's walls are the same lines; the door and window planes join in the
-        fine score): the field correlated with the splat of the turned points, in the frequency domain,
-        a batch of yaws at a time."""
+        S(t) = sum over bins b and points i of a_b(i) w_i G_b(t + q_i), each ray lifted to the floor or the
+        ceiling, against the floor's walls of direction bin b (the ceiling's walls are the same lines; the
+        door and window planes join in the fine score), a_b(i) the share of the point's turned direction
+        in bin b: each bin's field correlated with the splat of the turned points, in the frequency
+        domain, a batch of yaws at a time. Without the bins, clutter lines of any direction near a wall
+        count as much as the wall's own line, and a panorama's thousands of samples bury the truth."""
         c, fft = self.config, self._fft
         H, W = self._shape
         yaws = np.arange(0.0, 360.0, c.coarse_yaw_deg)
         out = np.full((len(yaws), H, W), -np.inf, np.float32)
         pts = np.concatenate([sd.primary for sd in lifted.sides])
         w = np.concatenate([sd.weights for sd in lifted.sides])
+        dirs = np.concatenate([sd.dirs for sd in lifted.sides])
         for k0 in range(0, len(yaws), 16):
             ys = yaws[k0:k0 + 16]
-            q = _rotate(pts, ys) / c.coarse_res_m  # (B, N, 2)
+            q = rotate_yaw(pts, ys) / c.coarse_res_m  # (B, N, 2)
             u, v = np.round(q[..., 0]).astype(np.int64) % W, np.round(q[..., 1]).astype(np.int64) % H
             flat = (np.arange(len(ys))[:, None] * (H * W) + v * W + u).ravel()
-            splat = np.bincount(flat, weights=np.tile(w, len(ys)), minlength=len(ys) * H * W).reshape(len(ys), H, W)
-            # correlation: ifft(FG * conj(FK)) = sum_q G(t + q) K(q)
-            s = fft.irfft2(self._FG0 * np.conj(fft.rfft2(splat, workers=2)), s=(H, W), workers=2)
+            # each sample's share of each direction bin at these yaws (the pose turns clockwise)
+            shares = (direction_weights((dirs[None, :] - np.radians(ys)[:, None]) % np.pi, c.coarse_directions)
+                      if c.coarse_directions else np.ones((1, len(ys), len(w))))
+            acc = 0.0
+            for FG, share in zip(self._FG, shares):
+                if FG is None:
+                    continue
+                splat = np.bincount(flat, weights=(share * w).ravel(), minlength=len(ys) * H * W).reshape(len(ys), H, W)
+                # correlation: ifft(FG * conj(FK)) = sum_q G(t + q) K(q); the bins' sum is taken before the inverse
+                acc = acc + FG * np.conj(fft.rfft2(splat, workers=2))
+            s = fft.irfft2(acc, s=(H, W), workers=2)
             out[k0:k0 + len(ys)] = np.where(inside, s, -np.inf)
         return yaws, out
 
@@ -347,7 +282,7 @@ class ScanLocalizer:
             turned = (sd.dirs[None, :] - np.radians(yaws)[:, None]).astype(np.float32)  # the pose turns clockwise
             best = None
             for z, pts in zip(sd.heights, sd.points if sd.points is not None else []):
-                v, wall = self.fine[z].sample(_rotate(pts, yaws) + xy[:, None, :], with_angle=True)  # (M, N)
+                v, wall = self.fine[z].sample(rotate_yaw(pts, yaws) + xy[:, None, :], with_angle=True)  # (M, N)
                 # a line explains a wall only along it: cos^8 of the angle between them (0.3 at 30 degrees)
                 c2 = np.cos(wall - turned) ** 2
                 v *= (c2 * c2) ** 2
@@ -471,7 +406,7 @@ class ScanLocalizer:
         for p in peaks:
             if all(float(np.linalg.norm(p.xy - k.xy)) > 0.3 or abs((p.yaw - k.yaw + 180) % 360 - 180) > 6 for k in kept):
                 kept.append(p)
-        # the coarse score has no directions and no door / window planes: every peak is scored again with the
+        # the coarse score has coarse directions and no door / window planes: every peak is scored again with the
         # fine score around it (3 x 3 cells x 3 yaws at half the coarse step), and the best are refined
         by_room: dict[int, list[_Cand]] = {}
         for p in kept[: c.prescored]:
