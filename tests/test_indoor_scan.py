@@ -10,7 +10,7 @@ import pytest
 import renderers
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
-from meshloc.indoor.scan import ScanLocalizer, wall_scan
+from meshloc.indoor.scan import ScanConfig, ScanLocalizer, wall_scan
 from meshloc.indoor.walls import WallField, by_direction, direction_weights, plan_lines
 from meshloc.meshes.floorplan import Room
 from meshloc.synth.rooms import Furniture, furnished, l_room, photo_noise, room_poses
@@ -67,11 +67,12 @@ def test_lifted_lines_of_a_layout_render_fall_on_the_floor_plan_at_the_true_pose
     assert at(c[:2], yaw + 3.0) < truth - 0.15 and at(c[:2], yaw - 3.0) < truth - 0.15
 
 
-def test_scan_path_localizes_photos_of_a_furnished_room_and_no_wrong_fix():
+@pytest.mark.parametrize("directions", [4, 0], ids=["direction bins", "undirected"])
+def test_scan_path_localizes_photos_of_a_furnished_room_and_no_wrong_fix(directions):
     room, furn = l_room()
     scene, _ = furnished([room], furn)
     rq = renderers.create("embree", scene)
-    loc = ScanLocalizer([room])
+    loc = ScanLocalizer([room], ScanConfig(coarse_directions=directions))
     rng = np.random.default_rng(11)
     right = ok = 0
     for gt in room_poses(room, furn, 6, rng, tilt_deg=10.0):
@@ -102,6 +103,8 @@ def test_scan_path_refuses_bad_input_with_one_line():
     room, _ = l_room()
     with pytest.raises(ValueError, match="no rooms"):
         ScanLocalizer([])
+    with pytest.raises(ValueError, match="coarse_directions"):
+        ScanConfig(coarse_directions=-1)
     loc = ScanLocalizer([room])
     img = np.zeros((240, 320, 3), np.uint8)
     with pytest.raises(ValueError, match="no such room in the floor plan: attic"):

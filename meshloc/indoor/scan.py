@@ -70,6 +70,8 @@ class ScanConfig:
         if not (0 < self.tau_m < 0.5 and self.coarse_tau_m > 0 and self.coarse_res_m > 0 and self.fine_res_m > 0
                 and self.candidates >= 1 and self.rivals >= 0 and self.max_range_m > 0):
             raise ValueError(f"ScanConfig: 0 < tau < 0.5 m, positive resolutions and range, candidates >= 1; got {self}")
+        if not (isinstance(self.coarse_directions, int) and 0 <= self.coarse_directions <= 36):
+            raise ValueError(f"ScanConfig.coarse_directions: an integer 0..36 (0: no direction bins), got {self.coarse_directions!r}")
 
 
 # ---------------------------------------------------------------------------- the query's scan
