@@ -17,21 +17,21 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from meshloc.evaluation.folds import fold_split, load_floor
+from meshloc.evaluation.folds import fold_split, textured_rooms
 from meshloc.evaluation.indoor import perspective_crop
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.util.files import write_json_atomic
 
+from indoor_scan_zind import TOUR, load_tour  # benchmarks/ is on the path when run
+
 ROOT = Path(__file__).resolve().parents[1]
-TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 BINS_PER_DEG = 2
 
 
@@ -67,17 +67,15 @@ def main() -> None:
     ap.add_argument("--tol", type=float, default=1.0, help="bearing tolerance (degrees)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "indoor_bearings_zind.json")
     args = ap.parse_args()
-    if not args.tour.is_dir():
-        sys.exit(f"{args.tour}: no ZInD tour here (the shared data folder is absent)")
     load0, t_start = os.getloadavg()[0], time.perf_counter()
-    floor, images = load_floor(args.tour)
+    floor, images = load_tour(args.tour)
     folds = fold_split([p.name for p in floor.panos], 4, 0)
     B = 360 * BINS_PER_DEG
     yaws = np.arange(B) / BINS_PER_DEG
     per = []
     for p in floor.panos:
         fold = next(f for f in folds if p.name in f)
-        if p.room_id in {q.room_id for q in floor.panos if q.name not in fold}:
+        if p.room_id in textured_rooms(floor.panos, fold):
             continue  # textured in its fold
         room = next(r for r in floor.rooms if r.room_id == p.room_id)
         v = verticals(images[p.name], args.width, args.min_span)

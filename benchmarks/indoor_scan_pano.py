@@ -22,22 +22,23 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from meshloc.evaluation.folds import WRONG_FIX_M, fold_split, load_floor
+from meshloc.evaluation.folds import WRONG_FIX_M, fold_split, textured_rooms
 from meshloc.evaluation.indoor import perspective_crop
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.scan import ScanConfig, ScanLocalizer, WallScan, wall_scan
+from meshloc.indoor.walls import rotate_yaw
 from meshloc.util.files import write_json_atomic
 
+from indoor_scan_zind import TOUR, load_tour  # benchmarks/ is on the path when run
+
 ROOT = Path(__file__).resolve().parents[1]
-TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 FACES = [(float(y), 0.0) for y in range(0, 360, 90)] + [(0.0, 89.0), (0.0, -89.0)]  # (yaw, pitch) degrees
 MARGINS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 
@@ -51,10 +52,9 @@ def pano_scan(image: np.ndarray, width: int, config: ScanConfig) -> WallScan:
     for yaw, pitch in FACES:
         face = perspective_crop(image, pcam, at0, cam, Pose.from_yaw_pitch(np.zeros(3), yaw, pitch, 0.0))
         s = wall_scan(face, cam, pitch, 0.0, config)
-        # the face's yaw-0 frame -> the panorama's: turned by the face's yaw (clockwise), as the localizer turns
-        a = -np.radians(yaw)
-        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        parts.append((s.down @ R.T, s.up @ R.T, (s.down_dir - np.radians(yaw)) % np.pi, (s.up_dir - np.radians(yaw)) % np.pi))
+        # the face's yaw-0 frame -> the panorama's: turned by the face's yaw, as the localizer turns a scan
+        turn = lambda d: np.column_stack([rotate_yaw(d[:, :2], yaw), d[:, 2]])  # noqa: E731
+        parts.append((turn(s.down), turn(s.up), (s.down_dir - np.radians(yaw)) % np.pi, (s.up_dir - np.radians(yaw)) % np.pi))
     return WallScan(*(np.concatenate([p[i] for p in parts]) for i in range(4)))
 
 
@@ -76,17 +76,15 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=480, help="cube face size (pixels)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "indoor_scan_pano.json")
     args = ap.parse_args()
-    if not args.tour.is_dir():
-        sys.exit(f"{args.tour}: no ZInD tour here (the shared data folder is absent)")
     load0, t_start = os.getloadavg()[0], time.perf_counter()
-    floor, images = load_floor(args.tour)
+    floor, images = load_tour(args.tour)
     # gate open, candidates up to 20 cm outside a room (panoramas in doorways), as benchmarks/indoor_scan_zind.py
     loc = ScanLocalizer(floor.rooms, replace(ScanConfig(), min_margin=0.0, min_score=0.0, wall_clearance_m=-0.2))
     folds = fold_split([p.name for p in floor.panos], 4, 0)  # the eval's folds (seed 0)
     per = []
     for i, p in enumerate(floor.panos):
         fold = next(f for f in folds if p.name in f)
-        textured = {q.room_id for q in floor.panos if q.name not in fold}
+        textured = textured_rooms(floor.panos, fold)
         untextured = [r.room_id for r in floor.rooms if r.room_id not in textured]
         t0 = time.perf_counter()
         scan = pano_scan(images[p.name], args.width, loc.config)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from meshloc.evaluation.folds import WRONG_FIX_M, fold_split, load_floor
+from meshloc.evaluation.folds import WRONG_FIX_M, fold_split, load_floor, textured_rooms
 from meshloc.evaluation.indoor import CropProtocol, IndoorEvalConfig, cut_crop
 from meshloc.indoor.scan import ScanConfig, ScanLocalizer, wall_scan
 from meshloc.util.files import write_json_atomic
@@ -46,7 +46,7 @@ def seed_queries(tour: Path, seed: int, loc: ScanLocalizer, floor, images) -> li
     by_name = {p.name: p for p in floor.panos}
     per = []
     for k, fold_names in enumerate(folds):
-        textured = {p.room_id for p in floor.panos if p.name not in fold_names}
+        textured = textured_rooms(floor.panos, fold_names)
         untextured = [r.room_id for r in floor.rooms if r.room_id not in textured]
         for spec in protocol.queries(k, list(fold_names)):  # every fold's draws, in order
             p = by_name[spec.pano]
@@ -67,6 +67,13 @@ def seed_queries(tour: Path, seed: int, loc: ScanLocalizer, floor, images) -> li
     return per
 
 
+def load_tour(tour: Path):
+    """(floor, images) of a ZInD tour; exits with one line when it is not there (no shared data folder)."""
+    if not tour.is_dir():
+        sys.exit(f"{tour}: no ZInD tour here (the shared data folder is absent)")
+    return load_floor(tour)
+
+
 def counts(per: list[dict], margin: float, score: float) -> dict:
     ok = [q for q in per if q["found"] and q["score"] >= score and (q["margin"] is None or q["margin"] >= margin)]
     near = lambda q, m: q["t_m"] <= m and q["r_deg"] <= 10  # noqa: E731
@@ -82,10 +89,8 @@ def main() -> None:
                     help="ScanConfig.wall_clearance_m (negative: candidates outside the rooms too)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "indoor_scan_zind.json")
     args = ap.parse_args()
-    if not args.tour.is_dir():
-        sys.exit(f"{args.tour}: no ZInD tour here (the shared data folder is absent)")
     load0, t_start = os.getloadavg()[0], time.perf_counter()
-    floor, images = load_floor(args.tour)
+    floor, images = load_tour(args.tour)
     # gate open; --clearance -0.2: candidates up to 20 cm outside a room (four of the nine single-panorama
     # rooms' panoramas stand in the doorway, 0-13 cm outside the room's polygon)
     loc = ScanLocalizer(floor.rooms, replace(ScanConfig(), min_margin=0.0, min_score=0.0,

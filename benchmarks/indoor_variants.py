@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from meshloc.evaluation.folds import fold_split, load_floor, texture_scene  # noqa: E402
+from meshloc.evaluation.folds import fold_split, load_floor, texture_scene, textured_rooms  # noqa: E402
 from meshloc.evaluation.indoor import IndoorEvalConfig, make_crops  # noqa: E402
 from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database, camera_height_from_poses  # noqa: E402
 from meshloc.indoor.rerank import hypotheses_from_peaks  # noqa: E402
@@ -105,7 +105,7 @@ def fold_data(k: int, seed: int, cache: Path, floor, images, spec: RingSpec | No
         db = build_database(scene, floor.rooms, DatabaseConfig(height=height, ring=spec))
         print(f"fold {k}: database {len(db)} in {time.perf_counter() - t0:.0f} s {db.manifest['timings_s']}")
         db.save(f_db)
-    textured = {p.room_id for p in floor.panos if p.name not in folds[k]}
+    textured = textured_rooms(floor.panos, folds[k])
     return scene, db, folds[k], textured
 
 

@@ -86,6 +86,13 @@ class Fold:
     textured_rooms: set[str]  # rooms where some panorama of another fold lies
 
 
+def textured_rooms(panos, fold_names: Sequence[str]) -> set[str]:
+    """The rooms textured for a fold: those where a panorama of another fold lies (the fold's own
+    panoramas are the queries, so they texture nothing)."""
+    names = set(fold_names)
+    return {p.room_id for p in panos if p.name not in names}
+
+
 def fold_split(names: Sequence[str], folds: int, seed: int | None) -> list[list[str]]:
     """Balanced folds, each in the given order: a seeded permutation dealt round-robin, or
     (``seed=None``) ``names[k::folds]``."""
@@ -246,14 +253,13 @@ def run_folds(floor, images: dict[str, np.ndarray], config, protocol: FoldProtoc
     fold_info: list[dict] = []
     notes: set[str] = set()
     for k, (fold_names, queries) in enumerate(zip(folds, plan)):
-        others = [p for p in floor.panos if p.name not in fold_names]
         todo = [q for q in queries if q.name not in finished]
         facts = done.get(fold_entry(k))
         if todo or facts is None:  # a fold with nothing left to do is neither textured nor rebuilt
             t0 = time.perf_counter()
             scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold_names), config)
             texture_s = round(time.perf_counter() - t0, 2)
-            fold = Fold(k, list(fold_names), scene, {p.room_id for p in others})
+            fold = Fold(k, list(fold_names), scene, textured_rooms(floor.panos, fold_names))
             worker = protocol.prepare(fold)
             try:
                 facts = {"note": note, "colorize": tstats, "texture_s": texture_s, **worker.info}
