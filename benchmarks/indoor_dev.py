@@ -7,7 +7,7 @@ Gate thresholds and the retrieval variants were chosen here.
     .venv/bin/python benchmarks/indoor_dev.py rings_upright  # rings only, upright PnP
     .venv/bin/python benchmarks/indoor_dev.py probe_8 --seed 4 --crops 4  # more development crops
 
-Writes benchmarks/results/indoor_dev/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
+Writes benchmarks/results/indoor_dev_480/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
 load average at start and end) and prints, from the tries, the most inliers any wrong place got
 and what other inlier thresholds of the gate would have given.
 """
@@ -26,13 +26,15 @@ from indoor_eval import with_load  # benchmarks/ is the script's path
 from indoor_gate import config as gate_config, per_query, place_try
 
 from meshloc.evaluation import indoor as ev
-from meshloc.evaluation.indoor import indoor_config_from_preset, run_indoor_eval
+from meshloc.evaluation.indoor import PRESETS, indoor_config_from_preset, run_indoor_eval
 from meshloc.indoor.verify import verify_image
 from meshloc.localization.refine import RefineConfig
 from meshloc.localization.verify import add_rerender
 
 ROOT = Path(__file__).resolve().parents[1]
 TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
+# the development runs of the 480 px preset (benchmarks/results/indoor_dev/ holds those of the 320 px one)
+DEV = ROOT / "benchmarks" / "results" / "indoor_dev_480"
 VARIANTS = {
     "local": {},
     "local_interleave": {"localize": {"merge": "interleave"}},
@@ -41,6 +43,10 @@ VARIANTS = {
     "probe_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8, "stop_inliers": 10 ** 6}}}},
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
+    # the "indoor-320" preset's settings: 4 cm texels from 1024 px panoramas, 320 x 240 crops matched at 320 px
+    "texel4_320": PRESETS["indoor-320"],
+    # the sharper texture alone (2 cm texels from the full panoramas), with the old 320 px queries
+    "texel2_320": {"crop_width": 320, "crop_height": 240, "localize": {"refine": {"verify": {"render_width": 320}}}},
 }
 
 
@@ -55,7 +61,7 @@ def summary(out: Path) -> None:
     wrong = sorted(t["inliers"] for t in tries if t["err_m"] is not None and t["err_m"] > 1.0)
     print(f"  most inliers at a wrong place (> 1 m): {wrong[-5:]}")
     pairs = [(t, place_try(t)) for t in tries if t["err_m"] is not None]
-    for floor in (30, 40, 50, 60):  # the gate itself at other minimums, without the checks (indoor_gate.py)
+    for floor in (30, 40, 50, 60, 80, 100):  # the gate itself at other minimums, without the checks (indoor_gate.py)
         good, bad = per_query(pairs, gate_config(floor, None))
         print(f"  gate at {floor} inliers: {good} within 50 cm, {bad} wrong")
 
@@ -65,11 +71,12 @@ def main() -> None:
     ap.add_argument("variant", choices=sorted(VARIANTS))
     ap.add_argument("--seed", type=int, default=1, help="crop seed (0, 2, 3 are the reported ones)")
     ap.add_argument("--crops", type=int, default=2, help="crops per panorama")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default benchmarks/results/indoor_dev/NAME)")
     args = ap.parse_args()
     if args.seed in (0, 2, 3):
         ap.error("seeds 0, 2 and 3 are the README's reported seeds, not development data")
     name = args.variant if (args.seed, args.crops) == (1, 2) else f"{args.variant}_seed{args.seed}_crops{args.crops}"
-    out = ROOT / "benchmarks" / "results" / "indoor_dev" / name
+    out = args.out or DEV / name
     tries: list[dict] = []
 
     def localize(self, spec):  # CropFold.localize, keeping every place try with its error

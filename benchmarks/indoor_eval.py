@@ -3,6 +3,7 @@ one after another, with the load average at start and end written next to each r
 
     .venv/bin/python benchmarks/indoor_eval.py            # seeds 0, 2, 3 -> benchmarks/results/indoor_eval*/
     .venv/bin/python benchmarks/indoor_eval.py --seeds 0  # one seed
+    .venv/bin/python benchmarks/indoor_eval.py --preset indoor-320 --results benchmarks/results/indoor_eval_320
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def out_dir(seed: int) -> Path:
-    return RESULTS / ("indoor_eval" if seed == 0 else f"indoor_eval_seed{seed}")
+def out_dir(seed: int, results: Path = RESULTS) -> Path:
+    return results / ("indoor_eval" if seed == 0 else f"indoor_eval_seed{seed}")
 
 
 def with_load(report_json: Path, load_start: float, load_end: float) -> dict:
@@ -37,15 +38,17 @@ def with_load(report_json: Path, load_start: float, load_end: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 2, 3])
+    ap.add_argument("--preset", default="indoor", help="meshloc indoor eval --preset (meshloc.evaluation.indoor.PRESETS)")
+    ap.add_argument("--results", type=Path, default=RESULTS, help="folder of the indoor_eval*/ outputs")
     args = ap.parse_args()
     if not TOUR.is_dir():
         sys.exit(f"{TOUR}: the ZInD sample tour is not here (../shared/data)")
     rows = []
     for seed in args.seeds:
-        out = out_dir(seed)
+        out = out_dir(seed, args.results)
         load0, t0 = os.getloadavg()[0], time.perf_counter()
         cmd = [str(Path(sys.executable).with_name("meshloc")), "indoor", "eval", "--zind", str(TOUR), "--folds", "4", "--crops", "4",
-               "--fov", "90", "--seed", str(seed), "--out", str(out)]
+               "--fov", "90", "--seed", str(seed), "--preset", args.preset, "--out", str(out)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
         run = {"command": " ".join(["meshloc", *cmd[1:]]), "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
                "load_avg_start": round(load0, 2), "load_avg_end": round(os.getloadavg()[0], 2)}

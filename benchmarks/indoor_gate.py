@@ -1,8 +1,9 @@
 """The indoor gate's thresholds, re-applied to the development runs' place tries (no localization run).
 
-    .venv/bin/python benchmarks/indoor_gate.py   # -> benchmarks/results/indoor_dev/gate.json
+    .venv/bin/python benchmarks/indoor_gate.py   # -> benchmarks/results/indoor_dev_480/gate.json
+    .venv/bin/python benchmarks/indoor_gate.py --dev benchmarks/results/indoor_dev --width 320  # the 320 px preset's
 
-Reads every benchmarks/results/indoor_dev/*/tries.json whose solved tries carry their evidence (the
+Reads every DEV/*/tries.json of a run with crops WIDTH wide (the preset's) whose solved tries carry their evidence (the
 re-render agreement; runs of benchmarks/indoor_dev.py since the gate gained its checks) and prints two
 tables for minimum inliers x minimum re-render ratio:
 
@@ -16,19 +17,21 @@ The tries do not depend on the gate's thresholds, so these numbers are exact for
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 from dataclasses import replace
 from pathlib import Path
 
+from meshloc.evaluation.indoor import indoor_config_from_preset
 from meshloc.geometry.pose import Pose
 from meshloc.indoor.verify import GateConfig, PlaceTry, gate
 from meshloc.localization.verify import evidence_from_funnel, verdict
 from meshloc.util.files import write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
-DEV = ROOT / "benchmarks" / "results" / "indoor_dev"
-FLOORS = (40, 45, 50, 55, 60, 70)
+DEV = ROOT / "benchmarks" / "results" / "indoor_dev_480"  # benchmarks/indoor_dev.py's runs
+FLOORS = (40, 45, 50, 55, 60, 70, 80, 100, 120)
 RATIOS = (None, 0.5, 0.7, 0.8)
 
 
@@ -64,9 +67,17 @@ def per_query(tries: list[tuple[dict, PlaceTry]], cfg: GateConfig) -> tuple[int,
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dev", type=Path, default=DEV, help="folder of the development runs (writes gate.json there)")
+    ap.add_argument("--width", type=int, default=indoor_config_from_preset().crop_width,
+                    help="crop width of the runs read (inlier counts grow with it)")
+    args = ap.parse_args()
+    dev = args.dev
     load0 = os.getloadavg()[0]
     runs: dict[str, list[tuple[dict, PlaceTry]]] = {}
-    for f in sorted(DEV.glob("*/tries.json")):
+    for f in sorted(dev.glob("*/tries.json")):
+        if json.loads((f.parent / "report.json").read_text())["config"]["crop_width"] != args.width:
+            continue  # another crop size's inlier counts (a variant of the development runs)
         solved = [t for t in json.loads(f.read_text())["tries"] if t["err_m"] is not None]
         if solved and all("verify_rr_agree" in t for t in solved):
             runs[f.parent.name] = [(t, place_try(t)) for t in solved]
@@ -102,7 +113,7 @@ def main() -> None:
                 cells.append(f"{good} / {bad}")
             print(f"| {floor} | " + " | ".join(cells) + " |")
     doc.update(load_avg_start=round(load0, 2), load_avg_end=round(os.getloadavg()[0], 2))
-    write_json_atomic(DEV / "gate.json", doc)
+    write_json_atomic(dev / "gate.json", doc)
 
 
 if __name__ == "__main__":

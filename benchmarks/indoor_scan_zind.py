@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from meshloc.evaluation.folds import WRONG_FIX_M, fold_split, load_floor, textured_rooms
-from meshloc.evaluation.indoor import CropProtocol, IndoorEvalConfig, cut_crop
+from meshloc.evaluation.indoor import CropProtocol, cut_crop, indoor_config_from_preset
 from meshloc.indoor.scan import ScanConfig, ScanLocalizer, wall_scan
 from meshloc.util.files import write_json_atomic
 
@@ -40,7 +40,8 @@ SCORES = (0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 def seed_queries(tour: Path, seed: int, loc: ScanLocalizer, floor, images) -> list[dict]:
-    config = IndoorEvalConfig(folds=4, crops=4, fov_deg=90.0, seed=seed)
+    # the 320 x 240 crops this benchmark was measured with (the scan reads the floor plan, not the texture)
+    config = indoor_config_from_preset("indoor-320", folds=4, crops=4, fov_deg=90.0, seed=seed)
     protocol = CropProtocol(floor, images, config)  # draws the crops exactly as the eval does
     folds = fold_split([p.name for p in floor.panos], config.folds, config.seed)
     by_name = {p.name: p for p in floor.panos}

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from meshloc.evaluation.folds import fold_split, load_floor, texture_scene, textured_rooms  # noqa: E402
-from meshloc.evaluation.indoor import IndoorEvalConfig, make_crops  # noqa: E402
+from meshloc.evaluation.indoor import indoor_config_from_preset, make_crops  # noqa: E402
 from meshloc.indoor.database import DatabaseConfig, PanoDatabase, build_database, camera_height_from_poses  # noqa: E402
 from meshloc.indoor.rerank import hypotheses_from_peaks  # noqa: E402
 from meshloc.indoor.rings import RingIndex, RingSpec, RingStats, find_peaks, query_ring, smooth_circular  # noqa: E402
@@ -93,7 +93,7 @@ def fold_data(k: int, seed: int, cache: Path, floor, images, spec: RingSpec | No
     if f_scene.is_file():
         scene = pickle.loads(f_scene.read_bytes())
     else:
-        scene, _, _ = texture_scene(floor.scene, floor.panos, images, set(folds[k]), IndoorEvalConfig())
+        scene, _, _ = texture_scene(floor.scene, floor.panos, images, set(folds[k]), indoor_config_from_preset("indoor-320"))
         f_scene.write_bytes(pickle.dumps(scene))
     if spec is None:
         db = None
@@ -128,7 +128,7 @@ def main() -> None:
     for k in (int(x) for x in args.folds.split(",")):
         scene, db, fold, textured = fold_data(k, args.seed, args.cache, floor, images, full)
         rng = np.random.default_rng(1000 * args.seed + k)
-        crops = [c for n in fold for c in make_crops(images[n], by_name[n], IndoorEvalConfig(crops=args.crops), rng)]
+        crops = [c for n in fold for c in make_crops(images[n], by_name[n], indoor_config_from_preset("indoor-320", crops=args.crops), rng)]
         for name in names:
             weights, xdim, mode = VARIANTS[name]
             cols, w = channel_selection(full, weights, xdim)

@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from meshloc.evaluation.folds import Fold, fold_split, load_floor, texture_scene  # noqa: E402
-from meshloc.evaluation.indoor import IndoorEvalConfig  # noqa: E402
+from meshloc.evaluation.indoor import indoor_config_from_preset  # noqa: E402
 from meshloc.evaluation.panoramas import PanoramaEvalConfig, PanoramaFold, PanoramaProtocol  # noqa: E402
 from meshloc.localization.refine import RefineConfig  # noqa: E402
 from meshloc.panoramic.pose import estimate_pose  # noqa: E402
@@ -67,7 +67,8 @@ def main() -> None:
     if args.rescore:
         return analyse(json.loads(out.read_text()), out, args.near)
 
-    config, pcfg = IndoorEvalConfig(folds=4, seed=args.seed), PanoramaEvalConfig()
+    # the texture this benchmark was measured with (4 cm texels from 1024 px panoramas)
+    config, pcfg = indoor_config_from_preset("indoor-320", folds=4, seed=args.seed), PanoramaEvalConfig()
     loose = RefineConfig(min_inliers=args.min_inliers, max_reproj_px=4.0)
     floor, images = load_floor(ZIND)
     names = [p.name for p in floor.panos]

@@ -133,6 +133,24 @@ def test_presets_build_optional_nested_configs():
     assert indoor_config_from_preset(database={"local": None}).database.local is None
 
 
+def test_crop_presets_match_the_query_at_its_own_width():
+    """Both crop presets verify a crop at the crop's own width (no resampling before matching), and
+    "indoor-320" differs from "indoor" only in the resolution of the texture and the crops."""
+    from dataclasses import asdict
+
+    from meshloc.evaluation.indoor import indoor_config_from_preset
+
+    new, old = indoor_config_from_preset("indoor"), indoor_config_from_preset("indoor-320")
+    for c in (new, old):
+        assert c.localize.refine.verify.render_width == c.crop_width
+        assert c.crop_width * 3 == c.crop_height * 4  # 4:3, the fov is horizontal
+    assert (old.crop_width, old.texel_size_m, old.source_width) == (320, 0.04, 1024)
+    assert new.crop_width > old.crop_width and new.texel_size_m < old.texel_size_m
+    a, b = asdict(new), asdict(old)
+    diff = {k for k in a if a[k] != b[k]}
+    assert diff == {"crop_width", "crop_height", "texel_size_m", "source_width", "localize"}
+    assert indoor_config_from_preset("indoor-320", seed=3).seed == 3
+
 @dataclass(frozen=True)
 class _Inner:
     sizes: tuple[int, ...] = (1,)

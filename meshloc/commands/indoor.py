@@ -118,7 +118,9 @@ def eval_cmd(
     out: Path = typer.Option(..., "--out", help="Output folder: report.json, report.md, per_query.csv (and errors.log "
                                                 "when a query hit a bug)."),
     preset: str = typer.Option("indoor", "--preset", help="Named settings to start from "
-                                                          "(meshloc.evaluation.indoor.PRESETS); options override them."),
+                                                          "(meshloc.evaluation.indoor.PRESETS: indoor, 480 x 360 crops "
+                                                          "on 2 cm texels; indoor-320, the earlier 320 x 240 crops on "
+                                                          "4 cm texels); options override them."),
     folds: Optional[int] = typer.Option(None, "--folds", min=2,
                                         help="Folds of panoramas (each is the query set once). [preset: 4]"),
     crops: Optional[int] = typer.Option(None, "--crops", min=1, help="Perspective crops per panorama. [preset: 4]"),

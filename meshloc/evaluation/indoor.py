@@ -65,15 +65,18 @@ class IndoorEvalConfig:
     folds: int = 4
     crops: int = 4  # perspective crops per panorama
     fov_deg: float = 90.0
-    crop_width: int = 320
-    crop_height: int = 240
+    # 480 px over 90 deg is near the 2048 px panoramas' own 512 px per 90 deg. On the development seed
+    # (1, 2 crops) 320 x 240 crops on 4 cm texels from 1024 px panoramas gave 23 of 64 within 50 cm at the
+    # gate; 2 cm texels from the full panoramas, then 480 x 360 crops verified at 480 px: see the README
+    crop_width: int = 480
+    crop_height: int = 360
     max_tilt_deg: float = 10.0  # pitch and roll uniform in +- this
     seed: int = 0
     queries: str = "crops"  # "panoramas": meshloc.evaluation.panoramas.run_panorama_eval
     gravity: bool = True  # give the localizer the crop's pitch and roll (an IMU's gravity)
     texture: str = "colorize"
-    texel_size_m: float = 0.04
-    source_width: int = 1024  # panoramas are downsampled to this width for texturing
+    texel_size_m: float = 0.02
+    source_width: int = 2048  # panoramas are downsampled to this width for texturing (ZInD's are 2048)
     # local views (meshloc.indoor.local): on the development seed (1, 2 crops) 31 of 64 crops within
     # 50 cm against 23 with the rings alone, no wrong fix either way (README)
     database: DatabaseConfig = field(default_factory=lambda: DatabaseConfig(local=LocalViews()))
@@ -122,6 +125,11 @@ class Crop:
 # The named preset of the indoor protocol (a plain dict, see meshloc.util.presets): the settings
 # the README's ZInD figures were measured with.
 PRESETS: dict[str, dict] = {"indoor": to_dict(IndoorEvalConfig())}
+# the preset before the 480 px queries (4 cm texels from 1024 px panoramas, 320 x 240 crops matched at
+# 320 px): the README's earlier indoor figures, and the benchmarks that still measure with it
+PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
+    "texel_size_m": 0.04, "source_width": 1024, "crop_width": 320, "crop_height": 240,
+    "localize": {"refine": {"verify": {"render_width": 320, "gate": {"min_inliers": 60}}}}})
 
 
 def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:

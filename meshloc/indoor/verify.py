@@ -38,10 +38,12 @@ from meshloc.indoor.rerank import Hypothesis, render_camera
 class GateConfig:
     """When a PnP answer counts as unique (chosen on other data, see the README)."""
 
-    # chosen on the development sets (benchmarks/indoor_dev.py: seed 1 x 2 crops, seed 4 x 4 crops; README):
-    # of 490 solved place tries, wrong ones (> 1 m) reach 59 inliers; at >= 60 none is wrong (242 within 50 cm).
-    # 40 (with the re-render check) gave one wrong fix on each reported seed (41-47 inliers): not used
-    min_inliers: int = 60
+    # chosen on the development sets at the 480 px preset (benchmarks/indoor_dev.py: seed 1 x 2 crops, seed 4 x
+    # 4 crops; benchmarks/indoor_gate.py; README): the smallest minimum with no wrong fix (> 1 m) on either even
+    # without the re-render check (with it, 55 would do). Wrong places reach 127 inliers at 480 px, and the
+    # 0.5x test against distinct places and the re-render check refuse them. At 320 px it was 60 (wrong places
+    # reached 59; the "indoor-320" preset keeps it); 40 there gave a wrong fix on each reported seed
+    min_inliers: int = 70
     max_second_ratio: float = 0.5
     distinct_m: float = 1.0
     # the outdoor verification's checks on the best place's PnP (no prior indoors): here the re-render
@@ -60,7 +62,9 @@ class GateConfig:
 class VerifyConfig:
     places: int = 3  # distinct places tried, in re-rank order
     iterations: int = 2  # render -> match -> PnP rounds per place
-    render_width: int = 320
+    # the query is matched at this width (and the renders made at it): near the 512 px per 90 deg of ZInD's
+    # 2048 px panoramas; the gate's inlier minimum was chosen at it (at 320 px: README)
+    render_width: int = 480
     matcher: str = "xfeat-lighterglue"
     pnp_min_inliers: int = 12  # a round below this is not solved at all (the gate decides above it)
     # "upright" solves yaw + position with the query's gravity (and falls back to "opencv" without one);
