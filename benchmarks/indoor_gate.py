@@ -82,7 +82,7 @@ def main() -> None:
         if solved and all("verify_rr_agree" in t for t in solved):
             runs[f.parent.name] = [(t, place_try(t)) for t in solved]
     every = [pair for pairs in runs.values() for pair in pairs]
-    now = GateConfig()
+    now = GateConfig()  # the library's default gate (the 480 px preset's; "indoor-320" keeps 60 inliers)
     doc = {"runs": {k: len(v) for k, v in runs.items()}, "solved_tries": len(every),
            "current": {"min_inliers": now.min_inliers, "rerender_min_ratio": now.checks.rerender_min_ratio},
            "wrong_tries": sorted(({"inliers": row["inliers"], "rr_ratio": round(t.evidence.rr_ratio, 2),
