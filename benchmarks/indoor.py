@@ -12,7 +12,7 @@ Rows: every stage's seconds per query and queries per second, plus "retrieve + r
 the load average at the start and the end is written with them.
 
 On the ZInD tour the mesh is textured from the panoramas of folds 1..3 (meshloc.meshes.colorize)
-and the queries are perspective crops (90 deg, 320x240, gravity known) of fold 0's
+and the queries are perspective crops (the indoor preset's: 90 deg, 480x360, gravity known) of fold 0's
 panoramas; without the shared data it falls back to the synthetic rooms. Writes
 benchmarks/results/indoor.json (settings, database build times, per-stage seconds per
 query and queries per second, plus the pose errors of the timed queries as a sanity check)
