@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("variant", choices=sorted(VARIANTS))
     ap.add_argument("--seed", type=int, default=1, help="crop seed (0, 2, 3 are the reported ones)")
     ap.add_argument("--crops", type=int, default=2, help="crops per panorama")
-    ap.add_argument("--out", type=Path, default=None, help="output folder (default benchmarks/results/indoor_dev/NAME)")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default benchmarks/results/indoor_dev_480/NAME)")
     args = ap.parse_args()
     if args.seed in (0, 2, 3):
         ap.error("seeds 0, 2 and 3 are the README's reported seeds, not development data")

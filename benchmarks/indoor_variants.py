@@ -93,7 +93,8 @@ def fold_data(k: int, seed: int, cache: Path, floor, images, spec: RingSpec | No
     if f_scene.is_file():
         scene = pickle.loads(f_scene.read_bytes())
     else:
-        scene, _, _ = texture_scene(floor.scene, floor.panos, images, set(folds[k]), indoor_config_from_preset("indoor-320"))
+        config = indoor_config_from_preset("indoor-320")  # the texture these variants were measured on
+        scene, _, _ = texture_scene(floor.scene, floor.panos, images, set(folds[k]), config)
         f_scene.write_bytes(pickle.dumps(scene))
     if spec is None:
         db = None
@@ -128,7 +129,8 @@ def main() -> None:
     for k in (int(x) for x in args.folds.split(",")):
         scene, db, fold, textured = fold_data(k, args.seed, args.cache, floor, images, full)
         rng = np.random.default_rng(1000 * args.seed + k)
-        crops = [c for n in fold for c in make_crops(images[n], by_name[n], indoor_config_from_preset("indoor-320", crops=args.crops), rng)]
+        crop_cfg = indoor_config_from_preset("indoor-320", crops=args.crops)  # their 320 x 240 crops
+        crops = [c for n in fold for c in make_crops(images[n], by_name[n], crop_cfg, rng)]
         for name in names:
             weights, xdim, mode = VARIANTS[name]
             cols, w = channel_selection(full, weights, xdim)

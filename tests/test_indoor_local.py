@@ -135,7 +135,8 @@ def test_presets_build_optional_nested_configs():
 
 def test_crop_presets_match_the_query_at_its_own_width():
     """Both crop presets verify a crop at the crop's own width (no resampling before matching), and
-    "indoor-320" differs from "indoor" only in the resolution of the texture and the crops."""
+    "indoor-320" differs from "indoor" only in the texture, the crop size and the localizer (its
+    verification width and gate)."""
     from dataclasses import asdict
 
     from meshloc.evaluation.indoor import indoor_config_from_preset
@@ -150,6 +151,8 @@ def test_crop_presets_match_the_query_at_its_own_width():
     diff = {k for k in a if a[k] != b[k]}
     assert diff == {"crop_width", "crop_height", "texel_size_m", "source_width", "localize"}
     assert indoor_config_from_preset("indoor-320", seed=3).seed == 3
+    assert old.localize.refine.verify.gate.min_inliers < new.localize.refine.verify.gate.min_inliers
+
 
 @dataclass(frozen=True)
 class _Inner:

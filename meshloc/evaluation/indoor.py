@@ -66,8 +66,8 @@ class IndoorEvalConfig:
     crops: int = 4  # perspective crops per panorama
     fov_deg: float = 90.0
     # 480 px over 90 deg is near the 2048 px panoramas' own 512 px per 90 deg. On the development seed
-    # (1, 2 crops) 320 x 240 crops on 4 cm texels from 1024 px panoramas gave 23 of 64 within 50 cm at the
-    # gate; 2 cm texels from the full panoramas, then 480 x 360 crops verified at 480 px: see the README
+    # (1, 2 crops), within 50 cm at the gate: 320 x 240 crops on 4 cm texels from 1024 px panoramas 23 of
+    # 64, on 2 cm texels from the full panoramas 30, 480 x 360 crops matched at 480 px 36 (README)
     crop_width: int = 480
     crop_height: int = 360
     max_tilt_deg: float = 10.0  # pitch and roll uniform in +- this
