@@ -30,6 +30,7 @@ from meshloc.evaluation.indoor import PRESETS, indoor_config_from_preset, run_in
 from meshloc.indoor.verify import verify_image
 from meshloc.localization.refine import RefineConfig
 from meshloc.localization.verify import add_rerender
+from meshloc.util.presets import merge
 
 ROOT = Path(__file__).resolve().parents[1]
 TOUR = ROOT.parent / "shared" / "data" / "zind" / "sample_tour" / "000"
@@ -45,8 +46,9 @@ VARIANTS = {
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
     # the "indoor-320" preset's settings: 4 cm texels from 1024 px panoramas, 320 x 240 crops matched at 320 px
     "texel4_320": PRESETS["indoor-320"],
-    # the sharper texture alone (2 cm texels from the full panoramas), with the old 320 px queries
-    "texel2_320": {"crop_width": 320, "crop_height": 240, "localize": {"refine": {"verify": {"render_width": 320}}}},
+    # the sharper texture alone: "indoor-320" (its crops, verification width and gate of 60, as this variant
+    # was run) on the indoor preset's 2 cm texels from the full panoramas
+    "texel2_320": merge(PRESETS["indoor-320"], {k: PRESETS["indoor"][k] for k in ("texel_size_m", "source_width")}),
 }
 
 
