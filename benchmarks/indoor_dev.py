@@ -42,6 +42,9 @@ VARIANTS = {
     "local_interleave_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8}}}},
     # every place tried to the end (no early stop): evidence at many wrong places, for the gate's checks
     "probe_8": {"localize": {"merge": "interleave", "refine": {"verify": {"places": 8, "stop_inliers": 10 ** 6}}}},
+    # the verification's renders coloured from the 4 source panoramas nearest the render (renderers.projective)
+    "projective4": {"projective_sources": 4},
+    "projective4_first": {"projective_sources": 4, "projective_rounds": "first"},  # its first PnP round only
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
     # the "indoor-320" preset's settings: 4 cm texels from 1024 px panoramas, 320 x 240 crops matched at 320 px
@@ -91,6 +94,7 @@ def main() -> None:
         for t in res.refined.tries or []:
             row = {"name": c.name, "textured": textured,
                    "hyp_err_m": float(np.linalg.norm(t.hypothesis.position[:2] - c.pose.center[:2])),
+                   "hyp_yaw_err_deg": float(abs((t.hypothesis.yaw_deg - c.pose.yaw_pitch_roll[0] + 180) % 360 - 180)),
                    "err_m": None if t.pose is None else float(np.linalg.norm(t.pose.center - c.pose.center)),
                    "center": None if t.pose is None else t.pose.center.tolist(),
                    "inliers": t.n_inliers, "reason": t.reason}

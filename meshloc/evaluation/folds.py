@@ -34,7 +34,7 @@ import math
 import time
 import traceback
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
@@ -84,6 +84,8 @@ class Fold:
     names: list[str]  # the fold's panoramas (the queries come from them)
     scene: MeshScene  # textured from the other folds' panoramas
     textured_rooms: set[str]  # rooms where some panorama of another fold lies
+    # the other folds' panoramas as texture sources: (rgb, camera, pose, name), at config.source_width
+    sources: list = field(default_factory=list)
 
 
 def textured_rooms(panos, fold_names: Sequence[str]) -> set[str]:
@@ -106,21 +108,29 @@ def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str]
     """(scene, note, stats): textured from the panoramas not in ``exclude`` (``config.texture ==
     "colorize"``, ``config.texel_size_m``, panoramas downsampled to ``config.source_width``), or
     left with its label colours (``"labels"``)."""
-    import cv2
-
-    from meshloc.geometry.camera import Camera
     from meshloc.meshes.colorize import colorize
 
     if config.texture == "labels":
         return scene, "label colours (texture=labels)", {}
+    tex, stats = colorize(scene, source_panoramas(panos, images, config.source_width), mode="texture",
+                          texel_size_m=config.texel_size_m, exclude=exclude)
+    return tex, f"colorize(texture, {config.texel_size_m} m texels, other folds' panoramas)", stats.summary()
+
+
+def source_panoramas(panos, images: dict[str, np.ndarray], width: int, exclude: set[str] = frozenset()) -> list:
+    """(rgb, camera, pose, name) of the panoramas not in ``exclude``, downsampled to ``width`` when wider."""
+    import cv2
+
+    from meshloc.geometry.camera import Camera
+
     srcs = []
     for p in panos:
+        if p.name in exclude:
+            continue
         img = images[p.name]
-        w = config.source_width
-        small = cv2.resize(img, (w, w // 2), interpolation=cv2.INTER_AREA) if img.shape[1] > w else img
+        small = cv2.resize(img, (width, width // 2), interpolation=cv2.INTER_AREA) if img.shape[1] > width else img
         srcs.append((small, Camera.equirectangular(small.shape[1], small.shape[0]), p.pose, p.name))
-    tex, stats = colorize(scene, srcs, mode="texture", texel_size_m=config.texel_size_m, exclude=exclude)
-    return tex, f"colorize(texture, {config.texel_size_m} m texels, other folds' panoramas)", stats.summary()
+    return srcs
 
 
 def load_floor(tour_dir: str | Path, floor_id: str | None = None, allow_outside_paths: bool = False):
@@ -259,7 +269,8 @@ def run_folds(floor, images: dict[str, np.ndarray], config, protocol: FoldProtoc
             t0 = time.perf_counter()
             scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold_names), config)
             texture_s = round(time.perf_counter() - t0, 2)
-            fold = Fold(k, list(fold_names), scene, textured_rooms(floor.panos, fold_names))
+            fold = Fold(k, list(fold_names), scene, textured_rooms(floor.panos, fold_names),
+                        source_panoramas(floor.panos, images, config.source_width, set(fold_names)))
             worker = protocol.prepare(fold)
             try:
                 facts = {"note": note, "colorize": tstats, "texture_s": texture_s, **worker.info}

@@ -83,6 +83,10 @@ class IndoorEvalConfig:
     # refinement = PnP verified at up to 5 distinct places, gated (thresholds: meshloc.indoor.verify.GateConfig)
     localize: IndoorLocalizerConfig = field(default_factory=lambda: IndoorLocalizerConfig(
         refine=IndoorRefineConfig(mode="verify", verify=VerifyConfig(places=5))))
+    # the verification renders coloured per pixel from the nearest of this many of the other folds' panoramas
+    # (renderers.projective: off-mesh furniture as a nearby photo saw it) instead of the atlas; 0: the atlas
+    projective_sources: int = 0
+    projective_rounds: str = "all"  # "first": only each place's first PnP round (the later ones and the checks: the atlas)
     max_queries_per_fold: int | None = None  # smoke runs
 
     def __post_init__(self) -> None:
@@ -97,6 +101,9 @@ class IndoorEvalConfig:
             problems.append(f"queries must be one of {', '.join(QUERY_KINDS)}, got {self.queries!r}")
         if self.texture not in TEXTURES:
             problems.append(f"texture must be one of {', '.join(TEXTURES)}, got {self.texture!r}")
+        if self.projective_sources < 0 or self.projective_rounds not in ("all", "first"):
+            problems.append(f"projective_sources must be >= 0 and projective_rounds 'all' or 'first', got "
+                            f"{self.projective_sources}, {self.projective_rounds!r}")
         if not 0 <= self.max_tilt_deg <= 45:
             problems.append(f"max_tilt_deg must be in [0, 45], got {self.max_tilt_deg}")
         if problems:
@@ -433,6 +440,16 @@ class CropProtocol:
         return QueryRecord.from_json(d)
 
 
+def projective_renderer(renderer, fold: Fold, config: IndoorEvalConfig):
+    """``renderer`` coloured from the fold's source panoramas (``config.projective_sources``; None when 0)."""
+    if config.projective_sources == 0 or not fold.sources:
+        return None
+    from renderers.projective import ProjectiveRenderer, ProjectiveSource
+
+    return ProjectiveRenderer(renderer, [ProjectiveSource(name, cam, pose, rgb) for rgb, cam, pose, name in fold.sources],
+                              nearest=config.projective_sources)
+
+
 class CropFold:
     """One fold's database (built on the fold's textured scene) and its localizer."""
 
@@ -443,7 +460,10 @@ class CropFold:
         self.protocol, self.fold = protocol, fold
         self.renderer = renderers.create(protocol.db_cfg.backend, fold.scene)
         db = build_database(fold.scene, protocol.rooms, protocol.db_cfg, renderer=self.renderer)
-        self.loc = IndoorLocalizer(db, fold.scene, protocol.config.localize, renderer=self.renderer)
+        photo = projective_renderer(self.renderer, fold, protocol.config)
+        first = protocol.config.projective_rounds == "first"
+        self.loc = IndoorLocalizer(db, fold.scene, protocol.config.localize, renderer=self.renderer,
+                                   verify_renderer=None if first else photo, first_renderer=photo if first else None)
         self.info = {"db_views": len(db), "db_build_s": round(time.perf_counter() - t0, 2)}
 
     def localize(self, spec: CropSpec) -> QueryRecord:

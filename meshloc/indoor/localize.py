@@ -122,7 +122,11 @@ class IndoorResult:
 class IndoorLocalizer:
     """Localizes queries against one :class:`PanoDatabase` of one scene (renderer built once)."""
 
-    def __init__(self, db: PanoDatabase, scene, config: IndoorLocalizerConfig = IndoorLocalizerConfig(), renderer=None) -> None:
+    def __init__(self, db: PanoDatabase, scene, config: IndoorLocalizerConfig = IndoorLocalizerConfig(), renderer=None,
+                 verify_renderer=None, first_renderer=None) -> None:
+        """``verify_renderer``: what the verification's PnP renders with (default ``renderer``), e.g. a
+        :class:`renderers.projective.ProjectiveRenderer` colouring the renders from the photos;
+        ``first_renderer``: what renders each place's first PnP round (default ``verify_renderer``)."""
         if renderer is None:
             import renderers
 
@@ -131,6 +135,8 @@ class IndoorLocalizer:
         self.scene = scene
         self.config = config
         self.renderer = renderer
+        self.verify_renderer = verify_renderer or renderer
+        self.first_renderer = first_renderer
         self.normals = scene.normals
         self._matcher = None
         self._local_extractor = None
@@ -210,8 +216,8 @@ class IndoorLocalizer:
             if local is not None:
                 times["local"] = time.perf_counter() - t1
                 order = merge_hypotheses(local, rr.hypotheses, self.config.merge)
-            v = verify(img_v, cam_v, order, self.renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
-                       gravity_known=gravity is not None, query_features=feats)
+            v = verify(img_v, cam_v, order, self.verify_renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
+                       gravity_known=gravity is not None, query_features=feats, first_renderer=self.first_renderer)
             ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
                                  v.tries)
         else:

@@ -147,10 +147,11 @@ def verify_image(query_image: np.ndarray, query_camera: Camera, config: VerifyCo
 
 def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis], renderer, matcher,
            config: VerifyConfig = VerifyConfig(), *, pitch_deg: float = 0.0, roll_deg: float = 0.0,
-           gravity_known: bool = True, query_features=None) -> Verification:
+           gravity_known: bool = True, query_features=None, first_renderer=None) -> Verification:
     """PnP from distinct hypotheses (in the given order), then the gate (see the module notes).
 
-    ``query_features``: ``matcher``'s features of :func:`verify_image`'s image, when already extracted."""
+    ``query_features``: ``matcher``'s features of :func:`verify_image`'s image, when already extracted.
+    ``first_renderer``: renders each place's first round (``renderer`` the later ones and the checks)."""
     from meshloc.localization.refine import RefineConfig, refine_pose
 
     t0 = time.perf_counter()
@@ -164,7 +165,8 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     for h in distinct_hypotheses(hypotheses, config.places, config.gate.distinct_m):
         init = h.pose(pitch_deg, roll_deg)
         g = (init.R @ np.array([0.0, 0.0, -1.0])) if gravity_known else None
-        res = refine_pose(img, cam, init, renderer, matcher, pcfg, query_features=feats, gravity=g)
+        res = refine_pose(img, cam, init, renderer, matcher, pcfg, query_features=feats, gravity=g,
+                          first_renderer=first_renderer)
         t_render += res.times.get("render", 0.0)
         ev = None
         if res.pose is not None and checks.enabled:

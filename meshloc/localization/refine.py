@@ -246,7 +246,7 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
                 matcher: Matcher, config: RefineConfig = RefineConfig(), *,
                 query_features: Features | None = None, gravity: np.ndarray | None = None,
                 stored: StoredView2D3D | None = None, policy: LabelPolicy = LabelPolicy(),
-                stored_matches: Matches | None = None) -> Refinement:
+                stored_matches: Matches | None = None, first_renderer: Renderer | None = None) -> Refinement:
     """Refine ``init_pose`` (world -> camera) of the query by render-and-match rounds.
 
     ``query_image`` is RGB uint8 with the size of ``query_camera`` (a non-panoramic COLMAP
@@ -257,6 +257,8 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
     of a render (``init_pose`` is that view's pose; its features already follow ``policy``);
     ``stored_matches``: the query's full-matcher matches against them, when LFr computed them.
     ``policy``: the label classes whose render keypoints are not matched.
+    ``first_renderer``: renders the first round instead of ``renderer`` (e.g. a view-dependent
+    texture, to match from further away); later rounds use ``renderer``.
     """
     if query_camera.is_panorama:
         raise MeshlocError("refinement needs a perspective query camera, got EQUIRECTANGULAR")
@@ -290,9 +292,9 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
             n_render = 0
         else:
             pose = first.pnp.pose
-    for _ in range(n_render):
+    for k in range(n_render):
         t0 = time.perf_counter()
-        ren = renderer.render(rcam, pose)
+        ren = (first_renderer if k == 0 and not rounds and first_renderer is not None else renderer).render(rcam, pose)
         t1 = time.perf_counter()
         times["render"] += t1 - t0
         if not ren.mask.any():
