@@ -6,6 +6,8 @@ Gate thresholds and the retrieval variants were chosen here.
     .venv/bin/python benchmarks/indoor_dev.py rings          # rings only
     .venv/bin/python benchmarks/indoor_dev.py rings_upright  # rings only, upright PnP
     .venv/bin/python benchmarks/indoor_dev.py probe_8 --seed 4 --crops 4  # more development crops
+    # the verification's renders coloured from the photos (renderers.projective), kept out of the gate's folder:
+    .venv/bin/python benchmarks/indoor_dev.py projective4 --out benchmarks/results/indoor_dev_projective/projective4
 
 Writes benchmarks/results/indoor_dev_480/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
 load average at start and end) and prints, from the tries, the most inliers any wrong place got

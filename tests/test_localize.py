@@ -212,6 +212,34 @@ def test_refinement_gives_no_fix_for_an_empty_render_and_a_wrong_gravity(example
     assert bad.pose is None and bad.reason.startswith("gravity mismatch")
 
 
+def test_first_renderer_renders_the_first_round_only(example):
+    from meshloc import features
+
+    class Spy:  # counts the renders it makes (``blank``: an empty view, as a render showing nothing)
+        def __init__(self, blank=False):
+            self.calls, self.blank = 0, blank
+
+        def render(self, camera, pose):
+            self.calls += 1
+            res = example.render(camera, pose)
+            if self.blank:
+                res.mask[:] = False
+            return res
+
+    cam = Camera.from_fov(320, 240, 60)
+    truth = Pose.from_yaw_pitch([0.0, -15.0, 1.6], 5.0, 0.0)
+    img = example.render(cam, truth).rgb
+    init = Pose.from_center(truth.R, truth.center + [0.2, 0.1, 0.0])
+    m = features.create("sift")
+    first, later = Spy(), Spy()
+    ref = refine_pose(img, cam, init, later, m, RefineConfig(iterations=3), first_renderer=first)
+    assert ref.pose is not None and within(ref.pose, truth, 0.1, 0.5)
+    assert (first.calls, later.calls) == (1, 2)
+    blank = Spy(blank=True)
+    ref = refine_pose(img, cam, init, later, m, RefineConfig(iterations=3), first_renderer=blank)
+    assert ref.pose is None and "shows no geometry" in ref.reason and blank.calls == 1
+
+
 # ------------------------------------------------------------------------------ strategy pieces
 def test_snn_widens_until_views_are_found():
     pts = np.array([[0.0, 0.0], [7.0, 0.0], [0.0, 15.0], [100.0, 0.0]])
