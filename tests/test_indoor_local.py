@@ -133,6 +133,17 @@ def test_presets_build_optional_nested_configs():
     assert indoor_config_from_preset(database={"local": None}).database.local is None
 
 
+def test_photo_preset_is_the_indoor_one_with_photo_renders_and_their_gate():
+    from meshloc.evaluation.indoor import indoor_config_from_preset
+
+    base, photos = indoor_config_from_preset("indoor"), indoor_config_from_preset("indoor-photos")
+    assert base.projective_sources == 0 and photos.projective_sources == 4
+    gate = photos.localize.refine.verify.gate
+    assert gate.min_inliers == 80 > base.localize.refine.verify.gate.min_inliers and not gate.checks.rerender
+    assert base.localize.refine.verify.gate.checks.rerender
+    assert (photos.crop_width, photos.texel_size_m, photos.database) == (base.crop_width, base.texel_size_m, base.database)
+
+
 def test_crop_presets_match_the_query_at_its_own_width():
     """Both crop presets verify a crop at the crop's own width (no resampling before matching), and
     "indoor-320" differs from "indoor" only in the texture, the crop size and the localizer (its

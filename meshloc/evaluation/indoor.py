@@ -137,6 +137,10 @@ PRESETS: dict[str, dict] = {"indoor": to_dict(IndoorEvalConfig())}
 PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
     "texel_size_m": 0.04, "source_width": 1024, "crop_width": 320, "crop_height": 240,
     "localize": {"refine": {"verify": {"render_width": 320, "gate": {"min_inliers": 60}}}}})
+# experimental, not measured on the reported seeds: renders coloured from the 4 nearest photos, with the gate
+# chosen for them on development seeds 1 and 4 (README): >= 80 inliers, 0.5x test, no re-render check
+PRESETS["indoor-photos"] = merge(PRESETS["indoor"], {"projective_sources": 4, "localize": {"refine": {"verify": {
+    "gate": {"min_inliers": 80, "checks": {"rerender": False, "rerender_min_ratio": None}}}}}})
 
 
 def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:
