@@ -138,3 +138,20 @@ def test_eval_config_knob():
 
     with pytest.raises(ValueError, match="projective_sources"):
         IndoorEvalConfig(projective_sources=-1)
+
+
+def test_eval_builds_the_projective_renderer_from_the_folds_sources():
+    from meshloc.evaluation.folds import Fold
+    from meshloc.evaluation.indoor import IndoorEvalConfig, projective_renderer
+
+    scene = MeshScene([room_part()])
+    srcs = sources_of(scene, PANO_CENTRES)
+    fold = Fold(0, ["q.jpg"], scene, set(), [(s.image, s.camera, s.pose, s.name) for s in srcs])
+    base = renderers.create("embree", scene)
+    assert projective_renderer(base, fold, IndoorEvalConfig()) is None  # off by default: the atlas
+    r = projective_renderer(base, fold, IndoorEvalConfig(projective_sources=2))
+    assert isinstance(r, ProjectiveRenderer) and r.nearest == 2 and [s[0].name for s in r.sources] == ["p0", "p1", "p2"]
+    pose = Pose.look_at((1.5, 2.2, 1.3), (4.0, 0.0, 0.5))
+    res = r.render(VIEW, pose)
+    assert np.abs(res.rgb[res.mask].astype(float) - paint(res.points_world(VIEW, pose)[res.mask])).mean() < 3
+    r.close()
