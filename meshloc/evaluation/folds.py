@@ -104,29 +104,29 @@ def fold_split(names: Sequence[str], folds: int, seed: int | None) -> list[list[
     return [[names[i] for i in sorted(perm[k::folds])] for k in range(folds)]
 
 
-def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str], config) -> tuple[Any, str, dict]:
+def texture_scene(scene, panos, images: dict[str, np.ndarray], exclude: set[str], config,
+                  sources: list | None = None) -> tuple[Any, str, dict]:
     """(scene, note, stats): textured from the panoramas not in ``exclude`` (``config.texture ==
     "colorize"``, ``config.texel_size_m``, panoramas downsampled to ``config.source_width``), or
-    left with its label colours (``"labels"``)."""
+    left with its label colours (``"labels"``). ``sources``: :func:`source_panoramas` of all ``panos``,
+    when already made."""
     from meshloc.meshes.colorize import colorize
 
     if config.texture == "labels":
         return scene, "label colours (texture=labels)", {}
-    tex, stats = colorize(scene, source_panoramas(panos, images, config.source_width), mode="texture",
-                          texel_size_m=config.texel_size_m, exclude=exclude)
+    srcs = source_panoramas(panos, images, config.source_width) if sources is None else sources
+    tex, stats = colorize(scene, srcs, mode="texture", texel_size_m=config.texel_size_m, exclude=exclude)
     return tex, f"colorize(texture, {config.texel_size_m} m texels, other folds' panoramas)", stats.summary()
 
 
-def source_panoramas(panos, images: dict[str, np.ndarray], width: int, exclude: set[str] = frozenset()) -> list:
-    """(rgb, camera, pose, name) of the panoramas not in ``exclude``, downsampled to ``width`` when wider."""
+def source_panoramas(panos, images: dict[str, np.ndarray], width: int) -> list:
+    """(rgb, camera, pose, name) of ``panos``, downsampled to ``width`` when wider."""
     import cv2
 
     from meshloc.geometry.camera import Camera
 
     srcs = []
     for p in panos:
-        if p.name in exclude:
-            continue
         img = images[p.name]
         small = cv2.resize(img, (width, width // 2), interpolation=cv2.INTER_AREA) if img.shape[1] > width else img
         srcs.append((small, Camera.equirectangular(small.shape[1], small.shape[0]), p.pose, p.name))
@@ -262,15 +262,16 @@ def run_folds(floor, images: dict[str, np.ndarray], config, protocol: FoldProtoc
     records: list[FoldRecord] = []
     fold_info: list[dict] = []
     notes: set[str] = set()
+    sources = source_panoramas(floor.panos, images, config.source_width)  # downsampled once, for every fold
     for k, (fold_names, queries) in enumerate(zip(folds, plan)):
         todo = [q for q in queries if q.name not in finished]
         facts = done.get(fold_entry(k))
         if todo or facts is None:  # a fold with nothing left to do is neither textured nor rebuilt
             t0 = time.perf_counter()
-            scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold_names), config)
+            scene, note, tstats = texture_scene(floor.scene, floor.panos, images, set(fold_names), config, sources)
             texture_s = round(time.perf_counter() - t0, 2)
             fold = Fold(k, list(fold_names), scene, textured_rooms(floor.panos, fold_names),
-                        source_panoramas(floor.panos, images, config.source_width, set(fold_names)))
+                        [s for s in sources if s[3] not in fold_names])
             worker = protocol.prepare(fold)
             try:
                 facts = {"note": note, "colorize": tstats, "texture_s": texture_s, **worker.info}

@@ -292,9 +292,9 @@ def refine_pose(query_image: np.ndarray, query_camera: Camera, init_pose: Pose, 
             n_render = 0
         else:
             pose = first.pnp.pose
-    for k in range(n_render):
+    for _ in range(n_render):
         t0 = time.perf_counter()
-        ren = (first_renderer if k == 0 and not rounds and first_renderer is not None else renderer).render(rcam, pose)
+        ren = (first_renderer if first_renderer is not None and not rounds else renderer).render(rcam, pose)
         t1 = time.perf_counter()
         times["render"] += t1 - t0
         if not ren.mask.any():
