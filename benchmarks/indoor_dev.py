@@ -8,6 +8,8 @@ Gate thresholds and the retrieval variants were chosen here.
     .venv/bin/python benchmarks/indoor_dev.py probe_8 --seed 4 --crops 4  # more development crops
     # the verification's renders coloured from the photos (renderers.projective), kept out of the gate's folder:
     .venv/bin/python benchmarks/indoor_dev.py projective4 --out benchmarks/results/indoor_dev_projective/projective4
+    # the same with the re-render check rendered from the atlas
+    .venv/bin/python benchmarks/indoor_dev.py projective4_pnp --out benchmarks/results/indoor_dev_projective/projective4_pnp
 
 Writes benchmarks/results/indoor_dev_480/VARIANT/ (report.json/.md, per_query.csv, tries.json with the
 load average at start and end) and prints, from the tries, the most inliers any wrong place got
@@ -47,6 +49,8 @@ VARIANTS = {
     # the verification's renders coloured from the 4 source panoramas nearest the render (renderers.projective)
     "projective4": {"projective_sources": 4},
     "projective4_first": {"projective_sources": 4, "projective_rounds": "first"},  # its first PnP round only
+    # every PnP round coloured from the photos, the re-render check from the atlas
+    "projective4_pnp": {"projective_sources": 4, "projective_rounds": "pnp"},
     "rings": {"database": {"local": None}},
     "rings_upright": {"database": {"local": None}, "localize": {"refine": {"verify": {"solver": "upright"}}}},
     # the "indoor-320" preset's settings: 4 cm texels from 1024 px panoramas, 320 x 240 crops matched at 320 px
@@ -103,7 +107,7 @@ def main() -> None:
             if t.evidence is not None:  # every solved place's evidence, the re-render one included
                 e = t.evidence
                 if e.rr_agree is None:
-                    add_rerender(e, t.refinement, cam_v, vcfg.gate.checks, renderer=self.loc.renderer,
+                    add_rerender(e, t.refinement, cam_v, vcfg.gate.checks, renderer=self.loc.check_renderer,
                                  matcher=self.loc.matcher, max_rel_jump=RefineConfig().max_rel_jump)
                 cov = e.covariance
                 row.update(e.funnel(), n_lifted=e.n_lifted,

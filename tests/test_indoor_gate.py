@@ -176,6 +176,15 @@ def test_gate_checks_the_best_places_evidence(twins):
     assert checked.pose is not None and e.rr_agree >= 0.5 * e.n_inliers, (e.rr_agree, e.n_inliers)
     refused = run(Checks(rerender=False, min_coverage=1.0))
     assert refused.pose is None and refused.reason.startswith("verification failed: coverage"), refused.reason
+    # the re-render check made by another renderer: the same geometry coloured otherwise (room c's walls
+    # plain) no longer agrees with the PnP's matches, and the answer is refused
+    other_scene, _ = box_rooms([BoxRoom("c", (20.0, 0), (4.0, 3.0), seed=8, wall_rgb=(150, 150, 150))])
+    other = renderers.create("embree", other_scene)
+    cfg = VerifyConfig(places=1, iterations=1, gate=GateConfig(checks=Checks(rerender=True, rerender_min_ratio=0.5)))
+    elsewhere = verify(img, cam, [hyp], r, matcher, cfg, check_renderer=other)
+    e2 = elsewhere.tries[0].evidence
+    assert elsewhere.pose is None and "re-render" in elsewhere.reason, elsewhere.reason
+    assert e2.n_inliers == e.n_inliers and e2.rr_agree < 0.5 * e2.n_inliers  # same PnP, other check renders
 
 
 def test_layout_path_gives_no_fix_in_a_symmetric_room():

@@ -11,20 +11,18 @@ colours with ``texture="labels"``) and, per fold:
 3. localizes every crop (:class:`~meshloc.indoor.localize.IndoorLocalizer`) with gravity (the
    crop's pitch and roll) known or not, and keeps the pose of every stage.
 
-A query's room is *textured* when some panorama of another fold lies in the same room; else
-its room is textured only by what other panoramas see through doors and openings, and the
-method works mostly from the layout.
+A query's room is *textured* when some panorama of another fold lies in the same room; else its room is textured
+only by what other panoramas see through doors and openings, and the method works mostly from the layout.
 
-The report has, per stage ("retrieval", "rerank", "refine") and per subset ("all",
-"textured", "untextured"), :meth:`meshloc.evaluation.metrics.Metrics.to_json` (the outdoor
-``evaluate`` keys) for :data:`~meshloc.evaluation.folds.THRESHOLDS`, plus ``errors`` (min /
-max / mean / median translation in cm and rotation in degrees, over the queries with a
-pose), ``by_ambiguity`` and ``by_margin`` (the same per tertile of A(v) and of cos(v) - A(v))
-and ``qps`` (queries per second of the cumulative pipeline).
+The report has, per stage ("retrieval", "rerank", "refine") and per subset ("all", "textured", "untextured"),
+:meth:`meshloc.evaluation.metrics.Metrics.to_json` (the outdoor ``evaluate`` keys) for
+:data:`~meshloc.evaluation.folds.THRESHOLDS`, plus ``errors`` (min / max / mean / median translation in cm and
+rotation in degrees, over the queries with a pose), ``by_ambiguity`` and ``by_margin`` (the same per tertile of
+A(v) and of cos(v) - A(v)) and ``qps`` (queries per second of the cumulative pipeline).
 
-Each query's record is journaled as soon as it is known and ``resume=True`` continues an
-interrupted run (:func:`meshloc.evaluation.folds.fold_journal`): the crops are drawn for every
-fold in order, also for the folds a resumed run skips, so they are the same crops.
+Each query's record is journaled as soon as it is known and ``resume=True`` continues an interrupted run
+(:func:`meshloc.evaluation.folds.fold_journal`): the crops are drawn for every fold in order, also for the folds a
+resumed run skips, so they are the same crops.
 """
 
 from __future__ import annotations
@@ -77,8 +75,7 @@ class IndoorEvalConfig:
     texture: str = "colorize"
     texel_size_m: float = 0.02
     source_width: int = 2048  # panoramas are downsampled to this width for texturing (ZInD's are 2048)
-    # local views (meshloc.indoor.local): on the development seed (1, 2 crops) 31 of 64 crops within
-    # 50 cm against 23 with the rings alone, no wrong fix either way (README)
+    # local views (meshloc.indoor.local): development seed 1 x 2 crops, 31 of 64 within 50 cm, 23 with rings alone, 0 wrong
     database: DatabaseConfig = field(default_factory=lambda: DatabaseConfig(local=LocalViews()))
     # refinement = PnP verified at up to 5 distinct places, gated (thresholds: meshloc.indoor.verify.GateConfig)
     localize: IndoorLocalizerConfig = field(default_factory=lambda: IndoorLocalizerConfig(
@@ -86,7 +83,8 @@ class IndoorEvalConfig:
     # the verification renders coloured per pixel from the nearest of this many of the other folds' panoramas
     # (renderers.projective: off-mesh furniture as a nearby photo saw it) instead of the atlas; 0: the atlas
     projective_sources: int = 0
-    projective_rounds: str = "all"  # "first": only each place's first PnP round (the later ones and the checks: the atlas)
+    # photo colours in "all" PnP rounds and the re-render check, in "pnp" (the check renders the atlas) or "first" round
+    projective_rounds: str = "all"
     max_queries_per_fold: int | None = None  # smoke runs
 
     def __post_init__(self) -> None:
@@ -101,8 +99,8 @@ class IndoorEvalConfig:
             problems.append(f"queries must be one of {', '.join(QUERY_KINDS)}, got {self.queries!r}")
         if self.texture not in TEXTURES:
             problems.append(f"texture must be one of {', '.join(TEXTURES)}, got {self.texture!r}")
-        if self.projective_sources < 0 or self.projective_rounds not in ("all", "first"):
-            problems.append(f"projective_sources must be >= 0 and projective_rounds 'all' or 'first', got "
+        if self.projective_sources < 0 or self.projective_rounds not in ("all", "pnp", "first"):
+            problems.append(f"projective_sources must be >= 0 and projective_rounds 'all', 'pnp' or 'first', got "
                             f"{self.projective_sources}, {self.projective_rounds!r}")
         if not 0 <= self.max_tilt_deg <= 45:
             problems.append(f"max_tilt_deg must be in [0, 45], got {self.max_tilt_deg}")
@@ -129,18 +127,20 @@ class Crop:
     roll_deg: float
 
 
-# The named preset of the indoor protocol (a plain dict, see meshloc.util.presets): the settings
-# the README's ZInD figures were measured with.
+# The named presets of the indoor protocol (plain dicts, see meshloc.util.presets): the README's ZInD figures' settings
 PRESETS: dict[str, dict] = {"indoor": to_dict(IndoorEvalConfig())}
 # the preset before the 480 px queries (4 cm texels from 1024 px panoramas, 320 x 240 crops matched at
 # 320 px): the README's earlier indoor figures, and the benchmarks that still measure with it
 PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
     "texel_size_m": 0.04, "source_width": 1024, "crop_width": 320, "crop_height": 240,
     "localize": {"refine": {"verify": {"render_width": 320, "gate": {"min_inliers": 60}}}}})
-# experimental, not measured on the reported seeds: renders coloured from the 4 nearest photos, with the gate
-# chosen for them on development seeds 1 and 4 (README): >= 80 inliers, 0.5x test, no re-render check
+# experimental: renders coloured from the 4 nearest photos, gate chosen for them on development seeds 1 and 4
+# (>= 80 inliers, 0.5x test, no re-render check); 3 wrong fixes on reported seed 0 (README)
 PRESETS["indoor-photos"] = merge(PRESETS["indoor"], {"projective_sources": 4, "localize": {"refine": {"verify": {
     "gate": {"min_inliers": 80, "checks": {"rerender": False, "rerender_min_ratio": None}}}}}})
+# and with the atlas's re-render check at 0.5x (wrong places' photo-painted matches disagree with the atlas)
+PRESETS["indoor-photos-check"] = merge(PRESETS["indoor"], {"projective_sources": 4, "projective_rounds": "pnp",
+                                                           "localize": {"refine": {"verify": {"gate": {"min_inliers": 80}}}}})
 
 
 def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:
@@ -465,9 +465,10 @@ class CropFold:
         self.renderer = renderers.create(protocol.db_cfg.backend, fold.scene)
         db = build_database(fold.scene, protocol.rooms, protocol.db_cfg, renderer=self.renderer)
         photo = projective_renderer(self.renderer, fold, protocol.config)
-        first = protocol.config.projective_rounds == "first"
+        use = protocol.config.projective_rounds
         self.loc = IndoorLocalizer(db, fold.scene, protocol.config.localize, renderer=self.renderer,
-                                   verify_renderer=None if first else photo, first_renderer=photo if first else None)
+                                   verify_renderer=None if use == "first" else photo, check_renderer=self.renderer
+                                   if use == "pnp" else None, first_renderer=photo if use == "first" else None)
         self.info = {"db_views": len(db), "db_build_s": round(time.perf_counter() - t0, 2)}
 
     def localize(self, spec: CropSpec) -> QueryRecord:

@@ -123,10 +123,11 @@ class IndoorLocalizer:
     """Localizes queries against one :class:`PanoDatabase` of one scene (renderer built once)."""
 
     def __init__(self, db: PanoDatabase, scene, config: IndoorLocalizerConfig = IndoorLocalizerConfig(), renderer=None,
-                 verify_renderer=None, first_renderer=None) -> None:
+                 verify_renderer=None, first_renderer=None, check_renderer=None) -> None:
         """``verify_renderer``: what the verification's PnP renders with (default ``renderer``), e.g. a
         :class:`renderers.projective.ProjectiveRenderer` colouring the renders from the photos;
-        ``first_renderer``: what renders each place's first PnP round (default ``verify_renderer``)."""
+        ``first_renderer``: what renders each place's first PnP round (default ``verify_renderer``);
+        ``check_renderer``: what renders the gate's re-render check (default ``verify_renderer``)."""
         if renderer is None:
             import renderers
 
@@ -137,6 +138,7 @@ class IndoorLocalizer:
         self.renderer = renderer
         self.verify_renderer = verify_renderer or renderer
         self.first_renderer = first_renderer
+        self.check_renderer = check_renderer or self.verify_renderer
         self.normals = scene.normals
         self._matcher = None
         self._local_extractor = None
@@ -217,7 +219,8 @@ class IndoorLocalizer:
                 times["local"] = time.perf_counter() - t1
                 order = merge_hypotheses(local, rr.hypotheses, self.config.merge)
             v = verify(img_v, cam_v, order, self.verify_renderer, self.matcher, vcfg, pitch_deg=pitch, roll_deg=roll,
-                       gravity_known=gravity is not None, query_features=feats, first_renderer=self.first_renderer)
+                       gravity_known=gravity is not None, query_features=feats, first_renderer=self.first_renderer,
+                       check_renderer=self.check_renderer)
             ref = RefineOutcome(v.pose, v.reason, "pnp", None, len(v.tries), v.n_inliers, v.times, v.second_inliers,
                                  v.tries)
         else:

@@ -147,11 +147,14 @@ def verify_image(query_image: np.ndarray, query_camera: Camera, config: VerifyCo
 
 def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[Hypothesis], renderer, matcher,
            config: VerifyConfig = VerifyConfig(), *, pitch_deg: float = 0.0, roll_deg: float = 0.0,
-           gravity_known: bool = True, query_features=None, first_renderer=None) -> Verification:
+           gravity_known: bool = True, query_features=None, first_renderer=None,
+           check_renderer=None) -> Verification:
     """PnP from distinct hypotheses (in the given order), then the gate (see the module notes).
 
     ``query_features``: ``matcher``'s features of :func:`verify_image`'s image, when already extracted.
-    ``first_renderer``: renders each place's first round (``renderer`` the later ones and the checks)."""
+    ``first_renderer``: renders each place's first round (``renderer`` the later ones).
+    ``check_renderer``: renders the gate's re-render check (default ``renderer``); a second colouring of the
+    same mesh makes a wrong place's self-consistent matches, painted by the first, disagree."""
     from meshloc.localization.refine import RefineConfig, refine_pose
 
     t0 = time.perf_counter()
@@ -160,6 +163,7 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
     solver = config.solver if gravity_known or config.solver not in GRAVITY_SOLVERS else "opencv"
     pcfg = RefineConfig(iterations=config.iterations, min_inliers=config.pnp_min_inliers, solver=solver)
     checks = config.gate.checks
+    check_renderer = check_renderer or renderer
     tries: list[PlaceTry] = []
     t_render = 0.0
     for h in distinct_hypotheses(hypotheses, config.places, config.gate.distinct_m):
@@ -171,7 +175,7 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
         ev = None
         if res.pose is not None and checks.enabled:
             ev = evidence.gather_evidence(res, cam, checks, scale=1.0, prior_xy=None, prior_acc_m=None,
-                                          renderer=renderer, matcher=matcher, max_rel_jump=pcfg.max_rel_jump,
+                                          renderer=check_renderer, matcher=matcher, max_rel_jump=pcfg.max_rel_jump,
                                           rerender=False)
         tries.append(PlaceTry(h, res.pose, res.n_inliers if res.pose is not None else 0, res.reason, ev, res))
         if res.pose is not None and res.n_inliers >= config.stop_inliers:
@@ -180,8 +184,8 @@ def verify(query_image: np.ndarray, query_camera: Camera, hypotheses: Sequence[H
         solved = [t for t in tries if t.pose is not None]
         top = max(solved, key=lambda t: t.n_inliers, default=None)
         if top is not None and top.n_inliers >= config.gate.min_inliers:  # else refused before the checks
-            evidence.add_rerender(top.evidence, top.refinement, cam, checks, renderer=renderer, matcher=matcher,
-                                  max_rel_jump=pcfg.max_rel_jump)
+            evidence.add_rerender(top.evidence, top.refinement, cam, checks, renderer=check_renderer,
+                                  matcher=matcher, max_rel_jump=pcfg.max_rel_jump)
             t_render += top.evidence.times.get("verify_render", 0.0)
     best, reason, second = gate(tries, config.gate)
     times = {"refine": time.perf_counter() - t0, "refine_render": t_render}
