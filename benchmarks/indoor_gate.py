@@ -2,6 +2,9 @@
 
     .venv/bin/python benchmarks/indoor_gate.py   # -> benchmarks/results/indoor_dev_480/gate.json
     .venv/bin/python benchmarks/indoor_gate.py --dev benchmarks/results/indoor_dev --width 320  # the 320 px preset's
+    # photo-coloured PnP checked on the atlas: minimum counts of agreeing matches instead of ratios
+    .venv/bin/python benchmarks/indoor_gate.py --dev benchmarks/results/indoor_dev_projective --runs 'projective4_pnp*' \
+        --agree --out benchmarks/results/indoor_dev_projective/gate_pnp.json
 
 Reads every DEV/*/tries.json of a run with crops WIDTH wide (the preset's) whose solved tries carry their evidence (the
 re-render agreement; runs of benchmarks/indoor_dev.py since the gate gained its checks) and prints two
@@ -33,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEV = ROOT / "benchmarks" / "results" / "indoor_dev_480"  # benchmarks/indoor_dev.py's runs
 FLOORS = (40, 45, 50, 55, 60, 70, 80, 100, 120)
 RATIOS = (None, 0.5, 0.7, 0.8)
+AGREES = (None, 10, 15, 20, 25, 30)  # --agree: minimum agreeing matches of the re-render
 
 
 def place_try(t: dict) -> PlaceTry:
@@ -41,9 +45,10 @@ def place_try(t: dict) -> PlaceTry:
                     evidence_from_funnel(t["inliers"], t))
 
 
-def config(floor: int, ratio: float | None) -> GateConfig:
+def config(floor: int, ratio: float | None, agree: int | None = None) -> GateConfig:
     base = GateConfig()
-    return replace(base, min_inliers=floor, checks=replace(base.checks, rerender_min_ratio=ratio))
+    return replace(base, min_inliers=floor, checks=replace(base.checks, rerender_min_ratio=ratio,
+                                                           rerender_min_agree=agree))
 
 
 def passes(t: PlaceTry, cfg: GateConfig) -> bool:
@@ -71,11 +76,16 @@ def main() -> None:
     ap.add_argument("--dev", type=Path, default=DEV, help="folder of the development runs (writes gate.json there)")
     ap.add_argument("--width", type=int, default=indoor_config_from_preset().crop_width,
                     help="crop width of the runs read (inlier counts grow with it)")
+    ap.add_argument("--runs", default="*", help="only the runs (folders of --dev) matching this pattern")
+    ap.add_argument("--agree", action="store_true", help="minimum agreeing re-render matches instead of ratios")
+    ap.add_argument("--out", type=Path, default=None, help="the JSON written (default DEV/gate.json)")
     args = ap.parse_args()
     dev = args.dev
+    # (ratio, agree) per column: the re-render check as a share of the PnP's inliers, or as a count (--agree)
+    columns = [(None, a) for a in AGREES] if args.agree else [(r, None) for r in RATIOS]
     load0 = os.getloadavg()[0]
     runs: dict[str, list[tuple[dict, PlaceTry]]] = {}
-    for f in sorted(dev.glob("*/tries.json")):
+    for f in sorted(dev.glob(f"{args.runs}/tries.json")):
         if json.loads((f.parent / "report.json").read_text())["config"]["crop_width"] != args.width:
             continue  # another crop size's inlier counts (a variant of the development runs)
         solved = [t for t in json.loads(f.read_text())["tries"] if t["err_m"] is not None]
@@ -89,15 +99,17 @@ def main() -> None:
                                    "err_m": round(row["err_m"], 2), "name": row["name"]}
                                   for row, t in every if row["err_m"] > 1.0), key=lambda w: -w["inliers"]),
            "per_try": [], "per_query": []}
-    head = " | ".join("no re-render check" if r is None else f"re-render >= {r:g}x" for r in RATIOS)
+    head = " | ".join("no re-render check" if r is None and a is None else
+                      f"re-render >= {r:g}x" if a is None else f">= {a} agree" for r, a in columns)
     print(f"{len(every)} solved place tries in {', '.join(runs)}; right (< 50 cm) / wrong (> 1 m) passing:")
     print(f"| min inliers | {head} |")
     for floor in FLOORS:
         cells = []
-        for r in RATIOS:
-            p = [row for row, t in every if passes(t, config(floor, r))]
+        for r, a in columns:
+            p = [row for row, t in every if passes(t, config(floor, r, a))]
             right, wrong = sum(row["err_m"] < 0.5 for row in p), sum(row["err_m"] > 1.0 for row in p)
-            doc["per_try"].append({"min_inliers": floor, "rerender_min_ratio": r, "right": right, "wrong": wrong})
+            doc["per_try"].append({"min_inliers": floor, "rerender_min_ratio": r, "rerender_min_agree": a,
+                                   "right": right, "wrong": wrong})
             cells.append(f"{right} / {wrong}")
         print(f"| {floor} | " + " | ".join(cells) + " |")
     for name, ts in runs.items():
@@ -106,14 +118,14 @@ def main() -> None:
         print(f"| min inliers | {head} |")
         for floor in FLOORS:
             cells = []
-            for r in RATIOS:
-                good, bad = per_query(ts, config(floor, r))
+            for r, a in columns:
+                good, bad = per_query(ts, config(floor, r, a))
                 doc["per_query"].append({"run": name, "min_inliers": floor, "rerender_min_ratio": r,
-                                         "ok_within_50cm": good, "wrong": bad})
+                                         "rerender_min_agree": a, "ok_within_50cm": good, "wrong": bad})
                 cells.append(f"{good} / {bad}")
             print(f"| {floor} | " + " | ".join(cells) + " |")
     doc.update(load_avg_start=round(load0, 2), load_avg_end=round(os.getloadavg()[0], 2))
-    write_json_atomic(dev / "gate.json", doc)
+    write_json_atomic(args.out or dev / "gate.json", doc)
 
 
 if __name__ == "__main__":

@@ -228,3 +228,20 @@ def test_the_shipped_confidence_model_is_fitted_not_the_placeholder():
     clean = confidence(confidence_features(_ev()))
     bad = confidence(confidence_features(_ev(rr_agree=20, prior_dist_m=40.0, coverage=0.1, n_lifted=600)))
     assert bad < clean, (bad, clean)
+
+
+def test_rerender_agreement_count_check():
+    """A minimum count of agreeing re-render matches, judged apart from the ratio (for a check rendered
+    otherwise than the PnP's renders, whose agreement does not scale with the PnP's inliers)."""
+    count = VerifyConfig(rerender_min_agree=20)
+    assert verdict(_ev(rr_agree=20), count) is None
+    why = verdict(_ev(rr_agree=19), count)
+    assert why == f"{VERIFICATION_FAILED}: re-render: 19 matches agree with the estimate < 20", why
+    assert verdict(_ev(rr_agree=None, rr_matches=None), count) is None  # not measured: not this check's business
+    # both thresholds: a count well above the minimum can still fail the ratio
+    assert verdict(_ev(rr_agree=60), VerifyConfig(rerender_min_agree=20, rerender_min_ratio=0.5)).startswith(
+        f"{VERIFICATION_FAILED}: re-render: 60 matches agree with the estimate, ")
+    with pytest.raises(MeshlocError, match="rerender_min_agree must be >= 1"):
+        VerifyConfig(rerender_min_agree=0)
+    with pytest.raises(MeshlocError, match="rerender_min_agree needs verify.rerender"):
+        VerifyConfig(rerender=False, rerender_min_agree=20)

@@ -80,6 +80,9 @@ class VerifyConfig:
     # fail when agreeing matches at the estimate / PnP inliers is below (the matcher's own match; in
     # "cheap" mode, that of matchers without a cheaper match)
     rerender_min_ratio: float | None = None
+    # fail when fewer matches than this agree (a count, not a ratio: for a check rendered otherwise than the PnP's
+    # renders, e.g. the atlas against photo-coloured ones, whose agreement scales with the other colouring)
+    rerender_min_agree: int | None = None
     rerender_cheap_min_ratio: float | None = None  # ... the same with the matcher's cheap match
     min_coverage: float | None = None  # fail when fewer grid cells than this share hold an inlier
     coverage_grid: tuple[int, int] = (8, 6)  # cells across, down
@@ -105,7 +108,9 @@ class VerifyConfig:
         if self.rerender_match not in RERENDER_MATCHES:
             raise MeshlocError(f"verify.rerender_match must be one of {', '.join(RERENDER_MATCHES)}, "
                                f"got {self.rerender_match!r}")
-        for name in ("rerender_min_ratio", "rerender_cheap_min_ratio"):
+        if self.rerender_min_agree is not None and not self.rerender_min_agree >= 1:
+            raise MeshlocError(f"verify.rerender_min_agree must be >= 1 or None, got {self.rerender_min_agree}")
+        for name in ("rerender_min_ratio", "rerender_min_agree", "rerender_cheap_min_ratio"):
             if getattr(self, name) is not None and not self.rerender:
                 raise MeshlocError(f"verify.{name} needs verify.rerender")
         if self.rerender_cheap_min_ratio is not None and self.rerender_match == "full":
@@ -317,6 +322,9 @@ def verdict(ev: Evidence, cfg: VerifyConfig) -> str | None:
     if cfg.rerender_min_ratio is not None and ev.rr_ratio is not None and ev.rr_ratio < cfg.rerender_min_ratio:
         return (f"{VERIFICATION_FAILED}: re-render: {ev.rr_agree} matches agree with the estimate, "
                 f"{ev.rr_ratio:.2f} x its {ev.n_inliers} inliers < {cfg.rerender_min_ratio:g}")
+    if cfg.rerender_min_agree is not None and ev.rr_agree is not None and ev.rr_agree < cfg.rerender_min_agree:
+        return (f"{VERIFICATION_FAILED}: re-render: {ev.rr_agree} matches agree with the estimate "
+                f"< {cfg.rerender_min_agree}")
     if cfg.rerender_cheap_min_ratio is not None and ev.rr_cheap_ratio is not None \
             and ev.rr_cheap_ratio < cfg.rerender_cheap_min_ratio:
         return (f"{VERIFICATION_FAILED}: re-render (cheap match): {ev.rr_cheap_agree} matches agree with the "
