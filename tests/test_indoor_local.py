@@ -144,8 +144,8 @@ def test_photo_preset_is_the_indoor_one_with_photo_renders_and_their_gate():
     assert (photos.crop_width, photos.texel_size_m, photos.database) == (base.crop_width, base.texel_size_m, base.database)
     checked = indoor_config_from_preset("indoor-photos-check")  # the same photos, the atlas's re-render check kept
     assert (checked.projective_sources, checked.projective_rounds, base.projective_rounds) == (4, "pnp", "all")
-    assert checked.localize.refine.verify.gate.min_inliers == 80 and checked.localize.refine.verify.gate.checks.rerender
-    assert checked.localize.refine.verify.gate.checks == base.localize.refine.verify.gate.checks
+    ck = checked.localize.refine.verify.gate
+    assert ck.min_inliers == 80 and ck.checks.rerender and (ck.checks.rerender_min_ratio, ck.checks.rerender_min_agree) == (None, 10)
 
 
 def test_crop_presets_match_the_query_at_its_own_width():

@@ -138,9 +138,9 @@ PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
 # (>= 80 inliers, 0.5x test, no re-render check); 3 wrong fixes on reported seed 0 (README)
 PRESETS["indoor-photos"] = merge(PRESETS["indoor"], {"projective_sources": 4, "localize": {"refine": {"verify": {
     "gate": {"min_inliers": 80, "checks": {"rerender": False, "rerender_min_ratio": None}}}}}})
-# and with the atlas's re-render check at 0.5x (wrong places' photo-painted matches disagree with the atlas)
-PRESETS["indoor-photos-check"] = merge(PRESETS["indoor"], {"projective_sources": 4, "projective_rounds": "pnp",
-                                                           "localize": {"refine": {"verify": {"gate": {"min_inliers": 80}}}}})
+# and the re-render check on the atlas: >= 10 agreeing matches (the fewest refusing seed 1's wrong places of >= 40 inliers)
+PRESETS["indoor-photos-check"] = merge(PRESETS["indoor"], {"projective_sources": 4, "projective_rounds": "pnp", "localize": {
+    "refine": {"verify": {"gate": {"min_inliers": 80, "checks": {"rerender_min_ratio": None, "rerender_min_agree": 10}}}}}})
 
 
 def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:
