@@ -1,15 +1,13 @@
 """The indoor evaluation protocol with perspective crops as queries, on a ZInD tour.
 
-:func:`run_indoor_eval` runs the fold protocol (:func:`meshloc.evaluation.folds.run_folds`:
-seeded folds of the panoramas, the mesh textured from the other folds, or its label
-colours with ``texture="labels"``) and, per fold:
+:func:`run_indoor_eval` runs the fold protocol (:func:`meshloc.evaluation.folds.run_folds`: seeded folds of the
+panoramas, the mesh textured from the other folds, or its label colours with ``texture="labels"``) and, per fold:
 
 1. builds the panorama database of the textured mesh (:func:`~meshloc.indoor.database.build_database`);
-2. cuts ``crops`` perspective crops out of every panorama of the fold: random yaw, pitch and
-   roll uniform in +-``max_tilt_deg``, horizontal FoV ``fov_deg``; the ground truth is the
-   panorama's pose turned by the crop's rotation;
-3. localizes every crop (:class:`~meshloc.indoor.localize.IndoorLocalizer`) with gravity (the
-   crop's pitch and roll) known or not, and keeps the pose of every stage.
+2. cuts ``crops`` perspective crops out of every panorama of the fold: random yaw, pitch and roll uniform in
+   +-``max_tilt_deg``, horizontal FoV ``fov_deg``; the ground truth is the panorama's pose turned by the crop's rotation;
+3. localizes every crop (:class:`~meshloc.indoor.localize.IndoorLocalizer`) with gravity (the crop's pitch and
+   roll) known or not, and keeps the pose of every stage.
 
 A query's room is *textured* when some panorama of another fold lies in the same room; else its room is textured
 only by what other panoramas see through doors and openings, and the method works mostly from the layout.
@@ -129,8 +127,7 @@ class Crop:
 
 # The named presets of the indoor protocol (plain dicts, see meshloc.util.presets): the README's ZInD figures' settings
 PRESETS: dict[str, dict] = {"indoor": to_dict(IndoorEvalConfig())}
-# the preset before the 480 px queries (4 cm texels from 1024 px panoramas, 320 x 240 crops matched at
-# 320 px): the README's earlier indoor figures, and the benchmarks that still measure with it
+# before the 480 px queries (4 cm texels from 1024 px panoramas, 320 x 240 crops matched at 320 px): the earlier figures
 PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
     "texel_size_m": 0.04, "source_width": 1024, "crop_width": 320, "crop_height": 240,
     "localize": {"refine": {"verify": {"render_width": 320, "gate": {"min_inliers": 60}}}}})
@@ -138,9 +135,12 @@ PRESETS["indoor-320"] = merge(PRESETS["indoor"], {
 # (>= 80 inliers, 0.5x test, no re-render check); 3 wrong fixes on reported seed 0 (README)
 PRESETS["indoor-photos"] = merge(PRESETS["indoor"], {"projective_sources": 4, "localize": {"refine": {"verify": {
     "gate": {"min_inliers": 80, "checks": {"rerender": False, "rerender_min_ratio": None}}}}}})
-# and the re-render check on the atlas: >= 10 agreeing matches (the fewest refusing seed 1's wrong places of >= 40 inliers)
+# + the atlas's re-render check, >= 10 agreeing matches (the fewest refusing seed 1's wrong places of >= 40 inliers);
+# "-strict": the photos' inliers with margin (>= 100), every place tried (an early stop skipped the 0.5x test; README)
 PRESETS["indoor-photos-check"] = merge(PRESETS["indoor"], {"projective_sources": 4, "projective_rounds": "pnp", "localize": {
     "refine": {"verify": {"gate": {"min_inliers": 80, "checks": {"rerender_min_ratio": None, "rerender_min_agree": 10}}}}}})
+PRESETS["indoor-photos-strict"] = merge(PRESETS["indoor-photos"], {"localize": {"refine": {"verify": {
+    "stop_inliers": 10 ** 6, "gate": {"min_inliers": 100}}}}})
 
 
 def indoor_config_from_preset(name: str = "indoor", **overrides) -> IndoorEvalConfig:
