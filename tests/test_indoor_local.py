@@ -146,6 +146,9 @@ def test_photo_preset_is_the_indoor_one_with_photo_renders_and_their_gate():
     assert (checked.projective_sources, checked.projective_rounds, base.projective_rounds) == (4, "pnp", "all")
     ck = checked.localize.refine.verify.gate
     assert ck.min_inliers == 80 and ck.checks.rerender and (ck.checks.rerender_min_ratio, ck.checks.rerender_min_agree) == (None, 10)
+    strict = indoor_config_from_preset("indoor-photos-strict").localize.refine.verify  # every place, >= 100 inliers
+    assert (strict.gate.min_inliers, strict.places, strict.gate.checks.rerender) == (100, 5, False)
+    assert strict.stop_inliers > 10 ** 5 and photos.localize.refine.verify.stop_inliers == 150
 
 
 def test_crop_presets_match_the_query_at_its_own_width():

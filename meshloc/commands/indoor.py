@@ -120,9 +120,9 @@ def eval_cmd(
     preset: str = typer.Option("indoor", "--preset", help="Named settings to start from "
                                                           "(meshloc.evaluation.indoor.PRESETS: indoor, 480 x 360 crops "
                                                           "on 2 cm texels; indoor-320, the earlier 320 x 240 crops on "
-                                                          "4 cm texels; indoor-photos and indoor-photos-check, "
-                                                          "experimental: renders coloured from the nearest photos, "
-                                                          "the second with the atlas's re-render check); options "
+                                                          "4 cm texels; indoor-photos, indoor-photos-check and "
+                                                          "indoor-photos-strict, experimental: renders coloured from "
+                                                          "the nearest photos under three gates, README); options "
                                                           "override them."),
     folds: Optional[int] = typer.Option(None, "--folds", min=2,
                                         help="Folds of panoramas (each is the query set once). [preset: 4]"),

@@ -22,7 +22,7 @@ def all_presets() -> dict[str, dict[str, dict]]:
 def register(app: typer.Typer) -> None:
     @app.command("presets")
     @user_errors
-    def presets_cmd(name: Optional[str] = typer.Argument(None, help="Only this preset (city, drone, indoor, indoor-320, indoor-photos, indoor-photos-check).")) -> None:
+    def presets_cmd(name: Optional[str] = typer.Argument(None, help="Only this preset (city, drone, indoor, indoor-320, indoor-photos, indoor-photos-check, indoor-photos-strict).")) -> None:
         """Print the named presets as JSON: `map build --preset`, `localize --preset`, `ablate --preset` and
         `indoor eval --preset` start from them, and every option overrides one key."""
         out = {stage: {k: v for k, v in ps.items() if name is None or k == name} for stage, ps in all_presets().items()}
