@@ -95,15 +95,17 @@ def test_packed_descriptors_read_back_within_their_steps(tmp_path, bits):
     assert cos.min() > {8: 0.999, 7: 0.998, 6: 0.99, 4: 0.9}[bits]
 
 
-def test_a_six_bit_store_is_at_most_64_kb_per_view_at_1024_keypoints(tmp_path):
+def test_the_default_store_is_at_most_64_kb_per_view_at_1024_keypoints(tmp_path):
+    from meshloc.mapping import MapConfig
     from meshloc.mapping.feature_store import DESCRIPTOR_BITS
 
     rng = np.random.default_rng(3)
     views = [(rng.uniform(0, 640, (1024, 2)), rng.normal(size=(1024, 64)).astype(np.float32), rng.uniform(1, 50, 1024))]
-    six = write_store(tmp_path / "s6", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024}, bits=6)
     default = write_store(tmp_path / "s", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024})
-    assert six["descriptor_bits"] == 6 and default["descriptor_bits"] == DESCRIPTOR_BITS == 8
-    assert six["bytes_per_view"] <= 64 * 1024 < default["bytes_per_view"]  # the issue's target at 1024 keypoints
+    eight = write_store(tmp_path / "s8", [ChunkFeatures.of(views)], {"family": "xfeat", "max_keypoints": 1024}, bits=8)
+    assert default["descriptor_bits"] == DESCRIPTOR_BITS == MapConfig().local_descriptor_bits == 6
+    assert eight["descriptor_bits"] == 8
+    assert default["bytes_per_view"] <= 64 * 1024 < eight["bytes_per_view"]  # the issue's target at 1024 keypoints
 
 
 # ---------------------------------------------------------------------------- a map with a store
@@ -167,8 +169,10 @@ def test_store_holds_every_view_lifted_as_the_refinement_would(world):
     st = m.feature_store("xfeat")
     e = m.manifest["local_features"]["xfeat"]
     assert st.n_views == m.n_views and e["n_keypoints"] == int(st.offsets[-1]) > 50 * m.n_views
-    # 72 bytes per keypoint (uint16 xy, int8 x 64 descriptor, float16 scale and depth), + 2 for an int16 label
-    per_kp = 72 + (2 if st.labels is not None else 0)
+    # uint16 xy, 64 codes of b bits (6 by default: 48 bytes), float16 scale and depth (56 bytes a keypoint),
+    # + 2 for an int16 label
+    assert st.bits == 6
+    per_kp = 4 + 64 * st.bits // 8 + 4 + (2 if st.labels is not None else 0)
     assert e["bytes_per_view"] <= per_kp * e["keypoints_per_view"] + 64
     xf = features.create("xfeat", max_keypoints=1024)
     with renderers.create("embree", m.load_scene()) as r:
@@ -180,7 +184,7 @@ def test_store_holds_every_view_lifted_as_the_refinement_would(world):
             assert len(f) == len(v.keypoints)
             assert np.abs(f.keypoints - v.keypoints).max(initial=0) <= 0.5 / KEYPOINT_STEPS + 1e-6
             cos = (dequantized := v.descriptors) @ f.descriptors.numpy().T
-            assert np.diag(cos).min(initial=1) > 0.995 and dequantized.dtype == np.float32
+            assert np.diag(cos).min(initial=1) > 0.985 and dequantized.dtype == np.float32  # 6-bit codes
             lifted = lift_keypoints(f.keypoints, ren.depth, m.camera, pose, max_rel_jump=0.05)
             assert np.array_equal(lifted.valid, v.valid)
             pts = v.points_world(m.camera, pose)
@@ -224,9 +228,10 @@ def test_localizing_from_the_store_agrees_with_the_render_path(world, tmp_path):
     assert abs(recall[True] - recall[False]) <= 1, recall
 
 
-def test_a_six_bit_store_localizes_as_the_eight_bit_one(world, tmp_path):
-    """The xfeat store re-packed at 6 bits (``map add-features --descriptor-bits 6``, 56 bytes a
-    keypoint): the same queries localize, each as far from the truth as with the 8-bit store (to 10 cm)."""
+def test_the_six_bit_default_store_localizes_as_an_eight_bit_one(world, tmp_path):
+    """The default xfeat store (6 bits, 56 bytes a keypoint) against the same map re-packed at 8 bits
+    (``map add-features --descriptor-bits 8``, the format before 6 became the default): the same
+    queries localize, each as far from the truth (to 10 cm)."""
     from typer.testing import CliRunner
 
     from meshloc.cli import app
@@ -236,17 +241,17 @@ def test_a_six_bit_store_localizes_as_the_eight_bit_one(world, tmp_path):
     from meshloc.mapping import MapFolder
 
     ds, map_dir, data = world
-    m6 = tmp_path / "m6"
-    shutil.copytree(map_dir, m6)
-    res = CliRunner().invoke(app, ["map", "add-features", str(m6), "--family", "xfeat", "--descriptor-bits", "6",
+    m8 = tmp_path / "m8"
+    shutil.copytree(map_dir, m8)
+    res = CliRunner().invoke(app, ["map", "add-features", str(m8), "--family", "xfeat", "--descriptor-bits", "8",
                                    "--overwrite", "--no-progress"])
     assert res.exit_code == 0, res.output
-    st8, st6 = MapFolder.load(map_dir).feature_store("xfeat"), MapFolder.load(m6).feature_store("xfeat")
+    st8, st6 = MapFolder.load(m8).feature_store("xfeat"), MapFolder.load(map_dir).feature_store("xfeat")
     assert st6.bits == 6 and st6.descriptors.shape[1] == 48 and st8.bits == 8
     per_kp = {k: st.info["bytes"] / st.info["n_keypoints"] for k, st in (("8", st8), ("6", st6))}
     assert per_kp["6"] < 0.8 * per_kp["8"], per_kp
     got = {}
-    for name, folder in (("8", map_dir), ("6", m6)):
+    for name, folder in (("8", m8), ("6", map_dir)):
         cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})
         with Localizer.from_map(folder, cfg) as loc:
             got[name] = {r.name: r for r in localize_dataset(loc, ds, tmp_path / name, progress=False)}

@@ -47,8 +47,9 @@ def test_streaming_leaves_the_default_config_hash_alone():
 
 
 def test_the_store_bits_enter_the_config_hash_only_when_not_the_original_eight():
-    assert "local_descriptor_bits" not in MapConfig().content_json()
-    assert MapConfig(local_descriptor_bits=6).content_json()["local_descriptor_bits"] == 6
+    # 8-bit maps (built before 6 became the default) keep their hash; the 6-bit default is hashed
+    assert "local_descriptor_bits" not in MapConfig(local_descriptor_bits=8).content_json()
+    assert MapConfig().content_json()["local_descriptor_bits"] == 6
     with pytest.raises(ValueError, match="local_descriptor_bits"):
         MapConfig(local_descriptor_bits=9)
 

@@ -151,7 +151,7 @@ def build_cmd(
                                                       help="Keypoints stored per view. [preset: 1024]"),
     local_descriptor_bits: Optional[int] = typer.Option(None, "--local-descriptor-bits", min=2, max=8,
                                                         help="Bits per stored descriptor component (6: 56 bytes "
-                                                             "a keypoint, 8: 72). [preset: 8]"),
+                                                             "a keypoint, 8: 72). [preset: 6]"),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin",
                                                help="Module to import first, everywhere (custom descriptors)."),
     panorama: bool = typer.Option(False, "--panorama",
@@ -202,7 +202,8 @@ def add_features_cmd(
     map_dir: Path = typer.Argument(..., help="Map folder."),
     family: str = typer.Option(..., "--family", help="Feature family to add: xfeat, sift, orb, disk, aliked."),
     max_keypoints: int = typer.Option(1024, "--max-keypoints", min=16, help="Keypoints stored per view."),
-    bits: int = typer.Option(8, "--descriptor-bits", min=2, max=8, help="Bits per stored descriptor component."),
+    bits: int = typer.Option(6, "--descriptor-bits", min=2, max=8,
+                              help="Bits per stored descriptor component (6: 56 bytes a keypoint; 8: 72)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace this family's store if the map has one."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:

@@ -57,7 +57,9 @@ class MapConfig:
     # matcher family ("xfeat", "sift", "orb", "disk", "aliked") or "none"
     local_features: str = "xfeat"
     local_max_keypoints: int = 1024
-    local_descriptor_bits: int = 8  # bits per float descriptor component in the store (2..8; 6: 56 bytes a keypoint)
+    # bits per float descriptor component in the store (2..8): 6 packs a keypoint into 56 bytes, 57 KB a view at
+    # 1024 keypoints (8: 72 bytes, the format of maps built before 6 became the default)
+    local_descriptor_bits: int = 6
     # Streaming (meshloc.mapping.tiling): None loads the whole mesh; bytes stream its tiles under that cap,
     # each view drawing the tiles within stream_radius m at the LOD of stream_max_sse px of screen error.
     mesh_memory: int | None = None

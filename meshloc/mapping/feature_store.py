@@ -13,7 +13,7 @@ On disk, ``MAP/features/<family>/``::
     offsets.npy       (N + 1,) int64: view i's keypoints are rows offsets[i]:offsets[i + 1]
     keypoints.npy     (M, 2) uint16: COLMAP pixel coordinates x 16 (1/16 px steps, sides < 4096 px)
     descriptors.npy   float descriptors: (M, ceil(D b / 8)) uint8, each row D codes of b bits packed
-                      (``descriptor_bits`` b in store.json, 8 by default (DESCRIPTOR_BITS); older stores: (M, D) int8,
+                      (``descriptor_bits`` b in store.json, 6 by default (DESCRIPTOR_BITS); older stores: (M, D) int8,
                       b = 8), with scales.npy (M,) float16: component j of row r = code * scales[r] / q,
                       codes in -q..q, q = 2^(b-1) - 1 (binary descriptors, e.g. ORB: (M, D) uint8 as
                       they are, no scales.npy)
@@ -51,7 +51,7 @@ FILES = ("offsets.npy", "keypoints.npy", "descriptors.npy", "scales.npy", "depth
 KEYPOINT_STEPS = 16  # keypoints are stored in 1/16 pixel
 MAX_SIDE = 65535 // KEYPOINT_STEPS  # largest image side the uint16 keypoints can hold
 STORE_VERSION = 1
-DESCRIPTOR_BITS = 8  # write_store's default bits per float descriptor component (MapConfig.local_descriptor_bits)
+DESCRIPTOR_BITS = 6  # write_store's default bits per float descriptor component (MapConfig.local_descriptor_bits)
 DEFAULT_FAMILY = "xfeat"
 DEFAULT_MAX_KEYPOINTS = 1024
 
