@@ -1,7 +1,7 @@
 """Semantic-aware matching: does dropping map keypoints on vegetation help on a photogrammetry-like map?
 
     python benchmarks/semantic.py [--size 2] [--queries 48] [--matchers xfeat-lighterglue,xfeat]
-                                  [--policies none,vegetation] [--threads 1]
+                                  [--policies none,vegetation] [--threads 1] [--store-bits B --out FILE]
 
 A generated city (:mod:`meshloc.synth`, seed 0, ``--artefacts``: the map mesh has melted
 facades, holes and every tree as a blobby ellipsoid labelled vegetation; queries are rendered
@@ -16,7 +16,8 @@ are also split by how much vegetation the map shows at their true pose (the shar
 labelled-vegetation pixels in a render of the map mesh there).
 
 Writes benchmarks/results/semantic.json (with the load average at start and end) and prints
-the table. Work folders go to out/bench_semantic/ and are reused when present.
+the table. Work folders go to out/bench_semantic/ and are reused when present. ``--store-bits B``
+builds the same map with B-bit stored descriptors (map_bits<B>/), for a comparison in one run.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ def run(map_dir: Path, ds_dir: Path, matcher: str, policy: tuple[str, ...], thre
     key = f"{matcher}__{'-'.join(policy) or 'keep'}"
     t0 = time.perf_counter()
     with Localizer.from_map(map_dir, cfg) as loc:
-        res = localize_dataset(loc, ds_dir, WORK / "results" / key, progress=False)
+        res = localize_dataset(loc, ds_dir, WORK / f"results_{map_dir.name}" / key, progress=False)
     seconds = time.perf_counter() - t0
     metrics = evaluate(res, gt, THRESHOLDS).to_json()
     per_query = []
@@ -180,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--matchers", default="xfeat-lighterglue,xfeat")
     ap.add_argument("--policies", default="none,vegetation")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on shared cores)")
+    ap.add_argument("--store-bits", type=int, default=None, choices=range(2, 9), metavar="B",
+                    help="feature-store bits of the map (default: MapConfig's); its own map folder (map_bits<B>)")
+    ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
 
     import torch
@@ -202,29 +206,31 @@ def main(argv: list[str] | None = None) -> int:
         city = generate_city_dataset(WORK / "city", params, overwrite=True, log=print).root
     city_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cfg = MapConfig(**MAP)
+    extra = {} if args.store_bits is None else {"local_descriptor_bits": args.store_bits}
+    cfg = MapConfig(**MAP, **extra)
+    map_dir = WORK / ("map" if args.store_bits is None else f"map_bits{args.store_bits}")
     try:  # a finished map of the same settings and city files is reused
-        m = build_map(city, WORK / "map", cfg, resume=True, progress=True, log=print)
+        m = build_map(city, map_dir, cfg, resume=True, progress=True, log=print)
     except MeshlocError as e:
         print(f"rebuilding the map ({e})")
-        m = build_map(city, WORK / "map", cfg, overwrite=True, progress=True, log=print)
+        m = build_map(city, map_dir, cfg, overwrite=True, progress=True, log=print)
     map_s = time.perf_counter() - t0
     print(f"city {city_s:.0f} s, map {map_s:.0f} s: {m.n_views} views", flush=True)
 
-    store = store_vegetation(WORK / "map")
+    store = store_vegetation(map_dir)
     print(f"stored keypoints: {store}", flush=True)
-    veg = vegetation_share(WORK / "map", city)
+    veg = vegetation_share(map_dir, city)
     rows = []
     for matcher in [x.strip() for x in args.matchers.split(",") if x.strip()]:
         for policy in parse_policies(args.policies):
-            row = run(WORK / "map", city, matcher, policy, args.threads, veg)
+            row = run(map_dir, city, matcher, policy, args.threads, veg)
             rows.append(row)
             print(f"{matcher:>18} {row['policy_name']:<16} recall {' '.join(fmt(100 * x) for x in row['recall'])}  "
                   f"ok {row['n_ok']}  wrong {row['n_wrong']}  no_fix {row['n_no_fix']}  ({row['seconds']:.0f} s)",
                   flush=True)
     out = {
         "command": "python benchmarks/semantic.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "city": params.to_json(), "map": {**MAP, "n_views": m.n_views}, "localizer": LOCALIZER,
+        "city": params.to_json(), "map": {**MAP, **extra, "n_views": m.n_views}, "localizer": LOCALIZER,
         "thresholds": [list(t) for t in THRESHOLDS], "store": store,
         "queries_with_trees": sum(v > VEG_SPLIT for v in veg.values()), "vegetation_split": VEG_SPLIT,
         "rows": rows, "paired": paired(rows),
@@ -232,12 +238,12 @@ def main(argv: list[str] | None = None) -> int:
                         "load_avg_end": list(os.getloadavg())},
         "seconds": {"city": round(city_s, 1), "map": round(map_s, 1), "total": round(time.perf_counter() - t_start, 1)},
     }
-    write_json_atomic(RESULTS, out)
+    write_json_atomic(args.out, out)
     print("\n" + table(rows))
     for p in out["paired"]:
         print(f"{p['matcher']} {p['policy']} vs keep all: gained {len(p['gained'])} {p['gained']}, "
               f"lost {len(p['lost'])} {p['lost']}")
-    print(f"load average {load_start[0]:.2f} -> {out['environment']['load_avg_end'][0]:.2f}; wrote {RESULTS}")
+    print(f"load average {load_start[0]:.2f} -> {out['environment']['load_avg_end'][0]:.2f}; wrote {args.out}")
     return 0
 
 

@@ -5,6 +5,10 @@
     python benchmarks/verification.py choose --dev 3,4 [--rerender cheap]   # thresholds from the development seeds
     python benchmarks/verification.py report --seeds 0,1,2 [--toufeng] [--dev 3,4]   # before / after on other seeds
 
+``--store-bits B`` (run, toufeng, report) builds the maps with B-bit feature stores instead of the
+default, in out/bench_verify/bits<B>/ (seed 0 gets its own city and map there), and reports into
+benchmarks/results/verification_bits<B>.json: the same grid on another store form, for comparison.
+
 ``run`` builds, per seed, the demo's city (``scripts/demo.py`` sizes: 2x2 blocks, 20 queries, map
 every 6 m, 256x192 views) and runs the grid (gfr, gfr-lfr, snn-lfr, gfr-snnr-lfr x xfeat-lighterglue,
 xfeat, sift; the demo's localizer settings, 2 rounds) with every verification check *off* but
@@ -52,10 +56,11 @@ RECORD = {"prior_sigmas": None, "heading_sigmas": None, "rerender": True, "reren
           "lfr_max_second_ratio": None, "max_round_shift_m": None}
 
 
-def seed_dirs(seed: str) -> tuple[Path, Path, Path]:
-    """(city, map, ablation) folders; seed 0's city and map are the demo's (benchmarks/demo.py reuses them)."""
-    w = WORK / ("toufeng" if seed == "toufeng" else f"seed{seed}")
-    if seed == "0":
+def seed_dirs(seed: str, bits: int | None = None) -> tuple[Path, Path, Path]:
+    """(city, map, ablation) folders; seed 0's city and map are the demo's (benchmarks/demo.py reuses them),
+    except with another store form (``bits``: out/bench_verify/bits<B>/)."""
+    w = (WORK if bits is None else WORK / f"bits{bits}") / ("toufeng" if seed == "toufeng" else f"seed{seed}")
+    if seed == "0" and bits is None:
         return ROOT / "out" / "bench_demo" / "city", ROOT / "out" / "bench_demo" / "map", w / "ablation"
     return w / "city", w / "map", w / "ablation"
 
@@ -76,12 +81,12 @@ def run_seeds(args) -> None:
 
     torch.set_num_threads(1)  # see scripts/demo.py
     for seed in args.seeds:
-        city, map_dir, abl = seed_dirs(seed)
+        city, map_dir, abl = seed_dirs(seed, args.store_bits)
         t0 = time.perf_counter()
         load0 = os.getloadavg()[0]
         params = CityParams(seed=int(seed), size=demo.CITY["size"], n_queries=demo.CITY["n_queries"])
         generate_city_dataset(city, params, log=print)
-        m = build_map(city, map_dir, MapConfig(**demo.MAP), resume=True, progress=False, log=print)
+        m = build_map(city, map_dir, MapConfig(**demo.MAP, **store_bits(args)), resume=True, progress=False, log=print)
         base = record_base("city", **demo.LOCALIZER)
         spec = AblationSpec(strategies=args.strategies, matchers=args.matchers, base=base, match_images=False)
         res = run_ablation(m, city, abl, spec, progress=True, report=False, log=print)
@@ -112,7 +117,7 @@ def toufeng_run(args) -> None:
         return
     torch.set_num_threads(1)
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
-    _, map_dir, abl = seed_dirs("toufeng")
+    _, map_dir, abl = seed_dirs("toufeng", args.store_bits)
     ds = Dataset.load(TOUFENG)
     prior = ds.priors[ds.queries[0].name]
     map_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -121,7 +126,7 @@ def toufeng_run(args) -> None:
     # quarter-resolution camera of scripts/odm_toufeng.sh, to keep the build short
     cfg = MapConfig(sampler="road", roads=str(roads), spacing=10.0, yaws=8, height=80.0, pitch=-60.0,
                     camera="PINHOLE 342 228 216.2514065 216.2514065 171.0 114.0", descriptor="vlad-xfeat",
-                    descriptor_options={"n_clusters": 32, "pca_dim": 128, "input_size": [336, 224]}, fit_views=96)
+                    descriptor_options={"n_clusters": 32, "pca_dim": 128, "input_size": [336, 224]}, fit_views=96, **store_bits(args))
     m = build_map(TOUFENG, map_dir, cfg, resume=True, progress=False, log=print)
     for it in (1, 2):
         spec = AblationSpec(strategies=args.strategies, matchers=args.matchers, base=record_base("city", threads=1,
@@ -132,12 +137,12 @@ def toufeng_run(args) -> None:
 
 
 # ---------------------------------------------------------------------------------- offline
-def load_rows(seed: str) -> list[dict]:
+def load_rows(seed: str, bits: int | None = None) -> list[dict]:
     """Every run's results of one seed (or toufeng) with their errors against the ground truth."""
     from meshloc.datasets import Dataset
     from meshloc.datasets.results import read_results
 
-    city, _, abl = seed_dirs(seed)
+    city, _, abl = seed_dirs(seed, bits)
     ds = Dataset.load(TOUFENG if seed == "toufeng" else city, require_images=False)
     folders = sorted((abl.parent).glob("ablation*/runs/*")) if seed == "toufeng" else sorted((abl / "runs").glob("*"))
     rows = []
@@ -385,7 +390,9 @@ def report(args) -> None:
     cfg = LocalizerConfig.from_dict(PRESETS["city"])
     seeds = list(args.dev) + list(args.seeds) + (["toufeng"] if args.toufeng else [])
     doc = {"command": "python benchmarks/verification.py report --seeds " + ",".join(args.seeds)
-                      + (" --toufeng" if args.toufeng else "") + (" --dev " + ",".join(args.dev) if args.dev else ""),
+                      + (" --toufeng" if args.toufeng else "") + (" --dev " + ",".join(args.dev) if args.dev else "")
+                      + (f" --store-bits {args.store_bits}" if args.store_bits is not None else ""),
+           "store_bits": args.store_bits,
            # development seeds chose the thresholds: shown for completeness, not as evidence
            "roles": {**{s: "development" for s in args.dev}, **{s: "reported" for s in seeds if s not in args.dev}},
            "verify": dataclasses.asdict(cfg.verify), "min_confidence": cfg.min_confidence,
@@ -397,18 +404,18 @@ def report(args) -> None:
                                                "features", "singles")}
         doc["choose"]["best"] = c["best"][:5]
     for s in seeds:
-        rows = load_rows(s)
+        rows = load_rows(s, args.store_bits)
         summ = summarize(rows, cfg.verify, cfg.min_confidence)
         doc["seeds"][s] = summ
         doc.setdefault("totals", {})[s] = {k: sum(v[k] for v in summ.values()) for k in
                                             ("n", "within_before", "within_after", "wrong_before", "wrong_after")}
-        info = seed_dirs(s)[2].parent / "run_info.json"
+        info = seed_dirs(s, args.store_bits)[2].parent / "run_info.json"
         doc.setdefault("runs", {})[s] = json.loads(info.read_text()) if info.is_file() else None
         print(f"\n{s}: strategy | matcher | rounds -> recall (5 m, 10°) before / after, wrong before / after")
         for k, v in summ.items():
             print(f"  {k:45s} {v['within_before']:2d}/{v['n']} -> {v['within_after']:2d}/{v['n']}   "
                   f"wrong {v['wrong_before']} -> {v['wrong_after']}   {v['rejected'] or ''}")
-    path = RESULTS / "verification.json"
+    path = RESULTS / ("verification.json" if args.store_bits is None else f"verification_bits{args.store_bits}.json")
     write_json_atomic(path, doc)
     print(f"wrote {path}")
 
@@ -417,6 +424,17 @@ def grid_args(p) -> None:
     # a smaller grid keeps one benchmark command short on a small machine (the README says which ran)
     p.add_argument("--strategies", default=",".join(STRATEGIES))
     p.add_argument("--matchers", default=",".join(MATCHERS))
+    bits_arg(p)
+
+
+def bits_arg(p) -> None:
+    p.add_argument("--store-bits", type=int, default=None, choices=range(2, 9), metavar="B",
+                   help="feature-store bits of the maps (default: MapConfig's), in out/bench_verify/bits<B>/")
+
+
+def store_bits(args) -> dict:
+    """MapConfig overrides for ``--store-bits``."""
+    return {} if args.store_bits is None else {"local_descriptor_bits": args.store_bits}
 
 
 def main() -> None:
@@ -434,6 +452,7 @@ def main() -> None:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--toufeng", action="store_true")
     p.add_argument("--dev", default="", help="development seeds to list too (marked as such)")
+    bits_arg(p)
     args = ap.parse_args()
     for k in ("seeds", "dev", "strategies", "matchers"):
         if hasattr(args, k):

@@ -228,6 +228,31 @@ def test_localizing_from_the_store_agrees_with_the_render_path(world, tmp_path):
     assert abs(recall[True] - recall[False]) <= 1, recall
 
 
+def test_an_ablation_row_reads_the_store_as_localize_does(world, tmp_path):
+    """The grid measures the pipeline ``meshloc localize`` runs: a row whose matcher's family the map
+    stores gives localize's answers (same view, inliers and pose), and renders no LFr candidate."""
+    from meshloc.evaluation.ablation import AblationSpec, run_ablation
+    from meshloc.localization.config import config_from_preset
+    from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
+
+    ds, map_dir, _ = world
+    cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20})
+    with Localizer.from_map(map_dir, cfg) as loc:
+        want = {r.name: r for r in localize_dataset(loc, ds, tmp_path / "localize", progress=False)}
+    spec = AblationSpec(strategies=(cfg.strategy,), matchers=(cfg.matcher,), base=cfg, match_images=False)
+    res = run_ablation(map_dir, ds, tmp_path / "grid", spec, progress=False, report=False, log=lambda s: None)
+    got = {r.name: r for r in res.runs[0].results}
+    assert set(got) == set(want) and sum(r.status == "ok" for r in want.values()) >= 5
+    for n, w in want.items():
+        g = got[n]
+        assert (g.status, g.reason, g.init_view_id, g.n_inliers) == (w.status, w.reason, w.init_view_id, w.n_inliers), n
+        assert (g.pose is None) == (w.pose is None)
+        if w.pose is not None:
+            assert np.allclose(g.pose.R, w.pose.R, atol=1e-9) and np.allclose(g.pose.t, w.pose.t, atol=1e-9)
+        assert g.times.get("render", 0.0) == 0.0  # LFr's candidates and the first round: stored, not rendered
+
+
 def test_the_six_bit_default_store_localizes_as_an_eight_bit_one(world, tmp_path):
     """The default xfeat store (6 bits, 56 bytes a keypoint) against the same map re-packed at 8 bits
     (``map add-features --descriptor-bits 8``, the format before 6 became the default): the same

@@ -43,7 +43,7 @@ from meshloc.localization.query import LocalizationError, QueryPackage, read_que
 from meshloc.localization.refine import BAD_INPUT
 from meshloc.localization.run import ERRORS_FILE, check_same_frame, internal_error_result, run_key
 from meshloc.localization.strategies import NEEDS_PRIOR, NEEDS_RETRIEVAL
-from meshloc.localization.view_features import ViewFeatures
+from meshloc.localization.view_features import StoredViewFeatures, ViewFeatures
 from meshloc.util.dask_pool import Pool
 from meshloc.util.files import write_bytes_atomic, write_json_atomic, write_text_atomic
 from meshloc.util.interrupt import terminate_as_interrupt
@@ -71,7 +71,9 @@ def match_jpeg(loc: Localization) -> bytes | None:
 def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[list[Localizer], Any, SharedWork | None]:
     """One Localizer per row over one loaded descriptor, index, renderer and set of matchers
     (each matcher built, and its weights checked, before any work); with ``spec.cache`` their
-    parts are the caching wrappers of one :class:`SharedWork`."""
+    parts are the caching wrappers of one :class:`SharedWork`. A run whose matcher's family the map
+    stores (and ``stored_features`` on, the default) reads map views from the store, as ``meshloc
+    localize`` does: the grid measures the pipeline that localize runs."""
     import renderers
     from meshloc import features
 
@@ -86,19 +88,34 @@ def _run_localizers(m: Any, runs: list[RunSpec], spec: AblationSpec) -> tuple[li
     if spec.cache:
         work = SharedWork(m, renderer, spec.view_image_cache,
                           search_k=min(m.n_views, max([r.retrieval_k or 1 for r in runs])))
+    # one store reader per (matcher, policy): the runs share its Features objects, so CachedMatcher
+    # (keyed by their ids) shares the matches too
+    stored: dict[tuple, StoredViewFeatures] = {}
+    cache = max(r.config.feature_cache for r in runs)
+
+    def store_source(r: RunSpec, matcher: Any, policy: Any) -> StoredViewFeatures | None:
+        if not (r.config.stored_features and matcher.family in m.feature_families):
+            return None
+        key = (r.matcher, policy.drop_ids)
+        if key not in stored:
+            stored[key] = StoredViewFeatures(m, m.feature_store(matcher.family), matcher, cache, policy)
+        return stored[key]
+
     locs = []
     for r in runs:
         matcher = matchers[r.matcher]
         policy = label_policy(m, r.config)
+        from_store = store_source(r, matcher, policy)
         if work is None:
             locs.append(Localizer(m, descriptor, index, renderer, matcher, r.config, policy=policy,
-                                  view_features=ViewFeatures(m, renderer, matcher, r.config.feature_cache, policy)))
+                                  view_features=from_store or ViewFeatures(m, renderer, matcher, r.config.feature_cache,
+                                                                           policy)))
             continue
         locs.append(Localizer(
             m, None if descriptor is None else CachedDescriptor(descriptor, work),
             None if index is None else CachedIndex(index, work), CachedRenderer(renderer, work),
             CachedMatcher(matcher, work, r.config.strategy), r.config, policy=policy,
-            view_features=SharedViewFeatures(work, r.matcher, matcher, r.config.feature_cache, policy)))
+            view_features=from_store or SharedViewFeatures(work, r.matcher, matcher, r.config.feature_cache, policy)))
     return locs, renderer, work
 
 
