@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 
-from meshloc.errors import InputError
+from meshloc.errors import InputError, MeshlocError
 from meshloc.geometry.camera import Camera
 from meshloc.geometry.geo import GeoFrame
 from meshloc.geometry.lifting import lift_keypoints
@@ -226,6 +226,28 @@ def test_localizing_from_the_store_agrees_with_the_render_path(world, tmp_path):
                      for n, r in v.items()) for k, v in got.items()}
     assert recall[False] >= 5  # the scene is easy: most queries localize
     assert abs(recall[True] - recall[False]) <= 1, recall
+
+
+def test_the_stored_first_round_needs_map_views_near_the_query_size(world, tmp_path):
+    """Map views much smaller than the query's matching size: LFr still reads the store, the first
+    round renders at the view's pose with the query's intrinsics (as without a store)."""
+    from meshloc.localization.config import config_from_preset
+    from meshloc.localization.localizer import Localizer
+    from meshloc.localization.run import localize_dataset
+
+    ds, map_dir, data = world
+    renders = {}
+    for scale in (0.5, 1.5):  # the map's 320 px views against 320 px queries: fit, then "too small"
+        cfg = config_from_preset("city", threads=1, max_keypoints=1024, refine={"min_inliers": 20},
+                                 stored_round_min_scale=scale)
+        with Localizer.from_map(map_dir, cfg) as loc:
+            assert loc.stored_round_fits(Camera.from_colmap(QUERY_CAMERA)) == (scale <= 1.0)
+            res = localize_dataset(loc, ds, tmp_path / str(scale), progress=False)
+        renders[scale] = [r.times.get("render", 0.0) for r in res if r.status == "ok"]
+        assert len(renders[scale]) >= 5, scale
+    assert all(t == 0.0 for t in renders[0.5]) and all(t > 0.0 for t in renders[1.5])
+    with pytest.raises(MeshlocError, match="stored_round_min_scale"):
+        config_from_preset("city", stored_round_min_scale=-1)
 
 
 def test_an_ablation_row_reads_the_store_as_localize_does(world, tmp_path):

@@ -96,6 +96,11 @@ class LocalizerConfig:
     # use the map's stored local features (when their family is the matcher's) for LFr and for
     # the first refinement round: no map-view render or extraction at query time
     stored_features: bool = True
+    # ... the first round only when the map views' long side is at least this share of the query's
+    # matching size (long side, at most max_size); below, that round renders at the view's pose with the
+    # query's intrinsics as without a store: the demo's 256x192 views against 640 px queries localized
+    # 55 % with the stored round and 65 % with the rendered one (benchmarks/results/demo*.json)
+    stored_round_min_scale: float = 0.5
     # map-view keypoints on these semantic classes (meshloc.geometry.semantics: vegetation, water,
     # dynamic) are not matched, in LFr and in every refinement round; needs a labelled mesh
     drop_classes: tuple[str, ...] = ()
@@ -113,6 +118,8 @@ class LocalizerConfig:
             raise MeshlocError(f"snn_radii must be positive and ascending, got {self.snn_radii}")
         if self.threads is not None and self.threads < 1:
             raise MeshlocError(f"threads must be >= 1, got {self.threads}")
+        if not self.stored_round_min_scale >= 0:
+            raise MeshlocError(f"stored_round_min_scale must be >= 0, got {self.stored_round_min_scale}")
         if self.lfr_min_matches < 0:
             raise MeshlocError(f"lfr_min_matches must be >= 0, got {self.lfr_min_matches}")
         if not isinstance(self.refine, RefineConfig):

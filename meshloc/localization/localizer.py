@@ -228,7 +228,7 @@ class Localizer:
         if init.reason is None:
             t0 = time.perf_counter()
             stored, stored_matches = None, None
-            if init.view_id is not None and hasattr(self.view_features, "stored"):
+            if init.view_id is not None and hasattr(self.view_features, "stored") and self.stored_round_fits(camera):
                 stored = self.view_features.stored(init.view_id)  # the first round from stored 2D-3D points
                 # LFr's full-matcher matches of the chosen view are those the first round would compute
                 stored_matches = next((s.matches for s in init.lfr or () if s.view_id == init.view_id), None)
@@ -259,6 +259,13 @@ class Localizer:
         return ev
 
     # ------------------------------------------------------------------ internals
+    def stored_round_fits(self, camera: Any) -> bool:
+        """Whether the map views are large enough for the query (``camera``) that the first refinement
+        round may run on a view's stored 2D-3D points (``config.stored_round_min_scale``)."""
+        cfg = self.config
+        query_side = min(max(camera.width, camera.height), cfg.max_size)
+        return max(self.map.camera.width, self.map.camera.height) >= cfg.stored_round_min_scale * query_side
+
     def view_image(self, view_id: int) -> np.ndarray:
         """A map view's RGB: its kept render, or a render at its pose (for match images)."""
         img = self.map.cached_render(int(view_id))
