@@ -99,7 +99,7 @@ class LocalizerConfig:
     # ... the first round only when the map views' long side is at least this share of the query's
     # matching size (long side, at most max_size); below, that round renders at the view's pose with the
     # query's intrinsics as without a store: the demo's 256x192 views against 640 px queries localized
-    # 55 % with the stored round and 65 % with the rendered one (benchmarks/results/demo*.json)
+    # 55 % with the stored round and 60 % with the rendered one (benchmarks/results/demo*.json)
     stored_round_min_scale: float = 0.5
     # map-view keypoints on these semantic classes (meshloc.geometry.semantics: vegetation, water,
     # dynamic) are not matched, in LFr and in every refinement round; needs a labelled mesh
