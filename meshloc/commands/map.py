@@ -13,6 +13,7 @@ import typer
 
 from meshloc.commands import ALLOW_NETWORK, ALLOW_OUTSIDE_PATHS, fail, user_errors
 from meshloc.commands.render import Backend
+from meshloc.mapping.feature_store import DESCRIPTOR_BITS
 
 map_app = typer.Typer(help="Build localization maps: viewpoints, renders, global descriptors, index.",
                       no_args_is_help=True)
@@ -202,8 +203,8 @@ def add_features_cmd(
     map_dir: Path = typer.Argument(..., help="Map folder."),
     family: str = typer.Option(..., "--family", help="Feature family to add: xfeat, sift, orb, disk, aliked."),
     max_keypoints: int = typer.Option(1024, "--max-keypoints", min=16, help="Keypoints stored per view."),
-    bits: int = typer.Option(6, "--descriptor-bits", min=2, max=8,
-                              help="Bits per stored descriptor component (6: 56 bytes a keypoint; 8: 72)."),
+    bits: int = typer.Option(DESCRIPTOR_BITS, "--descriptor-bits", min=2, max=8,
+                             help="Bits per stored descriptor component (6: 56 bytes a keypoint; 8: 72)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace this family's store if the map has one."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from meshloc.mapping.feature_store import DESCRIPTOR_BITS
 from meshloc.util.files import canonical_hash, sha256_file  # noqa: F401  (re-exported for mapping)
 
 if TYPE_CHECKING:
@@ -59,7 +60,7 @@ class MapConfig:
     local_max_keypoints: int = 1024
     # bits per float descriptor component in the store (2..8): 6 packs a keypoint into 56 bytes, 57 KB a view at
     # 1024 keypoints (8: 72 bytes, the format of maps built before 6 became the default)
-    local_descriptor_bits: int = 6
+    local_descriptor_bits: int = DESCRIPTOR_BITS
     # Streaming (meshloc.mapping.tiling): None loads the whole mesh; bytes stream its tiles under that cap,
     # each view drawing the tiles within stream_radius m at the LOD of stream_max_sse px of screen error.
     mesh_memory: int | None = None
