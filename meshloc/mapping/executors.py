@@ -4,13 +4,13 @@ given scheduler). Both yield results as they complete; the builder writes them.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
 from meshloc.errors import MeshlocError
+from meshloc.util.dask_pool import local_cluster
 from meshloc.mapping.config import MapConfig
 from meshloc.mapping.workers import ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec, dask_describe, \
     dask_render
@@ -51,7 +51,7 @@ class DaskExecutor:
     """Chunks as Dask tasks on a local cluster (``workers=N``) or an existing one (``scheduler``)."""
 
     def __init__(self, spec: WorkerSpec, workers: int, scheduler: str | None) -> None:
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         self.spec = spec
         self.cluster = None
@@ -64,8 +64,7 @@ class DaskExecutor:
         else:
             # processes, one thread each: renderers and torch models are per process, and
             # GL contexts must not be shared between threads
-            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.cluster = local_cluster(workers)
             self.client = Client(self.cluster)
             self.description = f"local Dask cluster, {workers} worker processes"
         try:

@@ -15,6 +15,7 @@ threads per process (default 1): on shared cores, several threads per process fi
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -37,6 +38,35 @@ def _set_threads(n: int | None) -> None:
         torch.set_num_threads(int(n))
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
+
+
+# Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to every worker it spawns, so that freed memory
+# goes back to the OS at once. Then every render buffer and every large torch temporary is a fresh
+# mmap that page-faults in: measured on a 192-view map build, a worker spent as long in the kernel
+# as in user code and ran 2.5x slower than one process with the same single thread (this process
+# given the same variable was as slow). Workers keep glibc's own adaptive threshold instead, unless
+# the user exported one. OMP_NUM_THREADS=1 and the like stay: one thread per worker is wanted.
+_WORKER_ENV = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
+def local_cluster(workers: int):
+    """A local Dask cluster of ``workers`` single-threaded processes (see ``_WORKER_ENV``).
+
+    The nanny writes its workers' variables into this process's environment before spawning
+    them; they are undone here, so that this process's later subprocesses do not inherit them.
+    """
+    import dask
+    from distributed import LocalCluster
+
+    before = dict(os.environ)
+    try:
+        with dask.config.set(_WORKER_ENV):
+            return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                dashboard_address=None, silence_logs=logging.ERROR)
+    finally:
+        for k in set(os.environ) - set(before):
+            del os.environ[k]
+        os.environ.update(before)
 
 
 class Hosted(_WorkerPluginBase):
@@ -95,7 +125,7 @@ class Pool:
         if scheduler is None and workers == 0:
             self.description = "single process"
             return
-        from distributed import Client, LocalCluster
+        from distributed import Client
 
         if scheduler is not None:
             try:
@@ -104,8 +134,7 @@ class Pool:
                 raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
             self.description = f"Dask scheduler {scheduler}"
         else:
-            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+            self.cluster = local_cluster(workers)
             self.client = Client(self.cluster)
             self.description = f"local Dask cluster, {workers} worker processes"
         try:
