@@ -16,7 +16,8 @@ survives this shared machine's noise:
   the xfeat feature store): views/s of the render + describe + extract stage with 0 (this process), 1, 2 and 4 Dask workers (one
   torch thread each); ``build / extraction`` = views/s with one process / XFeat extractions/s
   at 640x480 (target >= 0.6); peak memory of the one-process build; bytes per view of the map
-  and of its feature store.
+  and of its feature store. ``--chunk-size`` 16 (not the builder's 64) gives the 192 views 12
+  tasks, so that 4 workers all have work to the end.
 
 Scenes: ``city`` (generated, seed 0, one block, 1000 px queries), ``toufeng`` (the real drone
 image of ../shared/data/odm-toufeng on its photo-textured mesh; skipped without the data).
@@ -185,20 +186,22 @@ BUILD_CHILD = """
 import json, resource, sys, time
 from meshloc.mapping import MapConfig, build_map
 t0 = time.perf_counter()
-m = build_map(sys.argv[1], sys.argv[2], MapConfig(workers=int(sys.argv[3]), max_views=int(sys.argv[4])), progress=False, log=lambda s: None)
+m = build_map(sys.argv[1], sys.argv[2], MapConfig(workers=int(sys.argv[3]), max_views=int(sys.argv[4]),
+              chunk_size=int(sys.argv[5])), progress=False, log=lambda s: None)
 print(json.dumps({"wall_s": time.perf_counter() - t0, "n_views": m.n_views,
                   "views_per_s": m.manifest["views_per_s"], "stage_views_per_s": m.manifest["stage_views_per_s"],
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
 
-def build_rows(ds_dir: Path, workers: list[int], n_views: int) -> list[dict]:
+def build_rows(ds_dir: Path, workers: list[int], n_views: int, chunk_size: int) -> list[dict]:
     rows = []
     for w in workers:
         out = WORK / f"build_w{w}"
         shutil.rmtree(out, ignore_errors=True)
         l0 = load()
-        proc = subprocess.run([sys.executable, "-c", BUILD_CHILD, str(ds_dir), str(out), str(w), str(n_views)], cwd=ROOT,
+        proc = subprocess.run([sys.executable, "-c", BUILD_CHILD, str(ds_dir), str(out), str(w), str(n_views),
+                               str(chunk_size)], cwd=ROOT,
                               capture_output=True, text=True, env={**os.environ, "PYOPENGL_PLATFORM": "egl"})
         if proc.returncode:
             raise SystemExit(f"build with {w} workers failed:\n{proc.stderr[-3000:]}")
@@ -251,6 +254,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="passes over toufeng's single query")
     ap.add_argument("--workers", default="0,1,2,4", help="build scaling; empty to skip")
     ap.add_argument("--build-views", type=int, default=192, help="views per scaling build (an even subset of the plan)")
+    ap.add_argument("--chunk-size", type=int, default=16,
+                    help="views per build task: the default 64 gives a 192-view build 3 tasks, too few for 4 workers")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
@@ -275,8 +280,8 @@ def main() -> None:
     if workers:
         l0 = load()
         rate = extraction_rate(city[1])
-        doc["build"] = {"extractions_per_s": rate, "extraction_load": [l0, load()],
-                        "rows": build_rows(city[0], workers, args.build_views)}
+        doc["build"] = {"extractions_per_s": rate, "extraction_load": [l0, load()], "chunk_size": args.chunk_size,
+                        "rows": build_rows(city[0], workers, args.build_views, args.chunk_size)}
     doc["load_avg_end"] = list(os.getloadavg())
     doc["wall_s"] = round(time.perf_counter() - t0, 1)
     doc["peak_rss_mb_this_process"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
