@@ -9,11 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from meshloc.errors import MeshlocError
-from meshloc.util.dask_pool import local_cluster
 from meshloc.mapping.config import MapConfig
 from meshloc.mapping.workers import ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec, dask_describe, \
     dask_render
+from meshloc.util.dask_pool import open_cluster
 
 
 class LocalExecutor:
@@ -51,22 +50,8 @@ class DaskExecutor:
     """Chunks as Dask tasks on a local cluster (``workers=N``) or an existing one (``scheduler``)."""
 
     def __init__(self, spec: WorkerSpec, workers: int, scheduler: str | None) -> None:
-        from distributed import Client
-
         self.spec = spec
-        self.cluster = None
-        if scheduler is not None:
-            try:
-                self.client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError) as e:
-                raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
-            self.description = f"Dask scheduler {scheduler}"
-        else:
-            # processes, one thread each: renderers and torch models are per process, and
-            # GL contexts must not be shared between threads
-            self.cluster = local_cluster(workers)
-            self.client = Client(self.cluster)
-            self.description = f"local Dask cluster, {workers} worker processes"
+        self.client, self.cluster, self.description = open_cluster(workers, scheduler)
         try:
             self.client.register_plugin(MapWorkerPlugin(spec), name=spec.plugin_name)
         except BaseException:

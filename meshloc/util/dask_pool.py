@@ -42,7 +42,7 @@ def _set_threads(n: int | None) -> None:
 
 # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to every worker it spawns, so that freed memory
 # goes back to the OS at once. Then every render buffer and every large torch temporary is a fresh
-# mmap that page-faults in: measured on a 192-view map build, a worker spent as long in the kernel
+# mmap that page-faults in: measured on a 192-view map build, a worker spent nearly as long in the kernel
 # as in user code and ran 2.5x slower than one process with the same single thread (this process
 # given the same variable was as slow). Workers keep glibc's own adaptive threshold instead, unless
 # the user exported one. OMP_NUM_THREADS=1 and the like stay: one thread per worker is wanted.
@@ -67,6 +67,27 @@ def local_cluster(workers: int):
         for k in set(os.environ) - set(before):
             del os.environ[k]
         os.environ.update(before)
+
+
+def open_cluster(workers: int, scheduler: str | None):
+    """(client, local cluster or None, description): the cluster at ``scheduler``, else a local
+    one of ``workers`` processes (one thread each: renderers, GL contexts and torch models are
+    per process)."""
+    from distributed import Client
+
+    if scheduler is None:
+        cluster = local_cluster(workers)
+        return Client(cluster), cluster, f"local Dask cluster, {workers} worker processes"
+    try:
+        client = Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError) as e:
+        raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
+    # an existing cluster's workers were started by someone else: say so when they trim eagerly
+    trims = sorted({v for v in client.run(os.getenv, "MALLOC_TRIM_THRESHOLD_").values() if v is not None})
+    slow = (f" (its workers run with MALLOC_TRIM_THRESHOLD_={', '.join(trims)}, 65536 being Dask's nanny default, "
+            "which makes renders and torch page-fault: about 2x slower; start them with the Dask setting "
+            "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null)") if trims else ""
+    return client, None, f"Dask scheduler {scheduler}{slow}"
 
 
 class Hosted(_WorkerPluginBase):
@@ -125,18 +146,7 @@ class Pool:
         if scheduler is None and workers == 0:
             self.description = "single process"
             return
-        from distributed import Client
-
-        if scheduler is not None:
-            try:
-                self.client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError) as e:
-                raise MeshlocError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from None
-            self.description = f"Dask scheduler {scheduler}"
-        else:
-            self.cluster = local_cluster(workers)
-            self.client = Client(self.cluster)
-            self.description = f"local Dask cluster, {workers} worker processes"
+        self.client, self.cluster, self.description = open_cluster(workers, scheduler)
         try:
             self.client.register_plugin(self.hosted, name=self.name)
         except BaseException:
