@@ -60,14 +60,21 @@ def terrain(n_triangles: int, seed: int = 0) -> MeshScene:
     return MeshScene([MeshPart("terrain", V, F, uv=uv, texture=tex)])
 
 
-def poses() -> list[Pose]:
-    """Oblique views from 60 m above the terrain, the image filled with ground."""
-    return [Pose.from_yaw_pitch([0, -20, 60], yaw, -35) for yaw in (0, 10, 20, 30)]
+def poses(scene: MeshScene) -> list[Pose]:
+    """Oblique views from 60 m above the ground, the image filled with it: over the origin for the
+    terrain (centred there), over the middle of any other mesh's box at 60 m above its median
+    height (the Toufeng mesh lies 40-430 m from the origin: views over the origin missed it)."""
+    if scene.parts and scene.parts[0].name == "terrain":
+        c = np.zeros(3)
+    else:
+        v = scene.merged[0]
+        c = np.array([*(v[:, :2].min(0) + v[:, :2].max(0)) / 2, np.median(v[:, 2])])
+    return [Pose.from_yaw_pitch(c + [0, -20, 60], yaw, -35) for yaw in (0, 10, 20, 30)]
 
 
 def time_backend(name: str, scene: MeshScene, camera: Camera, min_renders: int,
                  min_seconds: float) -> tuple[float, float]:
-    ps = poses()
+    ps = poses(scene)
     t0 = time.perf_counter()
     r = renderers.create(name, scene)
     r.render(camera, ps[0])
@@ -92,7 +99,7 @@ def _loop(once, ps, min_renders: int, min_seconds: float) -> float:
 
 def bare_rate(name: str, scene: MeshScene, camera: Camera, min_renders: int, min_seconds: float) -> float | None:
     """Renders/s of the least the backend's own library does for the same image (module notes)."""
-    ps = poses()
+    ps = poses(scene)
     rays = camera.rays().reshape(-1, 3)
     if name in ("embree", "open3d"):
         from renderers.raycast import RayCaster
@@ -163,7 +170,7 @@ def time_open3d(scene: MeshScene, camera: Camera, min_renders: int, min_seconds:
         import open3d as o3d
     except ImportError:
         return None
-    ps = poses()
+    ps = poses(scene)
     v, f = scene.merged
     t0 = time.perf_counter()
     rc = o3d.t.geometry.RaycastingScene()
