@@ -70,6 +70,9 @@ class LocalizerConfig:
       (5 m, 10°) and 1 wrong fix; on 10 or 20, 0.85 and none, at 1.7x / 3.4x the query time. Mutual-NN
       ranking of 10 with LighterGlue counting its 3 best gives the same 0.85 and 0 wrong at 0.8x the
       old time (the ranking alone, ``lfr_confirm=1``: 0.775); 20 or 50 candidates add nothing there.
+      Counting only its 2 best answers the same on those cities' 60 queries (seeds 0-2,
+      ``lfr_curve_confirm2.json``) in 0.77x the time, but keeps 57 of the verification grid's 62
+      gfr-snnr-lfr + xfeat-lighterglue fixes (``verification_confirm2.json``; seed 2: 10 against 13).
     """
 
     strategy: str = "gfr-snnr-lfr"
