@@ -418,12 +418,15 @@ def test_cli_killed_build_resumes(dataset, reference, tmp_path):
 
 
 def test_workers_and_scheduler_give_the_same_map(dataset, reference, tmp_path):
-    from distributed import Client, LocalCluster
+    from distributed import Client
+
+    from meshloc.util.dask_pool import local_cluster
 
     m2 = build_map(dataset, tmp_path / "w2", small_config(workers=2), progress=False)
     assert m2.views.equals(reference.views)
     assert np.allclose(m2.descriptors, reference.descriptors, atol=1e-5)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    # a cluster of its own, as a user's would be (local_cluster: it leaves this process's environment as it was)
+    with local_cluster(2) as cluster:
         from meshloc.cli import app
 
         res = CliRunner().invoke(app, [
