@@ -10,6 +10,8 @@ complete (:meth:`Pool.map` yields ``(index, result)``).
 starts a local Dask cluster of N single-threaded processes; ``scheduler=ADDR`` uses an
 existing cluster (its workers must see the same paths). Torch gets ``threads`` intra-op
 threads per process (default 1): on shared cores, several threads per process fight.
+:func:`open_cluster` is the one way to a cluster here and in the map builder; a local one comes
+from :func:`local_cluster`, whose workers do not get Dask's eager malloc trimming.
 """
 
 from __future__ import annotations
