@@ -12,7 +12,7 @@ import numpy as np
 from meshloc.mapping.config import MapConfig
 from meshloc.mapping.workers import ChunkResult, MapWorkerPlugin, ViewBatch, ViewWorker, WorkerSpec, dask_describe, \
     dask_render
-from meshloc.util.dask_pool import open_cluster
+from meshloc.util.dask_pool import close_cluster, open_cluster
 
 
 class LocalExecutor:
@@ -93,16 +93,9 @@ class DaskExecutor:
 
     def close(self) -> None:
         try:
-            if self.cluster is None:  # a shared cluster: release this build's renderers there
-                try:
-                    self.client.unregister_worker_plugin(self.spec.plugin_name)
-                except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
-                    pass
-            self.client.close()
+            close_cluster(self.client, self.cluster, self.spec.plugin_name)  # on a shared one: our renderers
         finally:
-            if self.cluster is not None:
-                self.cluster.close()
-                self.cluster = None
+            self.cluster = None
 
 
 def _render_tagged(plugin_name: str, batch: ViewBatch) -> tuple[ViewBatch, list[np.ndarray]]:

@@ -79,7 +79,11 @@ def open_cluster(workers: int, scheduler: str | None):
 
     if scheduler is None:
         cluster = local_cluster(workers)
-        return Client(cluster), cluster, f"local Dask cluster, {workers} worker processes"
+        try:
+            return Client(cluster), cluster, f"local Dask cluster, {workers} worker processes"
+        except BaseException:
+            cluster.close()
+            raise
     try:
         client = Client(scheduler, timeout="20s")
     except (OSError, TimeoutError) as e:
@@ -90,6 +94,21 @@ def open_cluster(workers: int, scheduler: str | None):
             "which makes renders and torch page-fault: about 2x slower; start them with the Dask setting "
             "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null)") if trims else ""
     return client, None, f"Dask scheduler {scheduler}{slow}"
+
+
+def close_cluster(client, cluster, plugin_name: str) -> None:
+    """Undo :func:`open_cluster`: a cluster of our own is shut down; on a shared one (``cluster``
+    None) only the worker plugin ``plugin_name`` is unregistered, releasing our objects there."""
+    try:
+        if cluster is None:
+            try:
+                client.unregister_worker_plugin(plugin_name)
+            except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
+                pass
+        client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
 
 
 class Hosted(_WorkerPluginBase):
@@ -180,16 +199,9 @@ class Pool:
             self.hosted.teardown(None)
             return
         try:
-            if self.cluster is None:  # a shared cluster: release our objects there
-                try:
-                    self.client.unregister_worker_plugin(self.name)
-                except Exception:  # noqa: BLE001 - cleanup of a cluster that may be gone
-                    pass
-            self.client.close()
+            close_cluster(self.client, self.cluster, self.name)
         finally:
-            if self.cluster is not None:
-                self.cluster.close()
-                self.cluster = None
+            self.cluster = None
 
     def __enter__(self) -> "Pool":
         return self
