@@ -27,6 +27,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from throughput import folder_bytes  # noqa: E402  (the map's bytes without its work folder)
 
 OUT = ROOT / "benchmarks" / "results" / "build_scale.json"
 CAMERA = "PINHOLE 640 480 554.26 554.26 320 240"
@@ -60,10 +63,6 @@ if __name__ == "__main__":
 
 def load() -> float:
     return round(os.getloadavg()[0], 2)
-
-
-def folder_bytes(root: Path) -> int:
-    return sum(f.stat().st_size for f in root.rglob("*") if f.is_file() and "work" not in f.relative_to(root).parts)
 
 
 def main() -> None:
