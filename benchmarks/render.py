@@ -61,14 +61,11 @@ def terrain(n_triangles: int, seed: int = 0) -> MeshScene:
 
 
 def poses(scene: MeshScene) -> list[Pose]:
-    """Oblique views from 60 m above the ground, the image filled with it: over the origin for the
-    terrain (centred there), over the middle of any other mesh's box at 60 m above its median
-    height (the Toufeng mesh lies 40-430 m from the origin: views over the origin missed it)."""
-    if scene.parts and scene.parts[0].name == "terrain":
-        c = np.zeros(3)
-    else:
-        v = scene.merged[0]
-        c = np.array([*(v[:, :2].min(0) + v[:, :2].max(0)) / 2, np.median(v[:, 2])])
+    """Oblique views from 60 m above the ground, the image filled with it: over the middle of the
+    mesh's box, 60 m above its median height (the Toufeng mesh lies 40-430 m from the origin:
+    views over the origin, as before, missed it)."""
+    v = scene.merged[0]
+    c = np.array([*(v[:, :2].min(0) + v[:, :2].max(0)) / 2, np.median(v[:, 2])])
     return [Pose.from_yaw_pitch(c + [0, -20, 60], yaw, -35) for yaw in (0, 10, 20, 30)]
 
 
